@@ -1,0 +1,345 @@
+"""Sampled-data closed loop: controller at period T with zero-order hold, plant in diffrax.
+
+An outer ``lax.scan`` runs one control period per iteration. Within a period the valve
+command and the spool's start position are held and diffrax integrates the continuous
+plant. The observer (eqs. 23-25) is digital, as on a real controller: one forward-Euler
+update per sample from the sampled position and force. (Integrating it continuously against
+held samples would bias its sampled position error by v T/2, which the L1 sigma injection
+turns into a velocity-proportional acceleration error.)
+
+Two integrators give the same result for fixed steps (tested):
+- ``"steps"`` calls the diffrax solver's ``step`` ``substeps`` times per period, unrolled.
+  Fixed steps are known in advance, so this skips ``diffeqsolve``'s adaptive-loop
+  machinery (a while loop per period); it is the fast default.
+- ``"diffeqsolve"`` calls :func:`diffrax.diffeqsolve` once per period with
+  ``ConstantStepSize``, and ``"adaptive"`` with a ``PIDController`` (reference accuracy).
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import ArrayLike, PRNGKeyArray
+
+from ._controller import (
+    Gains,
+    NominalModel,
+    desired_force,
+    desired_force_rate_model,
+    sliding_mode_control,
+)
+from ._metrics import Metrics, accumulate, finalize, init_accumulator
+from ._observer import ObserverState, observer_vector_field
+from ._params import PlantParams
+from ._plant import (
+    PlantState,
+    clip_pressures,
+    hydraulic_force,
+    initial_plant_state,
+    plant_vector_field,
+)
+from ._reference import SinusoidReference, paper_reference
+from ._solvers import SOLVERS
+from ._valve import spool_position
+
+STATUS_OK = 0
+STATUS_NONFINITE = 1
+STATUS_SOLVER_FAILED = 2
+_STATUS_TEXT = {STATUS_NONFINITE: "non-finite state", STATUS_SOLVER_FAILED: "solver failure"}
+
+INTEGRATORS = ("steps", "diffeqsolve", "adaptive")
+FORCE_RATE_METHODS = ("model", "difference")
+
+
+def status_message(status: int) -> str:
+    """Human-readable text for a status flag (bit field; 0 = ok)."""
+    status = int(status)
+    if status == STATUS_OK:
+        return "ok"
+    return ", ".join(text for bit, text in _STATUS_TEXT.items() if status & bit)
+
+
+class SimulationOptions(eqx.Module):
+    """Static configuration of a closed-loop run. Changing any field recompiles.
+
+    - ``control_period``: controller sampling time T [s] (paper: 2 ms).
+    - ``duration``: simulated horizon [s].
+    - ``substeps``: fixed integration steps per control period.
+    - ``solver``: name of the explicit Runge-Kutta method (``"rk4"``, ``"tsit5"``, ...).
+    - ``integrator``: ``"steps"`` (default), ``"diffeqsolve"`` or ``"adaptive"``.
+    - ``friction_compensation``: use the observer's friction estimate in eq. 21.
+    - ``force_rate``: how eq. 20 gets F_d'. ``"model"`` differentiates eq. 21 analytically
+      using the observer's acceleration estimate (no noise amplification); ``"difference"``
+      is the paper's "by differentiation", a backward difference of sampled F_d over T.
+    - ``metric_start``: metrics ignore samples before this time [s] (initial transient).
+    - ``rtol``, ``atol``: tolerances of the ``"adaptive"`` integrator.
+    """
+
+    control_period: float = eqx.field(static=True, default=0.002)
+    duration: float = eqx.field(static=True, default=20.0)
+    substeps: int = eqx.field(static=True, default=2)
+    solver: str = eqx.field(static=True, default="rk4")
+    integrator: str = eqx.field(static=True, default="steps")
+    friction_compensation: bool = eqx.field(static=True, default=True)
+    force_rate: str = eqx.field(static=True, default="model")
+    metric_start: float = eqx.field(static=True, default=1.0)
+    rtol: float = eqx.field(static=True, default=1e-8)
+    atol: float = eqx.field(static=True, default=1e-8)
+
+    def __check_init__(self):
+        def bad(field, why):
+            raise ValueError(f"SimulationOptions.{field}: {why}")
+
+        if not self.control_period > 0:
+            bad("control_period", f"must be > 0 s, got {self.control_period!r}")
+        if not self.duration >= self.control_period:
+            bad("duration", f"must be >= control_period, got {self.duration!r}")
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            bad("substeps", f"must be an integer >= 1, got {self.substeps!r}")
+        if self.solver not in SOLVERS:
+            bad("solver", f"unknown solver {self.solver!r}; choose from {sorted(SOLVERS)}")
+        if self.integrator not in INTEGRATORS:
+            bad("integrator", f"unknown {self.integrator!r}; choose from {INTEGRATORS}")
+        if self.integrator == "adaptive" and self.solver in ("rk4", "euler"):
+            bad("solver", f"{self.solver!r} has no error estimate for the adaptive integrator")
+        if self.force_rate not in FORCE_RATE_METHODS:
+            bad("force_rate", f"unknown {self.force_rate!r}; choose from {FORCE_RATE_METHODS}")
+        if not 0 <= self.metric_start < self.duration:
+            bad("metric_start", f"must lie in [0, duration), got {self.metric_start!r}")
+
+    @property
+    def num_steps(self) -> int:
+        return int(round(self.duration / self.control_period))
+
+
+class LoopState(eqx.Module):
+    """What the loop carries from one control period to the next."""
+
+    plant: PlantState
+    observer: ObserverState
+    spool: ArrayLike  # spool opening at the period start [V]
+    force_desired: ArrayLike  # previous F_d, for the "difference" force-rate option [N]
+    u: ArrayLike  # previous valve command [V]
+
+
+class Trajectory(eqx.Module):
+    """Everything sampled at the control instants t_k = k T (leading axis: time)."""
+
+    t: ArrayLike  # [s]
+    position: ArrayLike  # y [m]
+    velocity: ArrayLike  # y' [m/s]
+    p_cap: ArrayLike  # p1 [Pa]
+    p_rod: ArrayLike  # p2 [Pa]
+    position_hat: ArrayLike  # observer y_hat [m]
+    velocity_hat: ArrayLike  # observer v_hat [m/s]
+    friction_hat: ArrayLike  # observer Ff_hat (friction + load) [N]
+    u: ArrayLike  # valve command held over [t_k, t_k + T) [V]
+    u_unsaturated: ArrayLike  # eq. 20 before the +-max_voltage clip [V]
+    force: ArrayLike  # true hydraulic force A1 p1 - A2 p2 [N]
+    force_desired: ArrayLike  # F_d, eq. 21 [N]
+    force_desired_rate: ArrayLike  # F_d' used in eq. 20 [N/s]
+    reference: ArrayLike  # y_d [m]
+
+
+class SimulationResult(eqx.Module):
+    """Output of :func:`simulate`."""
+
+    metrics: Metrics
+    status: ArrayLike  # int bit field: 0 ok, 1 non-finite, 2 solver failure
+    final: LoopState
+    trajectory: Trajectory | None
+
+
+class PeriodArgs(eqx.Module):
+    """What is held over one control period."""
+
+    u: ArrayLike  # valve command [V]
+    spool_start: ArrayLike  # spool opening at the period start [V]
+    t_start: ArrayLike  # [s]
+    plant: PlantParams
+
+
+def _vector_field(t, state: PlantState, args: PeriodArgs) -> PlantState:
+    spool = spool_position(
+        args.u, args.spool_start, t - args.t_start, args.plant.spool_time_constant
+    )
+    return plant_vector_field(state, spool, args.plant)
+
+
+_TERM = diffrax.ODETerm(_vector_field)
+
+
+def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options: SimulationOptions):
+    """Integrate the plant over one control period; returns (state, solver failed)."""
+    solver = SOLVERS[options.solver]()
+    h = period / options.substeps
+    if options.integrator == "steps":
+        solver_state = solver.init(_TERM, t0, t0 + h, state, args)
+        for i in range(options.substeps):
+            ta = t0 + i * h
+            state, _, _, solver_state, result = solver.step(
+                _TERM, ta, ta + h, state, args, solver_state, made_jump=False
+            )
+        return state, jnp.asarray(False)
+    if options.integrator == "diffeqsolve":
+        controller, max_steps = diffrax.ConstantStepSize(), options.substeps
+    else:
+        controller = diffrax.PIDController(rtol=options.rtol, atol=options.atol)
+        max_steps = 100_000
+    sol = diffrax.diffeqsolve(
+        _TERM,
+        solver,
+        t0,
+        t0 + period,
+        h,
+        state,
+        args,
+        saveat=diffrax.SaveAt(t1=True),
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        throw=False,
+    )
+    final = jax.tree.map(lambda x: x[-1], sol.ys)
+    return final, sol.result != diffrax.RESULTS.successful
+
+
+def initial_loop_state(
+    plant: PlantParams, model: NominalModel, reference, initial_pressures=None
+) -> LoopState:
+    """Plant at rest at y_d(0); observer starting at the measured position and nominal load."""
+    y0 = reference(0.0)[0] + jnp.zeros_like(jnp.asarray(plant.stroke))
+    plant_state = initial_plant_state(plant, y0, initial_pressures)
+    zero = jnp.zeros_like(y0)
+    observer = ObserverState(y0, zero, model.external_load + zero)
+    return LoopState(plant_state, observer, zero, zero, zero)
+
+
+def simulate(
+    plant: PlantParams,
+    gains: Gains,
+    model: NominalModel | None = None,
+    *,
+    options: SimulationOptions = SimulationOptions(),
+    reference: SinusoidReference | None = None,
+    initial_pressures: tuple[ArrayLike, ArrayLike] | None = None,
+    noise_key: PRNGKeyArray | None = None,
+    save_trajectory: bool = True,
+) -> SimulationResult:
+    """Simulate the sampled-data closed loop of one axis.
+
+    **Arguments:**
+
+    - ``plant``: true plant parameters (SI units).
+    - ``gains``: controller and observer gains.
+    - ``model``: the controller's nominal model; default: matched to ``plant``.
+    - ``options``: static configuration (:class:`SimulationOptions`).
+    - ``reference``: y_d(t); default the paper's sinusoid ``L/2 + 0.4 L sin(0.1 pi t)``.
+    - ``initial_pressures``: ``(p1, p2)`` at t = 0 [Pa]; default the null pressures that
+      hold the load with a centred valve.
+    - ``noise_key``: PRNG key for pressure-sensor noise of rms ``plant.pressure_noise_std``.
+    - ``save_trajectory``: also return the sampled :class:`Trajectory`; with ``False`` only
+      the streaming metrics are kept (memory independent of the horizon).
+
+    Pure, and ``jit``/``vmap``/``grad`` compatible (vmap over batched ``plant``, ``gains``,
+    ``initial_pressures`` or ``noise_key``). A run whose state becomes non-finite or whose
+    solver fails is reported in ``status``, never hidden.
+    """
+    if model is None:
+        model = NominalModel.from_plant(plant)
+    if reference is None:
+        reference = paper_reference(model.stroke)
+    period = options.control_period
+    n = options.num_steps
+    dtype = jnp.result_type(plant.area_cap, gains.K, float)
+    state0 = initial_loop_state(plant, model, reference, initial_pressures)
+    state0 = jax.tree.map(lambda x: jnp.asarray(x, dtype), state0)
+    if noise_key is None:
+        noise = jnp.zeros((n, 2), dtype)
+    else:
+        noise = jax.random.normal(noise_key, (n, 2), dtype) * plant.pressure_noise_std
+    final_start = options.duration * 0.9
+
+    def step(carry, xs):
+        loop, acc, status = carry
+        k, (noise_cap, noise_rod) = xs
+        t = (k * period).astype(dtype)
+        ps, obs = loop.plant, loop.observer
+        p_cap_m, p_rod_m = ps.p_cap + noise_cap, ps.p_rod + noise_rod
+        force_m = model.area_cap * p_cap_m - model.area_rod * p_rod_m
+        ref = reference(t)
+        obs_rate = observer_vector_field(obs, ps.position, force_m, gains, model)
+        f_d = desired_force(
+            ref,
+            ps.position,
+            obs.velocity_hat,
+            obs.friction_hat,
+            gains,
+            model,
+            options.friction_compensation,
+        )
+        f_d_rate = desired_force_rate_model(
+            ref,
+            obs.velocity_hat,
+            obs_rate.velocity_hat,
+            obs_rate.friction_hat,
+            gains,
+            model,
+            options.friction_compensation,
+        )
+        if options.force_rate == "difference":
+            f_d_rate = jnp.where(k > 0, (f_d - loop.force_desired) / period, f_d_rate)
+        ctrl = sliding_mode_control(
+            ps.position, obs.velocity_hat, p_cap_m, p_rod_m, f_d, f_d_rate, gains, model
+        )
+        args = PeriodArgs(ctrl.u, loop.spool, t, plant)
+        ps_next, failed = integrate_period(ps, t, period, args, options)
+        obs_next = jax.tree.map(lambda x, dx: x + period * dx, obs, obs_rate)
+        ps_next = clip_pressures(ps_next, plant)
+        spool_next = spool_position(ctrl.u, loop.spool, period, plant.spool_time_constant)
+        force_true = hydraulic_force(ps.p_cap, ps.p_rod, plant)
+        du = jnp.where(k > 0, ctrl.u - loop.u, 0.0)
+        saturated = jnp.abs(ctrl.u_unsaturated) >= model.max_voltage
+        acc = accumulate(
+            acc,
+            t,
+            ps.position - ref[0],
+            force_true - f_d,
+            saturated,
+            du,
+            options.metric_start,
+            final_start,
+        )
+        finite = jnp.all(
+            jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves((ps_next, obs_next))])
+        )
+        status = (
+            status
+            | jnp.where(finite, 0, STATUS_NONFINITE)
+            | jnp.where(failed, STATUS_SOLVER_FAILED, 0)
+        )
+        record = None
+        if save_trajectory:
+            record = Trajectory(
+                t,
+                ps.position,
+                ps.velocity,
+                ps.p_cap,
+                ps.p_rod,
+                obs.position_hat,
+                obs.velocity_hat,
+                obs.friction_hat,
+                ctrl.u,
+                ctrl.u_unsaturated,
+                force_true,
+                f_d,
+                f_d_rate,
+                ref[0],
+            )
+        return (LoopState(ps_next, obs_next, spool_next, f_d, ctrl.u), acc, status), record
+
+    carry0 = (state0, init_accumulator(dtype), jnp.asarray(STATUS_OK, jnp.int32))
+    xs = (jnp.arange(n), (noise[:, 0], noise[:, 1]))
+    (final, acc, status), traj = jax.lax.scan(step, carry0, xs)
+    return SimulationResult(finalize(acc), status, final, traj)

@@ -1,0 +1,44 @@
+"""4-way critically-centred servo valve: turbulent orifice flows (paper eq. 3, notes "Plant")."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import ArrayLike
+
+
+def regularised_sqrt(dp: ArrayLike, transition_pressure: ArrayLike):
+    """Signed square root of a pressure drop, laminar near zero [sqrt(Pa)].
+
+    ``dp / (dp^2 + p_tr^2)^(1/4)``: equals ``sign(dp) sqrt(|dp|)`` for ``|dp| >> p_tr``, is
+    linear with slope ``p_tr^(-1/2)`` through zero, and is smooth everywhere, so the Jacobian and
+    gradients stay finite at zero pressure drop (as the laminar transition region of
+    fluid-power simulators does). Reverse flow (dp < 0) is allowed.
+    """
+    return dp * jnp.sqrt(jnp.reciprocal(jnp.sqrt(dp * dp + transition_pressure**2)))
+
+
+def valve_flows(spool, p_cap, p_rod, plant):
+    """Flows (Q1 into the cap chamber, Q2 out of the rod chamber) [m^3/s].
+
+    ``spool`` is the effective spool opening in volts (after saturation and spool lag).
+    u >= 0 connects supply to the cap side and the rod side to tank; u < 0 the reverse.
+    """
+    ps, pt, ptr = plant.supply_pressure, plant.tank_pressure, plant.transition_pressure
+    extend = spool >= 0
+    dp1 = jnp.where(extend, ps - p_cap, p_cap - pt)
+    dp2 = jnp.where(extend, p_rod - pt, ps - p_rod)
+    q1 = plant.valve_flow_gain * spool * regularised_sqrt(dp1, ptr)
+    q2 = plant.valve_flow_gain * spool * regularised_sqrt(dp2, ptr)
+    return q1, q2
+
+
+def spool_position(command, spool_start, elapsed, time_constant):
+    """Exact first-order spool response to a command held since the period start [V].
+
+    With the command held constant over a control period (zero-order hold) the lag
+    ``tau s' = u - s`` has the closed form ``u + (s0 - u) exp(-elapsed/tau)``; ``tau = 0``
+    means no lag. Using the closed form keeps the ODE non-stiff for any tau.
+    """
+    safe_tau = jnp.where(time_constant > 0, time_constant, 1.0)
+    decay = jnp.where(time_constant > 0, jnp.exp(-elapsed / safe_tau), 0.0)
+    return command + (spool_start - command) * decay
