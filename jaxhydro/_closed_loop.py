@@ -184,7 +184,8 @@ def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options: S
             )
         return state, jnp.asarray(False)
     if options.integrator == "diffeqsolve":
-        controller, max_steps = diffrax.ConstantStepSize(), options.substeps
+        # Rounding of t0 + i h can leave a sliver before t1: allow for it.
+        controller, max_steps = diffrax.ConstantStepSize(), options.substeps + 2
     else:
         controller = diffrax.PIDController(rtol=options.rtol, atol=options.atol)
         max_steps = 100_000
@@ -264,7 +265,7 @@ def simulate(
     def step(carry, xs):
         loop, acc, status = carry
         k, (noise_cap, noise_rod) = xs
-        t = (k * period).astype(dtype)
+        t = k.astype(dtype) * period
         ps, obs = loop.plant, loop.observer
         p_cap_m, p_rod_m = ps.p_cap + noise_cap, ps.p_rod + noise_rod
         force_m = model.area_cap * p_cap_m - model.area_rod * p_rod_m
