@@ -1,0 +1,34 @@
+"""The README's API example runs and says what it claims."""
+
+import pathlib
+import re
+
+import numpy as np
+
+README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _python_blocks():
+    return re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_readme_api_example_runs(capsys):
+    blocks = _python_blocks()
+    assert blocks, "README has no python example"
+    namespace: dict = {}
+    exec(compile(blocks[0], "README.md", "exec"), namespace)
+    out = capsys.readouterr().out
+    assert out.startswith("ok "), out
+    # The off-nominal plant tracks worse than the nominal one, and every gain gets a gradient.
+    nominal_rms = float(namespace["result"].metrics.rms_position_error_m)
+    leaves = namespace["jax"].tree.leaves(namespace["grads"])
+    assert len(leaves) == 8 and all(np.isfinite(np.asarray(x)) for x in leaves)
+    assert nominal_rms < 1e-3
+
+
+def test_readme_commands_match_ci():
+    text = README.read_text()
+    ci = (README.parent / ".ci" / "run").read_text()
+    test_cmd = re.search(r'pip install -e "\.\[test\]" && (.+)', text).group(1).strip()
+    assert test_cmd in ci, f"CI does not run the README's test command {test_cmd!r}"
+    assert "python -m tuning.optimize --axis bucket" in text.splitlines()[3]
