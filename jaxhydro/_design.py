@@ -19,8 +19,13 @@ The design rules give a working controller without tuning and the tuner's baseli
    that at r = C_max/C_hat when the damping rule gives less (the light bucket axis).
 4. Observer: sliding-surface poles at ``-omega_o`` (double), ``omega_o = 2 omega_p``:
    ``L1 = 2 omega_o - w/m``, ``L2 = omega_o^2``; boundary-layer bandwidth
-   ``lambda_o = M/(m gamma) = 4 omega_o`` with ``gamma = 0.1 mm``, so the switching gain
-   ``M = lambda_o m gamma`` keeps sliding for velocity errors up to ``M/m``.
+   ``lambda_o = M/(m gamma) = 4 omega_o`` with ``gamma = 1 mm``, so the switching gain
+   ``M = lambda_o m gamma`` keeps sliding for velocity errors up to ``M/m = lambda_o gamma``
+   (0.36 m/s on the bucket). That capture range must cover the kick of an initial chamber
+   pressure imbalance: with gamma = 0.1 mm (0.036 m/s) about 9 % of the default uncertainty
+   box (initial pressures anywhere in [P_T, P_S]) lost the velocity estimate and wound up the
+   loop; with 1 mm none did (2048 samples, 20 s). Inside the boundary layer the observer is
+   linear, so gamma does not change its poles.
 """
 
 from __future__ import annotations
@@ -161,7 +166,7 @@ class DesignRules(eqx.Module):
     sliding_gain_margin: float = 1.5  # K over the eq. 19 bound along the reference (transients)
     observer_to_position_bandwidth: float = 2.0  # omega_o / omega_p
     observer_boundary_bandwidth: float = 4.0  # lambda_o / omega_o
-    observer_boundary_layer: float = 1.0e-4  # gamma [m]
+    observer_boundary_layer: float = 1.0e-3  # gamma [m]
 
 
 def design_gains(

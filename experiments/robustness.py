@@ -1,0 +1,407 @@
+"""Robustness sweep of one axis over thousands of uncertain true plants.
+
+Samples ``--samples`` true plants around the axis's nominal parameters from an uncertainty
+model (default :func:`jaxhydro.default_uncertainty`, or ``--config`` TOML), simulates them all
+with the same gains and the controller's nominal model in one chunked, vmapped, jit-compiled
+sweep (:func:`jaxhydro.run_sweep`; sharded over all JAX devices when there are several), and
+writes under ``--out``:
+
+- ``summary.json``: ``samples``, ``failed`` (count and reasons), and for each metric
+  (rms_position_error_m, rms_force_error_N, saturation_fraction, ...) mean, p50, p95, p99,
+  max and cvar90 over the successful samples; plus the configuration, the nominal run and
+  the worst samples;
+- ``samples.npz`` and ``samples.csv``: per-sample metrics, status and the sampled values of
+  every uncertain quantity (SI units);
+- ``error_distribution.png`` (histogram and CDF), ``worst_trajectories.png`` (the worst
+  samples re-simulated with their trajectories, against the nominal plant) and
+  ``error_vs_parameters.png`` (error against each uncertain quantity).
+
+Usage::
+
+    python -m experiments.robustness --axis bucket --samples 4096 [--config F] [--gains F]
+        [--out DIR] [--seed S] [--duration D] [--float32]
+
+Both host CPU cores as two JAX devices (set before JAX starts)::
+
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 python -m experiments.robustness ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)  # float64 unless --float32 casts the batch
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxhydro as jh  # noqa: E402
+
+from . import _plotting as plotting  # noqa: E402
+
+SUMMARY_NAME = "summary.json"
+SAMPLES_NPZ = "samples.npz"
+SAMPLES_CSV = "samples.csv"
+FIGURES = ("error_distribution.png", "worst_trajectories.png", "error_vs_parameters.png")
+METRIC_START_S = 1.0
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.robustness",
+        description="Robustness sweep of one axis over sampled uncertain true plants.",
+    )
+    p.add_argument("--axis", choices=jh.AXES, default="bucket", help="axis (default: bucket)")
+    p.add_argument("--samples", type=int, default=4096, help="number of plants (default 4096)")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="uncertainty TOML ([uncertainty.<quantity>] tables; default: the axis's default)",
+    )
+    p.add_argument(
+        "--gains",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="gains.json, a flat {name: value} dict (default: design-rule gains)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="output folder (default: results/robustness/<axis>)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the samples (default 0)")
+    p.add_argument(
+        "--duration", type=float, default=20.0, help="simulated time [s], > 1 (default 20)"
+    )
+    p.add_argument(
+        "--float32",
+        action="store_true",
+        help="simulate in float32 (the same float64-sampled plants, cast)",
+    )
+    p.add_argument("--chunk-size", type=int, default=None, help="samples per compiled call")
+    p.add_argument(
+        "--single-device",
+        action="store_true",
+        help="do not shard over several JAX devices even when there are",
+    )
+    p.add_argument(
+        "--worst", type=int, default=5, help="worst samples re-simulated and plotted (default 5)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return p
+
+
+def _load_gains(parser, path: Path) -> jh.Gains:
+    try:
+        values = json.loads(path.read_text())
+    except FileNotFoundError:
+        parser.error(f"--gains {path}: file not found")
+    except (OSError, UnicodeDecodeError) as err:
+        parser.error(f"--gains {path}: cannot read: {err}")
+    except json.JSONDecodeError as err:
+        parser.error(f"--gains {path}: not valid JSON: {err}")
+    if not isinstance(values, dict):
+        parser.error(f"--gains {path}: expected a JSON object {{name: value}}")
+    try:
+        return jh.gains_from_dict(values)
+    except ValueError as err:
+        parser.error(f"--gains {path}: {err}")
+
+
+def sampled_table(scenarios: jh.Scenarios, uncertainty: jh.UncertaintyModel) -> dict:
+    """Sampled value of every uncertain quantity [N], SI units."""
+    return {k: np.asarray(v, np.float64) for k, v in scenarios.values(uncertainty.names).items()}
+
+
+def write_samples(out: Path, result: jh.SweepResult, table: dict) -> None:
+    metrics = {k: np.asarray(getattr(result.metrics, k), np.float64) for k in jh.METRIC_NAMES}
+    reasons = np.asarray(result.failure_reasons())
+    status = np.asarray(result.status)
+    buf = io.BytesIO()
+    np.savez(
+        buf,
+        index=np.arange(result.size),
+        status=status,
+        reason=reasons,
+        **metrics,
+        **{f"param_{k}": v for k, v in table.items()},
+    )
+    _atomic_write_bytes(out / SAMPLES_NPZ, buf.getvalue())
+    columns = ["index", "status", "reason", *metrics, *table]
+    lines = [",".join(columns)]
+    for i in range(result.size):
+        row = [str(i), str(int(status[i])), reasons[i]]
+        row += [repr(float(metrics[k][i])) for k in metrics]
+        row += [repr(float(table[k][i])) for k in table]
+        lines.append(",".join(row))
+    _atomic_write_bytes(out / SAMPLES_CSV, ("\n".join(lines) + "\n").encode())
+
+
+def worst_indices(result: jh.SweepResult, k: int, metric="rms_position_error_m") -> np.ndarray:
+    """The ``k`` successful samples with the largest ``metric``, worst first."""
+    ok = np.flatnonzero(result.ok)
+    values = np.asarray(getattr(result.metrics, metric))[ok]
+    return ok[np.argsort(values)[::-1][:k]]
+
+
+def resimulate(scenarios, indices, gains, model, options):
+    """Nominal plant (first) and the given samples, with trajectories, in one vmapped call."""
+    nominal = jh.nominal_scenario(scenarios.nominal).astype(jh.sweep_dtype(scenarios))
+    batch = nominal.concatenate(scenarios.take(jnp.asarray(indices, int)))
+    return jax.jit(
+        lambda b, g: jh.simulate_scenarios(b, g, model, options=options, save_trajectory=True)
+    )(batch, gains)
+
+
+def _trajectory(result, i):
+    return jax.tree.map(lambda x: np.asarray(x[i]), result.trajectory)
+
+
+_DISPLAY_UNITS = {  # absolute quantities: (scale, unit) for the scatter axes
+    "initial_pressure_cap": (1e6, "MPa"),
+    "initial_pressure_rod": (1e6, "MPa"),
+    "supply_pressure": (1e6, "MPa"),
+    "pressure_noise_std": (1e3, "kPa rms"),
+    "spool_time_constant": (1e-3, "ms"),
+    "bulk_modulus": (1e9, "GPa"),
+}
+
+
+def _display(name, x, spec, nominal_plant):
+    if spec.mode == "relative":
+        return x / float(getattr(nominal_plant, name)), f"{name} / nominal"
+    scale, unit = _DISPLAY_UNITS.get(name, (1.0, "SI"))
+    return x / scale, f"{name} [{unit}]"
+
+
+def make_figures(out, result, table, nominal_plant, uncertainty, worst, trajectories, axis):
+    plt = plotting.plt
+    ok = result.ok
+    rms = np.asarray(result.metrics.rms_position_error_m)
+    force = np.asarray(result.metrics.rms_force_error_N)
+    nominal_rms = float(np.asarray(trajectories.metrics.rms_position_error_m)[0])
+    paths = []
+
+    # 1. Error distribution: histogram (log bins) and empirical CDF, successful samples.
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), squeeze=False)
+    for col, (values, name, scale, unit, nom) in enumerate(
+        (
+            (rms[ok], "RMS position error", 1e-3, "mm", nominal_rms),
+            (
+                force[ok],
+                "RMS force error",
+                1.0,
+                "N",
+                float(np.asarray(trajectories.metrics.rms_force_error_N)[0]),
+            ),
+        )
+    ):
+        v = values / scale
+        hist, cdf = axes[0, col], axes[1, col]
+        if v.size:
+            lo, hi = max(np.min(v), 1e-12), max(np.max(v), 1e-12)
+            bins = np.geomspace(lo, hi * 1.0001, 40) if hi > lo else 20
+            hist.hist(v, bins=bins, color="C0", alpha=0.8)
+            hist.set_xscale("log")
+            s = np.sort(v)
+            cdf.plot(s, np.arange(1, s.size + 1) / s.size, lw=1.2)
+            cdf.set_xscale("log")
+        for a in (hist, cdf):
+            a.axvline(nom / scale, color="k", ls="--", lw=1.0, label="nominal plant")
+            a.grid(True, alpha=0.3)
+        hist.set_ylabel("samples")
+        cdf.set_ylabel("fraction of samples")
+        hist.set_xlabel(f"{name} [{unit}]")
+        cdf.set_xlabel(f"{name} [{unit}]")
+        hist.legend(fontsize="small")
+    fig.suptitle(
+        f"{axis}: {int(ok.sum())} successful of {result.size} samples ({int((~ok).sum())} failed)"
+    )
+    fig.tight_layout()
+    paths.append(plotting.save_figure(fig, out / FIGURES[0]))
+
+    # 2. Worst trajectories against the nominal one.
+    trajs = {"nominal": _trajectory(trajectories, 0)}
+    for j, i in enumerate(worst):
+        trajs[f"#{i} ({rms[i] * 1e3:.3g} mm)"] = _trajectory(trajectories, j + 1)
+    fig, axes = plotting.new_figure(3, height=2.6, width=9.0)
+    plotting.plot_position_error(axes[0], trajs)
+    plotting.plot_force_error(axes[1], trajs)
+    plotting.plot_voltage(axes[2], trajs, max_voltage=float(nominal_plant.max_voltage))
+    paths.append(
+        plotting.save_figure(
+            fig, out / FIGURES[1], title=f"{axis}: worst samples by RMS position error"
+        )
+    )
+
+    # 3. Error against each uncertain quantity (relative ones as ratio to nominal).
+    names = list(table)
+    cols = min(4, max(1, len(names)))
+    rows = max(1, -(-len(names) // cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), squeeze=False)
+    for a in axes.flat[len(names) :]:
+        a.set_visible(False)
+    for a, name in zip(axes.flat, names, strict=False):
+        x = table[name]
+        spec = uncertainty[name]
+        x, label = _display(name, x, spec, nominal_plant)
+        size = 12 if result.size <= 200 else 3
+        a.scatter(x[ok], rms[ok] / 1e-3, s=size, alpha=0.5, lw=0)
+        if (~ok).any():
+            ymin = np.min(rms[ok]) / 1e-3 if ok.any() else 1.0
+            a.scatter(x[~ok], np.full((~ok).sum(), ymin), s=12, c="r", marker="x", label="failed")
+            a.legend(fontsize="x-small")
+        if ok.any() and np.min(rms[ok]) > 0:
+            a.set_yscale("log")
+        a.set_xlabel(label, fontsize="small")
+        a.set_ylabel("RMS error [mm]", fontsize="small")
+        a.grid(True, alpha=0.3)
+    fig.suptitle(f"{axis}: RMS position error against each uncertain quantity")
+    fig.tight_layout()
+    paths.append(plotting.save_figure(fig, out / FIGURES[2]))
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if not (math.isfinite(args.duration) and args.duration > METRIC_START_S):
+        parser.error(f"--duration must be a finite number > {METRIC_START_S:g} s")
+    if args.samples < 1:
+        parser.error(f"--samples must be >= 1, got {args.samples}")
+    if args.worst < 0:
+        parser.error(f"--worst must be >= 0, got {args.worst}")
+    if args.chunk_size is not None and args.chunk_size < 1:
+        parser.error(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    out = args.out if args.out is not None else Path("results/robustness") / args.axis
+    try:
+        uncertainty = (
+            jh.default_uncertainty(args.axis)
+            if args.config is None
+            else jh.load_uncertainty(args.config)
+        )
+    except ValueError as err:
+        parser.error(f"--config: {err}")
+
+    plant = jh.load_axis(args.axis)
+    gains = jh.design_gains(plant) if args.gains is None else _load_gains(parser, args.gains)
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    options = jh.SimulationOptions(duration=args.duration)
+    # Sample in float64 and cast: float32 and float64 runs see the same plants.
+    scenarios = jh.sample_scenarios(jax.random.key(args.seed), plant, args.samples, uncertainty)
+    scenarios = scenarios.astype(dtype)
+    model = jh.nominal_model(scenarios)
+    sharded = len(jax.devices()) > 1 and not args.single_device
+
+    t0 = time.perf_counter()
+    result = jh.run_sweep(
+        scenarios,
+        gains,
+        model,
+        options=options,
+        chunk_size=args.chunk_size,
+        sharded=sharded,
+        progress=not args.no_progress,
+    )
+    sweep_s = time.perf_counter() - t0
+    summary = jh.summarize(result)
+    table = sampled_table(scenarios, uncertainty)
+
+    worst = worst_indices(result, args.worst)
+    traj = resimulate(
+        scenarios, worst, jax.tree.map(lambda x: jnp.asarray(x, dtype), gains), model, options
+    )
+    nominal_metrics = {k: float(np.asarray(getattr(traj.metrics, k))[0]) for k in jh.METRIC_NAMES}
+    summary["nominal"] = {"status": jh.status_message(int(traj.status[0])), **nominal_metrics}
+    summary["worst"] = [
+        {
+            "index": int(i),
+            **{k: float(np.asarray(getattr(result.metrics, k))[i]) for k in jh.METRIC_NAMES},
+            "resimulated_rms_position_error_m": float(traj.metrics.rms_position_error_m[j + 1]),
+            "parameters": {k: float(v[i]) for k, v in table.items()},
+        }
+        for j, i in enumerate(worst)
+    ]
+    fail_idx = np.flatnonzero(~result.ok)
+    summary["failed"]["indices"] = [int(i) for i in fail_idx[:100]]
+    summary["config"] = {
+        "axis": args.axis,
+        "samples": args.samples,
+        "seed": args.seed,
+        "duration_s": args.duration,
+        "dtype": np.dtype(dtype).name,
+        "devices": len(jax.devices()) if sharded else 1,
+        "chunk_size": args.chunk_size,
+        "uncertainty": uncertainty.to_dict(),
+        "uncertainty_source": "default" if args.config is None else str(args.config),
+        "gains": jh.gains_to_dict(gains),
+        "gains_source": "design rules" if args.gains is None else str(args.gains),
+        "controller_model": "NominalModel.from_plant(nominal plant)",
+    }
+    summary["timing"] = {"sweep_wall_s_including_compile": sweep_s}
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_samples(out, result, table)
+    make_figures(out, result, table, plant, uncertainty, worst, traj, args.axis)
+    text = json.dumps(_json_safe(summary), indent=2, allow_nan=False) + "\n"
+    _atomic_write_bytes(out / SUMMARY_NAME, text.encode())
+
+    rms = summary["rms_position_error_m"]
+    print(f"wrote {out}")
+    print(
+        f"{summary['succeeded']}/{summary['samples']} ok, failed {summary['failed']['count']} "
+        f"{summary['failed']['reasons']}; sweep {sweep_s:.1f} s"
+    )
+    if rms["mean"] is not None:
+        print(
+            "RMS position error [mm]: "
+            + ", ".join(f"{k} {rms[k] * 1e3:.4g}" for k in ("mean", "p50", "p95", "p99", "max"))
+        )
+    if summary["failed"]["count"]:
+        print(f"{summary['failed']['count']} samples failed", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,282 @@
+"""Sweep engine: vmapped chunks == a Python loop of simulate, padding, failed samples,
+summary statistics, sharding over two host devices (subprocess) and the robustness CLI."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhydro as jh
+
+ROOT = Path(__file__).resolve().parents[1]
+NOMINAL = jh.load_axis("bucket")
+GAINS = jh.design_gains(NOMINAL)
+# 0.4 s horizon (200 control periods): long enough for the initial-pressure transient and
+# noise to matter, short enough for the suite.
+OPTIONS = jh.SimulationOptions(duration=0.4, metric_start=0.1)
+N = 5
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    return jh.sample_scenarios(jax.random.key(2024), NOMINAL, N)
+
+
+@pytest.fixture(scope="module")
+def sweep(scenarios):
+    # chunk_size 2 for N = 5: three compiled calls of the same shape, the last one padded.
+    return jh.run_sweep(scenarios, GAINS, options=OPTIONS, chunk_size=2)
+
+
+def _metric_array(result):
+    return np.stack([np.asarray(getattr(result.metrics, k)) for k in jh.METRIC_NAMES])
+
+
+def test_sweep_equals_python_loop_of_simulate(scenarios, sweep):
+    model = jh.NominalModel.from_plant(NOMINAL)  # the controller keeps the nominal model
+    one = jax.jit(
+        lambda plant, p0, key: jh.simulate(
+            plant,
+            GAINS,
+            model,
+            options=OPTIONS,
+            initial_pressures=p0,
+            noise_key=key,
+            save_trajectory=False,
+        )
+    )
+    for i in range(N):
+        sample = scenarios.take(i)
+        r = one(sample.plant, sample.initial_pressures, sample.noise_key)
+        assert int(r.status) == int(sweep.status[i]) == jh.STATUS_OK
+        for k in jh.METRIC_NAMES:
+            np.testing.assert_allclose(
+                getattr(sweep.metrics, k)[i], getattr(r.metrics, k), rtol=1e-12, err_msg=k
+            )
+    # The samples really differ (the sweep is not N copies of one run).
+    rms = np.asarray(sweep.metrics.rms_position_error_m)
+    assert np.unique(rms).size == N
+
+
+def test_chunked_equals_unchunked(scenarios, sweep):
+    whole = jh.run_sweep(scenarios, GAINS, options=OPTIONS)  # auto chunk: one call of 5
+    assert whole.size == sweep.size == N
+    np.testing.assert_array_equal(whole.status, sweep.status)
+    np.testing.assert_allclose(_metric_array(whole), _metric_array(sweep), rtol=1e-13, atol=0)
+    # Same results through the pure, differentiable batch function.
+    direct = jh.simulate_scenarios(scenarios, GAINS, options=OPTIONS)
+    np.testing.assert_allclose(_metric_array(direct), _metric_array(sweep), rtol=1e-12)
+
+
+def test_float32_sweep_stays_float32(scenarios, sweep):
+    # Same (float64-sampled) plants cast to float32; strict dtype promotion is on (conftest),
+    # so any float64 leaking into the float32 loop would raise.
+    f32 = jh.run_sweep(scenarios.astype(jnp.float32), GAINS, options=OPTIONS, chunk_size=2)
+    assert f32.metrics.rms_position_error_m.dtype == np.float32
+    assert np.all(f32.status == 0)
+    # The runs differ by rounding and by the noise realisation (jax.random.normal draws
+    # other numbers in float32 from the same key): compare at the issue's 5 % level.
+    for name in ("rms_position_error_m", "rms_force_error_N"):
+        np.testing.assert_allclose(
+            getattr(f32.metrics, name), getattr(sweep.metrics, name), rtol=5e-2, err_msg=name
+        )
+
+
+def test_failed_sample_is_counted_and_excluded(scenarios, sweep):
+    bad = 3
+    poisoned = eqx.tree_at(
+        lambda s: s.plant.mass, scenarios, scenarios.plant.mass.at[bad].set(jnp.nan)
+    )
+    result = jh.run_sweep(poisoned, GAINS, options=OPTIONS, chunk_size=2)
+    assert result.status[bad] & jh.STATUS_NONFINITE
+    good = np.arange(N) != bad
+    assert np.all(result.status[good] == jh.STATUS_OK)
+    # The other samples are untouched by their NaN neighbour in the same chunk.
+    np.testing.assert_allclose(
+        _metric_array(result)[:, good], _metric_array(sweep)[:, good], rtol=1e-13
+    )
+    summary = jh.summarize(result)
+    assert summary["samples"] == N and summary["succeeded"] == N - 1
+    assert summary["failed"]["count"] == 1
+    ((reason, count),) = summary["failed"]["reasons"].items()
+    assert count == 1 and reason == jh.status_message(int(result.status[bad]))
+    assert "non-finite" in reason
+    rms = np.asarray(sweep.metrics.rms_position_error_m)[good]
+    stats = summary["rms_position_error_m"]
+    assert stats["mean"] == pytest.approx(rms.mean(), rel=1e-12)
+    assert stats["max"] == pytest.approx(rms.max(), rel=1e-12)
+    assert stats["p50"] == pytest.approx(np.median(rms), rel=1e-12)
+    assert all(np.isfinite(v) for m in jh.METRIC_NAMES for v in summary[m].values())
+    json.dumps(summary, allow_nan=False)
+
+
+def test_summary_excludes_failed_and_non_finite():
+    n = 103
+    values = np.concatenate([np.arange(1.0, 101.0), [np.nan, 1e9, 5.0]])
+    status = np.zeros(n, np.int32)
+    status[101] = jh.STATUS_SOLVER_FAILED  # a huge metric from a failed solve: excluded
+    metrics = jh.Metrics(*([values] * len(jh.METRIC_NAMES)))
+    s = jh.summarize(jh.SweepResult(metrics, status))
+    assert s["samples"] == n and s["succeeded"] == 101
+    # Sample 100 has status ok but a NaN metric: failed too, with its own reason.
+    assert s["failed"] == {"count": 2, "reasons": {"non-finite metrics": 1, "solver failure": 1}}
+    ok = np.concatenate([np.arange(1.0, 101.0), [5.0]])
+    assert s["rms_force_error_N"]["max"] == 100.0
+    assert s["rms_force_error_N"]["mean"] == pytest.approx(ok.mean(), rel=1e-14)
+
+
+def test_summary_statistics_exact():
+    n = 100
+    values = np.arange(1.0, n + 1.0)  # 1..100
+    status = np.zeros(n, np.int32)
+    status[[10, 20]] = [jh.STATUS_NONFINITE, jh.STATUS_SOLVER_FAILED | jh.STATUS_NONFINITE]
+    metrics = jh.Metrics(*([values] * len(jh.METRIC_NAMES)))
+    s = jh.summarize(jh.SweepResult(metrics, status))
+    assert s["failed"] == {
+        "count": 2,
+        "reasons": {"non-finite state": 1, "non-finite state, solver failure": 1},
+    }
+    ok = np.delete(values, [10, 20])  # 98 values: 1..100 without 11 and 21
+    stats = s["rms_position_error_m"]
+    assert stats["mean"] == pytest.approx(ok.sum() / 98)
+    assert stats["max"] == 100.0
+    # cvar90: mean of the worst ceil(9.8) = 10 values, 91..100.
+    assert stats["cvar90"] == pytest.approx(95.5)
+    # Linear-interpolation percentile of 98 sorted values: p50 between ranks 49 and 50.
+    srt = np.sort(ok)
+    assert stats["p50"] == pytest.approx(0.5 * (srt[48] + srt[49]))
+    assert stats["p99"] == pytest.approx(srt[96] + 0.03 * (srt[97] - srt[96]))
+    # No successful sample: statistics are None, never NaN.
+    none = jh.summarize(jh.SweepResult(metrics, np.ones(n, np.int32)))
+    assert none["succeeded"] == 0 and none["saturation_fraction"]["mean"] is None
+
+
+def test_chunk_size_rules():
+    opts = jh.SimulationOptions()  # 10,000 steps
+    c = jh.auto_chunk_size(100_000, opts, itemsize=8)
+    assert c & (c - 1) == 0 and 4 * 10_000 * 2 * 8 * c <= jh._sweep.DEFAULT_CHUNK_BYTES
+    assert jh.auto_chunk_size(5, opts) == 5
+    assert jh.auto_chunk_size(5, opts, devices=2) == 3  # per device
+    assert jh.auto_chunk_size(100_000, opts, devices=3) == c
+    with pytest.raises(ValueError, match="chunk_size"):
+        jh.run_sweep(jh.nominal_scenario(NOMINAL, 2), GAINS, options=OPTIONS, chunk_size=0)
+
+
+SHARDED_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    import jaxhydro as jh
+    import jaxhydro._sweep as sweep_module
+
+    seen = []
+    to_host = sweep_module._to_host
+    def spy(x):
+        seen.append(len(x.sharding.device_set))
+        return to_host(x)
+    sweep_module._to_host = spy
+
+    plant = jh.load_axis("bucket")
+    gains = jh.design_gains(plant)
+    options = jh.SimulationOptions(duration=0.4, metric_start=0.1)
+    scen = jh.sample_scenarios(jax.random.key(5), plant, 7)
+    single = jh.run_sweep(scen, gains, options=options, chunk_size=4)
+    single_devices = sorted(set(seen)); seen.clear()
+    # 4 samples per device: one call of 8 (7 + 1 padding) split over the two devices.
+    multi = jh.run_sweep(scen, gains, options=options, chunk_size=4, sharded=True)
+    out = {
+        "devices": len(jax.devices()),
+        "single_devices": single_devices,
+        "sharded_devices": sorted(set(seen)),
+        "single": [np.asarray(getattr(single.metrics, k)).tolist() for k in jh.METRIC_NAMES],
+        "multi": [np.asarray(getattr(multi.metrics, k)).tolist() for k in jh.METRIC_NAMES],
+        "status": [single.status.tolist(), multi.status.tolist()],
+    }
+    json.dump(out, sys.stdout)
+    """
+)
+
+
+def test_sharded_equals_single_device():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    ).strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run(
+        [sys.executable, "-c", SHARDED_SCRIPT],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout)
+    assert out["devices"] == 2
+    assert out["single_devices"] == [1] and out["sharded_devices"] == [2]
+    assert out["status"][0] == out["status"][1] == [0] * 7
+    single, multi = np.asarray(out["single"]), np.asarray(out["multi"])
+    assert single.shape == (len(jh.METRIC_NAMES), 7)
+    # Identical up to the last bit of the final sum/count division (see jaxhydro._sweep):
+    # XLA computes it as x * (1/count) on one device and as x / count when partitioned.
+    np.testing.assert_array_max_ulp(multi, single, maxulp=1)
+    assert np.mean(multi == single) > 0.8
+
+
+def test_robustness_cli_smoke(tmp_path, capsys):
+    from experiments import robustness
+
+    gains_file = tmp_path / "gains.json"
+    gains_file.write_text(json.dumps(jh.gains_to_dict(GAINS)))
+    out = tmp_path / "out"
+    argv = ["--axis", "bucket", "--samples", "6", "--duration", "1.2", "--seed", "3"]
+    argv += ["--gains", str(gains_file), "--out", str(out), "--worst", "2", "--no-progress"]
+    assert robustness.main(argv) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["samples"] == 6
+    assert summary["failed"]["count"] + summary["succeeded"] == 6
+    for name in ("rms_position_error_m", "rms_force_error_N", "saturation_fraction"):
+        assert set(summary[name]) == {"mean", "p50", "p95", "p99", "max", "cvar90"}
+    assert summary["config"]["seed"] == 3 and summary["config"]["dtype"] == "float64"
+    data = np.load(out / "samples.npz")
+    assert data["rms_position_error_m"].shape == (6,)
+    assert set(jh.default_uncertainty().names) <= {
+        k.removeprefix("param_") for k in data.files if k.startswith("param_")
+    }
+    # The summary agrees with the per-sample file (mean over the successful samples).
+    ok = data["status"] == 0
+    assert summary["rms_position_error_m"]["mean"] == pytest.approx(
+        data["rms_position_error_m"][ok].mean(), rel=1e-12
+    )
+    # Same seed -> the same samples as the library call.
+    scen = jh.sample_scenarios(jax.random.key(3), NOMINAL, 6)
+    np.testing.assert_array_equal(data["param_mass"], np.asarray(scen.plant.mass))
+    # Re-simulated worst samples (with trajectories) reproduce their sweep metrics.
+    rms = data["rms_position_error_m"]
+    assert [w["index"] for w in summary["worst"]] == list(np.argsort(rms)[::-1][:2])
+    for w in summary["worst"]:
+        assert w["resimulated_rms_position_error_m"] == pytest.approx(rms[w["index"]], rel=1e-12)
+    assert len(summary["worst"]) == 2
+    assert summary["nominal"]["status"] == "ok"
+    csv = (out / "samples.csv").read_text().splitlines()
+    assert len(csv) == 7 and csv[0].startswith("index,status,reason,")
+    for name in robustness.FIGURES:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporaries
+    # Bad configuration: argparse error naming the field.
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[uncertainty.mass]\nlo = 2.0\nhi = 1.0\n")
+    with pytest.raises(SystemExit):
+        robustness.main(["--config", str(bad), "--out", str(out), "--samples", "2"])
+    assert "uncertainty.mass.lo" in capsys.readouterr().err
