@@ -10,9 +10,11 @@ The printed signs of eq. 23 do not give a stable observer; this is the consisten
 On the sliding surface e = 0 the velocity and friction errors obey
 ``s^2 + (w/m + L1) s + L2 = 0``; inside the tanh boundary layer (sigma ~ (M/gamma) e) the full
 error dynamics are ``s^3 + (lam + w/m) s^2 + lam (w/m + L1) s + lam L2 = 0`` with
-``lam = M/(m gamma)``. Both are Hurwitz for ``L1 > -w/m`` and ``L2 > 0``
-(:func:`observer_error_polynomial`). ``Ff_hat`` estimates everything except ``w v`` and the
-hydraulic force: Coulomb/Stribeck friction plus the external load.
+``lam = M/(m gamma)``. The first is Hurwitz for ``L1 > -w/m`` and ``L2 > 0``; the second
+also needs the Routh condition ``(lam + w/m)(w/m + L1) > L2`` (a slow boundary layer with a
+large L2 is unstable; tested) (:func:`observer_error_polynomial`). ``Ff_hat`` estimates
+everything except ``w v`` and the hydraulic force: Coulomb/Stribeck friction plus the
+external load.
 
 The closed loop runs the observer digitally (forward Euler at the control period T); its
 linearised error dynamics are then ``x+ = (I + T A) x``, stable when
