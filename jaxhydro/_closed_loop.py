@@ -8,9 +8,12 @@ held samples would bias its sampled position error by v T/2, which the L1 sigma 
 turns into a velocity-proportional acceleration error.)
 
 Two integrators give the same result for fixed steps (tested):
-- ``"steps"`` calls the diffrax solver's ``step`` ``substeps`` times per period, unrolled.
-  Fixed steps are known in advance, so this skips ``diffeqsolve``'s adaptive-loop
-  machinery (a while loop per period); it is the fast default.
+- ``"steps"`` takes ``substeps`` fixed steps per period, unrolled: for explicit Runge-Kutta
+  solvers the stages of the diffrax solver's Butcher tableau are unrolled too
+  (:func:`_explicit_rk_step`; diffrax's own ``step`` loops over them in a ``while`` loop),
+  other solvers call their ``step``. Fixed steps are known in advance, so this skips
+  ``diffeqsolve``'s adaptive-loop machinery (a while loop per period); it is the fast
+  default. On CPU also see :func:`jaxhydro.configure_cpu`.
 - ``"diffeqsolve"`` calls :func:`diffrax.diffeqsolve` once per period with
   ``ConstantStepSize``, and ``"adaptive"`` with a ``PIDController`` (reference accuracy).
 """
@@ -47,7 +50,12 @@ from ._valve import spool_position
 STATUS_OK = 0
 STATUS_NONFINITE = 1
 STATUS_SOLVER_FAILED = 2
-_STATUS_TEXT = {STATUS_NONFINITE: "non-finite state", STATUS_SOLVER_FAILED: "solver failure"}
+STATUS_NONFINITE_INPUT = 4
+_STATUS_TEXT = {
+    STATUS_NONFINITE: "non-finite state",
+    STATUS_SOLVER_FAILED: "solver failure",
+    STATUS_NONFINITE_INPUT: "non-finite parameter or gain",
+}
 
 INTEGRATORS = ("steps", "diffeqsolve", "adaptive")
 FORCE_RATE_METHODS = ("model", "difference")
@@ -147,7 +155,7 @@ class SimulationResult(eqx.Module):
     """Output of :func:`simulate`."""
 
     metrics: Metrics
-    status: ArrayLike  # int bit field: 0 ok, 1 non-finite, 2 solver failure
+    status: ArrayLike  # int bit field: 0 ok, 1 non-finite state, 2 solver failure, 4 bad input
     final: LoopState
     trajectory: Trajectory | None
 
@@ -171,11 +179,68 @@ def _vector_field(t, state: PlantState, args: PeriodArgs) -> PlantState:
 _TERM = diffrax.ODETerm(_vector_field)
 
 
+def _explicit_tableau(solver):
+    """(a_lower, b_sol, c) of an explicit Runge-Kutta solver, or None for other solvers."""
+    if isinstance(solver, diffrax.Euler):
+        return (), (1.0,), ()
+    if isinstance(solver, diffrax.AbstractERK):
+        tab = solver.tableau
+        return (
+            tuple(tuple(float(a) for a in row) for row in tab.a_lower),
+            tuple(float(b) for b in tab.b_sol),
+            tuple(float(c) for c in tab.c),
+        )
+    return None
+
+
+def _stage_rate(elapsed: float, state: PlantState, args: PeriodArgs) -> PlantState:
+    # The plant is autonomous: time enters only through the spool's response to the held
+    # command, here at a time ``elapsed`` [s] after the period start known when tracing.
+    # A static offset is exact (t - t_start rounds by up to ulp(t): 0.2 % of h/2 at t = 20 s
+    # in float32) and lets XLA share the spool decay between stages at equal offsets.
+    spool = spool_position(args.u, args.spool_start, elapsed, args.plant.spool_time_constant)
+    return plant_vector_field(state, spool, args.plant)
+
+
+def _explicit_rk_step(tableau, elapsed: float, h: float, y, args):
+    """One explicit Runge-Kutta step of the plant, stages unrolled in Python.
+
+    ``elapsed``: start of the step after the period start [s] (static). The same arithmetic
+    as the diffrax solver's ``step`` (``y_i = y0 + h sum_j a_ij k_j``, ``y1 = y0 + h sum_j
+    b_j k_j``), but diffrax runs the stages in a ``while`` loop over a stacked stage array;
+    unrolled, a period is a few fused elementwise kernels: on CPU several times faster for
+    batched runs and about 20x faster under ``jax.grad``.
+    """
+    a_lower, b_sol, c = tableau
+
+    def combine(coefs, ks):
+        # y + h sum_j coefs_j k_j over the nonzero coefficients (leaf by leaf)
+        used = [(a, k) for a, k in zip(coefs, ks, strict=True) if a != 0.0]
+        if not used:
+            return y
+        coefs, ks = zip(*used, strict=True)
+        return jax.tree.map(
+            lambda y0, *kk: y0 + h * sum(a * ki for a, ki in zip(coefs, kk, strict=True)),
+            y,
+            *ks,
+        )
+
+    ks = [_stage_rate(elapsed, y, args)]
+    for a_row, c_i in zip(a_lower, c, strict=True):
+        ks.append(_stage_rate(elapsed + c_i * h, combine(a_row, ks), args))
+    return combine(b_sol, ks)
+
+
 def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options: SimulationOptions):
     """Integrate the plant over one control period; returns (state, solver failed)."""
     solver = SOLVERS[options.solver]()
     h = period / options.substeps
     if options.integrator == "steps":
+        tableau = _explicit_tableau(solver)
+        if tableau is not None:
+            for i in range(options.substeps):
+                state = _explicit_rk_step(tableau, i * h, h, state, args)
+            return state, jnp.asarray(False)
         solver_state = solver.init(_TERM, t0, t0 + h, state, args)
         for i in range(options.substeps):
             ta = t0 + i * h
@@ -183,9 +248,13 @@ def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options: S
                 _TERM, ta, ta + h, state, args, solver_state, made_jump=False
             )
         return state, jnp.asarray(False)
+    t1 = t0 + period
     if options.integrator == "diffeqsolve":
-        # Rounding of t0 + i h can leave a sliver before t1: allow for it.
+        # ConstantStepSize takes ceil((t1 - t0)/dt0) steps; with t0 = k T the rounded t1 - t0
+        # can exceed substeps * h and give substeps + 1 uneven steps (1, 1/3, 2/3 of h for
+        # substeps = 2). dt0 from the rounded interval gives exactly substeps equal steps.
         controller, max_steps = diffrax.ConstantStepSize(), options.substeps + 2
+        h = (t1 - t0) / options.substeps
     else:
         controller = diffrax.PIDController(rtol=options.rtol, atol=options.atol)
         max_steps = 100_000
@@ -193,7 +262,7 @@ def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options: S
         _TERM,
         solver,
         t0,
-        t0 + period,
+        t1,
         h,
         state,
         args,
@@ -244,8 +313,9 @@ def simulate(
       the streaming metrics are kept (memory independent of the horizon).
 
     Pure, and ``jit``/``vmap``/``grad`` compatible (vmap over batched ``plant``, ``gains``,
-    ``initial_pressures`` or ``noise_key``). A run whose state becomes non-finite or whose
-    solver fails is reported in ``status``, never hidden.
+    ``initial_pressures`` or ``noise_key``). A run whose state becomes non-finite, whose
+    solver fails, or whose parameters/gains are non-finite is reported in ``status``, never
+    hidden.
     """
     if model is None:
         model = NominalModel.from_plant(plant)
@@ -315,10 +385,13 @@ def simulate(
         finite = jnp.all(
             jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves((ps_next, obs_next))])
         )
+        # Bits from bool casts, not jnp.where(cond, 0, bit): with the latter, reverse-mode AD
+        # of a vmapped simulate (jax.grad of a batch loss that reads status) segfaults in
+        # jax 0.10.2 (tuning/ found it; repro in tests/test_tuning.py).
         status = (
             status
-            | jnp.where(finite, 0, STATUS_NONFINITE)
-            | jnp.where(failed, STATUS_SOLVER_FAILED, 0)
+            | (~finite).astype(jnp.int32) * STATUS_NONFINITE
+            | jnp.asarray(failed).astype(jnp.int32) * STATUS_SOLVER_FAILED
         )
         record = None
         if save_trajectory:
@@ -340,7 +413,19 @@ def simulate(
             )
         return (LoopState(ps_next, obs_next, spool_next, f_d, ctrl.u), acc, status), record
 
-    carry0 = (state0, init_accumulator(dtype), jnp.asarray(STATUS_OK, jnp.int32))
+    # Traced parameters skip PlantParams' validation (its run-time tier is this flag): an inf
+    # mass or boundary layer can leave the state finite, so check the inputs themselves.
+    inputs_finite = jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves((plant, gains, model))])
+    )
+    status0 = (~inputs_finite).astype(jnp.int32) * STATUS_NONFINITE_INPUT  # bool cast, see step()
+    carry0 = (state0, init_accumulator(dtype), status0)
     xs = (jnp.arange(n), (noise[:, 0], noise[:, 1]))
-    (final, acc, status), traj = jax.lax.scan(step, carry0, xs)
+    # Per-step checkpoint: no effect on the forward pass or forward-mode AD; in reverse mode
+    # the scan stores only each step's carry and recomputes the body in the backward pass,
+    # which on CPU is ~2x faster than storing every residual and ~16x smaller
+    # (benchmarks/bench_gradient.py).
+    (final, acc, status), traj = jax.lax.scan(
+        jax.checkpoint(step, prevent_cse=False), carry0, xs
+    )
     return SimulationResult(finalize(acc), status, final, traj)

@@ -39,6 +39,10 @@ def spool_position(command, spool_start, elapsed, time_constant):
     ``tau s' = u - s`` has the closed form ``u + (s0 - u) exp(-elapsed/tau)``; ``tau = 0``
     means no lag. Using the closed form keeps the ODE non-stiff for any tau.
     """
-    safe_tau = jnp.where(time_constant > 0, time_constant, 1.0)
-    decay = jnp.where(time_constant > 0, jnp.exp(-elapsed / safe_tau), 0.0)
+    if isinstance(elapsed, (int, float)) and elapsed == 0:
+        # exp(0) = 1 exactly: skip the exponential (a stage at the period start).
+        decay = jnp.where(time_constant > 0, 1.0, 0.0)
+    else:
+        safe_tau = jnp.where(time_constant > 0, time_constant, 1.0)
+        decay = jnp.where(time_constant > 0, jnp.exp(-elapsed / safe_tau), 0.0)
     return command + (spool_start - command) * decay

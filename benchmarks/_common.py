@@ -1,0 +1,174 @@
+"""Shared plumbing of the benchmark scripts: worker processes, machine info, markdown output.
+
+Every measurement runs in a fresh worker process (``python -m benchmarks.<script> --worker
+SPEC``), because the XLA CPU options and the number of host devices are fixed when JAX
+starts, and so that peak memory (``ru_maxrss``) belongs to one configuration.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RESULT_MARK = "@@BENCH-RESULT@@ "
+
+
+def run_workers(module: str, specs: list[dict], timeout: float) -> list[dict]:
+    """Run ``python -m module --worker <json list>`` once; returns one result per spec.
+
+    A failed worker gives results with an ``"error"`` entry instead of raising, so one bad
+    configuration does not lose the others' numbers.
+    """
+    cmd = [sys.executable, "-m", module, "--worker", json.dumps(specs)]
+    try:
+        proc = subprocess.run(
+            cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, check=False
+        )
+    except subprocess.TimeoutExpired:
+        return [dict(spec, error=f"worker timed out after {timeout:.0f} s") for spec in specs]
+    results = [
+        json.loads(line[len(RESULT_MARK) :])
+        for line in proc.stdout.splitlines()
+        if line.startswith(RESULT_MARK)
+    ]
+    if proc.returncode != 0 or len(results) != len(specs):
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
+        error = f"worker exit {proc.returncode}: " + " | ".join(tail)
+        done = {json.dumps(r.get("spec"), sort_keys=True) for r in results}
+        results += [
+            dict(spec=spec, error=error)
+            for spec in specs
+            if json.dumps(spec, sort_keys=True) not in done
+        ]
+    return results
+
+
+def emit(result: dict) -> None:
+    """Worker side: print one result line for :func:`run_workers`."""
+    print(RESULT_MARK + json.dumps(result), flush=True)
+
+
+def rss_mb() -> float:
+    """Current resident set size of this process [MB] (Linux), else NaN."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far [MB] (``ru_maxrss``)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 1024 if sys.platform != "darwin" else peak / 2**20
+
+
+# JAX's own compile-time events (tracing, lowering, XLA compilation), summed per call.
+_COMPILE_EVENTS = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
+_compile_seconds = [0.0, False]
+
+
+def _on_event(name, seconds, **kwargs):
+    if name in _COMPILE_EVENTS:
+        _compile_seconds[0] += seconds
+
+
+def timed(fn, repeats: int):
+    """``(first wall, [wall], [cpu], compile)``: a first call (compile + run), ``repeats`` more.
+
+    ``compile`` [s] is what JAX reports spending on tracing, lowering and XLA compilation
+    during the first call (``jax.monitoring`` events), independent of run-time noise.
+    """
+    import jax
+
+    if not _compile_seconds[1]:
+        jax.monitoring.register_event_duration_secs_listener(_on_event)
+        _compile_seconds[1] = True
+    before = _compile_seconds[0]
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    compile_s = _compile_seconds[0] - before
+    walls, cpus = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return first, walls, cpus, compile_s
+
+
+def machine_info() -> dict:
+    import jax  # the parent process never starts JAX's backend
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count()
+    return {
+        "cpu": cpu,
+        "cores": cores,
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "user_xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+    }
+
+
+def load_average() -> str:
+    try:
+        return " / ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def markdown_table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_atomic(path: Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def fmt(x, spec: str = ".3g") -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float) and x != x:
+        return "-"
+    return format(x, spec)

@@ -1,0 +1,46 @@
+"""Smoke tests of the benchmark scripts (not benchmarks): --quick runs and writes its table.
+
+Each script spawns fresh worker processes (XLA options are fixed when JAX starts), so these
+tests take ~10-40 s on a loaded 2-core machine; the numbers they produce are not checked,
+only that every configuration ran and the table has its rows.
+"""
+
+import re
+
+from benchmarks import bench_simulate, bench_sweep
+
+
+def _table_rows(text: str) -> list[list[str]]:
+    rows = []
+    for line in text.splitlines():
+        if line.startswith("| ") and not line.startswith("| engine") and "---" not in line:
+            rows.append([c.strip() for c in line.strip("|").split("|")])
+    return rows
+
+
+def test_bench_sweep_quick_writes_table(tmp_path, capsys):
+    out = tmp_path / "sweep.md"
+    assert bench_sweep.main(["--quick", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert text in capsys.readouterr().out  # printed as well
+    assert "Errors:" not in text
+    rows = [r for r in _table_rows(text) if r[0] in ("run_sweep", "hand-written RK4")]
+    assert {r[0] for r in rows} == {"run_sweep", "hand-written RK4"}
+    sweep = next(r for r in rows if r[0] == "run_sweep")
+    assert sweep[1] == "float32" and sweep[2] == "4"
+    throughput, vs_rk4, cpu_rk4 = float(sweep[7]), float(sweep[9]), float(sweep[10])
+    assert throughput > 0 and vs_rk4 > 0 and cpu_rk4 > 0 and float(sweep[11]) > 0
+    assert re.search(r"scipy baseline: .* ms per control step", text)
+    # the hand-written RK4 and run_sweep simulate the same closed loop
+    assert float(sweep[13]) < 1e-3
+
+
+def test_bench_simulate_quick_writes_table(tmp_path):
+    out = tmp_path / "simulate.md"
+    assert bench_simulate.main(["--quick", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "Errors:" not in text
+    rows = [r for r in _table_rows(text) if r[0] == "simulate"]
+    assert len(rows) == 1
+    assert rows[0][1] == "float32" and float(rows[0][4]) > 0
+    assert "xla_cpu_small_while_loop_byte_threshold" in text

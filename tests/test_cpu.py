@@ -1,0 +1,84 @@
+"""jaxhydro.configure_cpu: XLA CPU options set before JAX starts, never over the user's own.
+
+The option takes effect only in a fresh process (JAX reads XLA_FLAGS once), so the checks run
+small Python subprocesses (~3 s each, no compilation).
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+import jaxhydro as jh
+
+_PROBE = """
+import json, os, sys
+import jaxhydro as jh
+info = jh.configure_cpu(devices=int(sys.argv[1]) if sys.argv[1] != "none" else None)
+import jax
+print(json.dumps({"info": info, "env": os.environ.get("XLA_FLAGS", ""),
+                  "devices": jax.device_count()}))
+"""
+
+
+def _probe(devices, xla_flags=None):
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    if xla_flags is not None:
+        env["XLA_FLAGS"] = xla_flags
+    out = subprocess.run(
+        [sys.executable, "-c", _PROBE, str(devices)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    ).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_sets_options_when_user_set_none():
+    r = _probe(2)
+    option = f"{jh._cpu.SMALL_WHILE_LOOP_OPTION}={jh._cpu.DEFAULT_SMALL_WHILE_LOOP_BYTES}"
+    assert r["env"] == f"--xla_backend_extra_options={option}"
+    assert r["devices"] == 2
+    assert r["info"]["applied"] == [option, "jax_num_cpu_devices=2"]
+    assert r["info"]["kept"] == []
+
+
+def test_keeps_and_merges_user_flags():
+    user = (
+        "--xla_force_host_platform_device_count=3 "
+        "--xla_backend_extra_options=xla_cpu_disable_loop_unrolling=false"
+    )
+    r = _probe(2, user)
+    assert r["devices"] == 3  # the user's device count wins over devices=2
+    option = f"{jh._cpu.SMALL_WHILE_LOOP_OPTION}={jh._cpu.DEFAULT_SMALL_WHILE_LOOP_BYTES}"
+    # merged into the user's own extra-options flag, nothing removed
+    assert r["env"] == user + "," + option
+    assert any("device_count=3" in k for k in r["info"]["kept"])
+
+    user_threshold = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=4096"
+    r = _probe("none", user_threshold)
+    assert r["env"] == user_threshold  # untouched
+    assert r["devices"] == 1
+    assert r["info"]["applied"] == [] and len(r["info"]["kept"]) == 1
+
+
+def test_warns_once_jax_has_started():
+    import jax
+
+    jax.devices()  # the test process's backend is running
+    before = os.environ.get("XLA_FLAGS")
+    with pytest.warns(RuntimeWarning, match="already initialised"):
+        info = jh.configure_cpu(devices=2)
+    assert info["applied"] == [] and info["backend_started"]
+    assert os.environ.get("XLA_FLAGS") == before
+
+
+def test_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="devices"):
+        jh.configure_cpu(devices=0)
+    with pytest.raises(ValueError, match="small_while_loop_bytes"):
+        jh.configure_cpu(small_while_loop_bytes=-1)

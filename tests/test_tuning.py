@@ -1,0 +1,219 @@
+"""Robust gain tuning (tuning/): parametrisation, gradients, compile-once, CLI, resume."""
+
+import dataclasses
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhydro as jh
+import tuning
+from tuning import optimize
+
+# A tiny run: 4 Adam steps of 4 plants over 0.4 s, validated on 8 plants over 0.5 s.
+TINY = {
+    "steps": 4,
+    "batch": 4,
+    "samples_train": 8,
+    "samples_val": 8,
+    "train_duration_s": 0.4,
+    "train_metric_start_s": 0.1,
+    "val_duration_s": 0.5,
+    "val_metric_start_s": 0.1,
+    "val_every": 2,
+    "checkpoint_every": 1,
+    "report_sliding_samples": 1,
+    "cmaes_popsize": 4,
+    "cmaes_batch": 2,
+}
+
+
+def _write_config(path, table):
+    lines = ["[tuning]"]
+    for k, v in table.items():
+        lines.append(f"{k} = {json.dumps(v)}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# -- parametrisation ----------------------------------------------------------------------
+
+
+def test_parametrisation_design_point_box_and_partition():
+    design = jh.design_gains(jh.load_axis("bucket"))
+    param = tuning.GainParametrisation(design, bounds={"K": (0.5, 2.0)})
+    theta = param.init(jnp.float64)
+    assert param.gains_dict(theta) == pytest.approx(jh.gains_to_dict(design), rel=1e-15)
+    trainable, fixed = param.partition(theta)
+    assert trainable.gamma is None and fixed.K is None and trainable.K is not None
+    # Projection onto the box: K ratio clipped to [0.5, 2], others to the default [0.1, 10].
+    big = jax.tree.map(lambda x: x + 5.0, trainable)
+    projected = param.project(big)
+    np.testing.assert_allclose(float(projected.K), np.log(2.0))
+    np.testing.assert_allclose(float(projected.k_p), np.log(10.0))
+    gains = param.gains(eqx.combine(projected, fixed))
+    np.testing.assert_allclose(float(gains.K), 2.0 * design.K)
+    np.testing.assert_allclose(float(gains.gamma), design.gamma)
+    with pytest.raises(ValueError, match="unknown gain"):
+        tuning.GainParametrisation(design, trainable=("K", "zeta"))
+    with pytest.raises(ValueError, match="tuning.bounds.K"):
+        tuning.GainParametrisation(design, bounds={"K": (2.0, 3.0)})
+
+
+def test_forward_value_and_grad_matches_analytic_gradient():
+    def fun(p):
+        value = jnp.sum(p["a"] ** 2 * jnp.sin(p["b"])) + p["b"][0] ** 3
+        return value, {"aux": value * 2}
+
+    p = {"a": jnp.asarray([1.0, 2.0]), "b": jnp.asarray([0.3, -0.7])}
+    value, grad, aux = tuning.forward_value_and_grad(fun, p)
+    a, b = np.asarray(p["a"]), np.asarray(p["b"])
+    np.testing.assert_allclose(float(value), np.sum(a**2 * np.sin(b)) + b[0] ** 3)
+    np.testing.assert_allclose(np.asarray(grad["a"]), 2 * a * np.sin(b))
+    np.testing.assert_allclose(np.asarray(grad["b"]), a**2 * np.cos(b) + [3 * b[0] ** 2, 0.0])
+    np.testing.assert_allclose(float(aux["aux"]), 2 * float(value))
+
+
+# -- gradients through the whole loss -------------------------------------------------------
+
+
+def _smooth_setup():
+    # Plants that neither chatter nor saturate (narrow box, no noise or spool lag, null initial
+    # pressures), as the finite-difference comparison needs a smooth loss.
+    table = dict(TINY, dtype="float64", samples_train=5)
+    table["uncertainty"] = {
+        "valve_flow_gain": {"lo": 0.85, "hi": 1.15},
+        "mass": {"lo": 0.8, "hi": 1.25},
+        "coulomb_friction": {"lo": 0.7, "hi": 1.3},
+    }
+    table["loss"] = {"saturation_weight": 0.0}  # piecewise constant: no derivative to check
+    config = tuning.config_from_dict(table)
+    return tuning.make_setup(config)
+
+
+def test_gradient_matches_finite_differences_through_the_whole_loss():
+    setup = _smooth_setup()
+    obj = setup.objective
+    # Four smooth plants and one that fails (infinite mass): masked, counted, no NaN leak.
+    pool = setup.pool
+    batch = eqx.tree_at(lambda s: s.plant.mass, pool, pool.plant.mass.at[4].set(jnp.inf))
+    theta = setup.param.init(jnp.float64)
+    step = jh.Gains(0.05, -0.05, 0.1, 0.05, 0.0, 0.1, -0.1, 0.0)  # away from the design point
+    theta = jax.tree.map(lambda x, d: x + d, theta, step)
+    trainable, fixed = setup.param.partition(theta)
+
+    fwd = jax.jit(lambda t: obj.value_and_grad(t, fixed, batch, "forward"))
+    rev = jax.jit(lambda t: obj.value_and_grad(t, fixed, batch, "reverse"))
+    loss_fn = jax.jit(lambda t: obj.split_loss(t, fixed, batch)[0])
+    value, g_fwd, info = fwd(trainable)
+    assert float(info.failed) == 1.0 and np.isfinite(float(value))
+    # Reverse mode through the vmapped scan (this also guards a jax segfault, see _closed_loop).
+    _, g_rev, _ = rev(trainable)
+    vec, unravel = setup.param.flatten(trainable)
+    gf = np.asarray(setup.param.flatten(g_fwd)[0])
+    np.testing.assert_allclose(np.asarray(setup.param.flatten(g_rev)[0]), gf, rtol=1e-8)
+    h = 1e-6
+    fd = []
+    for i in range(vec.size):
+        e = jnp.zeros_like(vec).at[i].set(h)
+        fd.append((float(loss_fn(unravel(vec + e))) - float(loss_fn(unravel(vec - e)))) / (2 * h))
+    np.testing.assert_allclose(gf, fd, rtol=2e-5, atol=1e-7 * np.max(np.abs(fd)))
+    assert np.all(np.isfinite(gf)) and np.max(np.abs(gf)) > 0
+
+
+# -- the CLI: outputs, compile once, resume, CMA-ES ----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_config(tmp_path_factory):
+    return _write_config(tmp_path_factory.mktemp("cfg") / "tiny.toml", TINY)
+
+
+def _main(config_path, out, *extra):
+    argv = ["--axis", "bucket", "--config", str(config_path), "--out", str(out), "--no-progress"]
+    return optimize.main([*argv, *extra])
+
+
+def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path):
+    full, split = tmp_path / "full", tmp_path / "split"
+    assert _main(tiny_config, full) == 0
+    for name in (
+        "gains.json",
+        "validation.json",
+        "history.json",
+        "history.csv",
+        "report.md",
+        "loss_curve.png",
+        "validation_distribution.png",
+        "trajectories.png",
+        "checkpoint.pkl",
+    ):
+        assert (full / name).exists(), name
+    gains = json.loads((full / "gains.json").read_text())
+    jh.gains_from_dict(gains)  # loadable as the sweep CLI's --gains
+    validation = json.loads((full / "validation.json").read_text())
+    for key in ("before", "after"):
+        summary = validation[key]
+        assert summary["samples"] == TINY["samples_val"]
+        for metric in ("rms_position_error_m", "rms_force_error_N", "saturation_fraction"):
+            assert set(summary[metric]) >= {"mean", "p50", "p95", "p99", "max", "cvar90"}
+    assert validation["before"] != validation["after"]
+    history = json.loads((full / "history.json").read_text())
+    assert [r["step"] for r in history["validation"]] == [0, 2, 4]
+    assert "update step traced 1 time(s)" in (full / "report.md").read_text()
+
+    # Interrupted after 3 steps, then resumed: the same result as the uninterrupted run.
+    assert _main(tiny_config, split, "--stop-after", "3") == 0
+    assert not (split / "gains.json").exists()
+    assert _main(tiny_config, split, "--resume") == 0
+    assert json.loads((split / "gains.json").read_text()) == gains
+    resumed = json.loads((split / "validation.json").read_text())
+    assert resumed["after"] == validation["after"]
+    again = json.loads((split / "history.json").read_text())
+    assert again == history
+    # The update step compiled once for all three invocations (same config, one process).
+    setup = tuning.make_setup(tuning.load_config(tiny_config))
+    counter, update = tuning._run.cached(setup, "adam_update", lambda: None)
+    assert counter.count == 1 and update._cache_size() == 1
+
+    # Resuming with another configuration is refused.
+    assert _main(tiny_config, split, "--resume", "--steps", "6") == 2
+
+
+def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path):
+    full, split = tmp_path / "cma", tmp_path / "cma_split"
+    assert _main(tiny_config, full, "--method", "cmaes") == 0
+    history = json.loads((full / "history.json").read_text())
+    assert history["train"][-1]["trajectories"] == TINY["steps"] * TINY["batch"]
+    gains = json.loads((full / "gains.json").read_text())
+    design = jh.gains_to_dict(jh.design_gains(jh.load_axis("bucket")))
+    for k in tuning.DEFAULT_TRAINABLE:
+        assert 0.1 <= gains[k] / design[k] <= 10.0
+    assert _main(tiny_config, split, "--method", "cmaes", "--stop-after", "1") == 0
+    assert _main(tiny_config, split, "--method", "cmaes", "--resume") == 0
+    assert json.loads((split / "gains.json").read_text()) == gains
+
+
+def test_too_many_failures_stop_the_run(tiny_config, tmp_path):
+    setup = tuning.make_setup(tuning.load_config(tiny_config))
+    pool = setup.pool
+    bad = eqx.tree_at(lambda s: s.plant.mass, pool, jnp.full_like(pool.plant.mass, jnp.nan))
+    broken = dataclasses.replace(setup, pool=bad)
+    with pytest.raises(jh.TooManyFailuresError, match="training step 0: 4 of 4"):
+        tuning.run_adam(broken, tmp_path, progress=False)
+
+
+def test_config_errors_name_the_field(tmp_path):
+    with pytest.raises(ValueError, match="unknown field"):
+        tuning.config_from_dict({"stepz": 3})
+    with pytest.raises(ValueError, match="tuning.batch"):
+        tuning.TuningConfig(batch=0)
+    with pytest.raises(ValueError, match="tuning.loss: unknown field 'alpha'"):
+        tuning.config_from_dict({"loss": {"alpha": 0.5}})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[tuning]\nsteps = 'many'\n")
+    with pytest.raises(ValueError, match="bad.toml: tuning.steps"):
+        tuning.load_config(bad)

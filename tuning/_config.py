@@ -1,0 +1,271 @@
+"""Configuration of a tuning run: defaults, TOML file (``--config``), CLI overrides.
+
+A config file is TOML with a ``[tuning]`` table of the fields of :class:`TuningConfig`, plus
+optional sub-tables ``[tuning.loss]`` (fields of :class:`jaxhydro.LossConfig`),
+``[tuning.bounds]`` (``K = [0.1, 10.0]``: ratios to the design gain) and
+``[tuning.uncertainty]`` (an uncertainty table as in ``jaxhydro/data/uncertainty_default.toml``;
+default: the axis's default box)::
+
+    [tuning]
+    steps = 200
+    learning_rate = 0.05
+    trainable = ["K", "phi", "k_p", "k_v", "L1", "L2", "M", "gamma"]
+
+    [tuning.loss]
+    cvar_weight = 2.0
+
+Unknown keys raise ``ValueError`` naming them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+import jaxhydro as jh
+
+from ._gains import DEFAULT_TRAINABLE
+
+METHODS = ("adam", "cmaes")
+DTYPES = ("float32", "float64")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningConfig:
+    """Everything that determines a tuning run's result (same config + seed = same result).
+
+    Training defaults are sized so that ``python -m tuning.optimize --axis bucket`` finishes
+    in a few minutes on a 2-core CPU (see ``tuning/README.md`` for the measurements).
+    """
+
+    axis: str = "bucket"
+    method: str = "adam"  # "adam" (gradient descent) or "cmaes" (gradient-free baseline)
+    steps: int = 100  # optimiser steps; CMA-ES gets the same number of simulated trajectories
+    batch: int = 64  # training plants per step (minibatch)
+    samples_train: int = 2048  # training pool the minibatches are drawn from
+    samples_val: int = 4096  # held-out validation plants (another seed)
+    seed: int = 0  # training pool and minibatches; validation uses seed + val_seed_offset
+    val_seed_offset: int = 1_000_003
+    dtype: str = "float32"
+    # Training horizon: the initial transient (chamber pressures anywhere in [P_T, P_S], the
+    # observer converging) is where robustness is lost, and it is inside the first seconds.
+    train_duration_s: float = 4.0
+    train_metric_start_s: float = 1.0
+    # Validation runs the full task: the paper's 20 s sinusoid.
+    val_duration_s: float = 20.0
+    val_metric_start_s: float = 1.0
+    val_every: int = 25  # validate every this many steps (and at the start and the end)
+    checkpoint_every: int = 10
+    # Optimiser (Adam on the log-gains).
+    learning_rate: float = 0.05  # peak, in log-gain units per step (5 % relative change)
+    warmup_steps: int = 5
+    final_lr_fraction: float = 0.1  # cosine decay to this fraction of the peak
+    clip_norm: float = 1.0  # global-norm gradient clipping before Adam
+    gradient_mode: str = "reverse"  # "reverse" (checkpointed scan) or "forward" (jvp per gain)
+    trainable: tuple[str, ...] = DEFAULT_TRAINABLE
+    bounds: tuple[tuple[str, float, float], ...] = ()  # (gain, lower, upper) ratio overrides
+    loss: tuple[tuple[str, float], ...] = ()  # LossConfig field overrides
+    uncertainty: tuple = ()  # frozen copy of an uncertainty table; () = the axis default
+    # CMA-ES baseline (pycma).
+    cmaes_sigma0: float = 0.5  # initial step size in log-gain units
+    cmaes_popsize: int = 8
+    cmaes_batch: int = 16  # plants per candidate evaluation
+    # Report.
+    report_sliding_samples: int = 16  # validation plants whose trajectories check eq. 19
+    saturation_limit_increase: float = 0.01  # allowed rise of the mean saturated share
+    chattering_limit_ratio: float = 1.25  # allowed ratio of p95 control total variation
+
+    def __post_init__(self):
+        def bad(name, why):
+            raise ValueError(f"tuning.{name}: {why}")
+
+        if self.axis not in jh.AXES:
+            bad("axis", f"unknown axis {self.axis!r}; choose from {jh.AXES}")
+        if self.method not in METHODS:
+            bad("method", f"unknown {self.method!r}; choose from {METHODS}")
+        if self.dtype not in DTYPES:
+            bad("dtype", f"unknown {self.dtype!r}; choose from {DTYPES}")
+        if self.gradient_mode not in ("forward", "reverse"):
+            bad("gradient_mode", f"unknown {self.gradient_mode!r}; choose forward or reverse")
+        for name in (
+            "steps",
+            "batch",
+            "samples_train",
+            "samples_val",
+            "val_every",
+            "checkpoint_every",
+            "cmaes_popsize",
+            "cmaes_batch",
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                bad(name, f"must be an integer >= 1, got {v!r}")
+        if self.cmaes_popsize < 2:
+            bad("cmaes_popsize", "must be >= 2")
+        if self.batch > self.samples_train:
+            bad("batch", f"({self.batch}) exceeds samples_train ({self.samples_train})")
+        for name in ("seed", "val_seed_offset", "warmup_steps", "report_sliding_samples"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                bad(name, f"must be an integer >= 0, got {v!r}")
+        if self.val_seed_offset == 0:
+            bad("val_seed_offset", "must be nonzero (validation needs another seed)")
+        for name in (
+            "train_duration_s",
+            "val_duration_s",
+            "learning_rate",
+            "clip_norm",
+            "cmaes_sigma0",
+            "chattering_limit_ratio",
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                bad(name, f"must be a finite number > 0, got {v!r}")
+        for name in ("final_lr_fraction", "saturation_limit_increase"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
+                bad(name, f"must lie in [0, 1], got {v!r}")
+        for d, s, name in (
+            (self.train_duration_s, self.train_metric_start_s, "train_metric_start_s"),
+            (self.val_duration_s, self.val_metric_start_s, "val_metric_start_s"),
+        ):
+            if not 0 <= s < d:
+                bad(name, f"must lie in [0, duration), got {s!r}")
+        # Validate the nested parts now, with messages naming the field.
+        self.loss_config()
+        self.gain_bounds()
+        self.uncertainty_model()
+
+    # -- derived objects ------------------------------------------------------------------
+
+    def loss_config(self) -> jh.LossConfig:
+        fields = {f.name for f in dataclasses.fields(jh.LossConfig)}
+        kwargs = {}
+        for name, value in self.loss:
+            if name not in fields:
+                raise ValueError(
+                    f"tuning.loss: unknown field {name!r}; choose from {', '.join(sorted(fields))}"
+                )
+            kwargs[name] = float(value)
+        return jh.LossConfig(**kwargs)
+
+    def gain_bounds(self) -> dict[str, tuple[float, float]]:
+        out = {}
+        for name, lo, hi in self.bounds:
+            if name not in jh.GAIN_NAMES:
+                raise ValueError(
+                    f"tuning.bounds: unknown gain {name!r}; choose from {', '.join(jh.GAIN_NAMES)}"
+                )
+            out[name] = (float(lo), float(hi))
+        return out
+
+    def uncertainty_model(self) -> jh.UncertaintyModel:
+        if not self.uncertainty:
+            return jh.default_uncertainty(self.axis)
+        return jh.uncertainty_from_dict(_thaw(self.uncertainty), "tuning.uncertainty")
+
+    def train_options(self) -> jh.SimulationOptions:
+        return jh.SimulationOptions(
+            duration=float(self.train_duration_s), metric_start=float(self.train_metric_start_s)
+        )
+
+    def val_options(self) -> jh.SimulationOptions:
+        return jh.SimulationOptions(
+            duration=float(self.val_duration_s), metric_start=float(self.val_metric_start_s)
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["trainable"] = list(self.trainable)
+        out["bounds"] = {name: [lo, hi] for name, lo, hi in self.bounds}
+        out["loss"] = dict(self.loss)
+        out["uncertainty"] = _thaw(self.uncertainty) if self.uncertainty else None
+        return out
+
+    def replace(self, **changes) -> TuningConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def _freeze(value):
+    if isinstance(value, dict):
+        return tuple((k, _freeze(v)) for k, v in sorted(value.items()))
+    if isinstance(value, list):
+        return ("__list__", tuple(_freeze(v) for v in value))
+    return value
+
+
+def _thaw(value):
+    if isinstance(value, tuple) and len(value) == 2 and value[0] == "__list__":
+        return [_thaw(v) for v in value[1]]
+    if isinstance(value, tuple):
+        return {k: _thaw(v) for k, v in value}
+    return value
+
+
+_FIELDS = {f.name for f in dataclasses.fields(TuningConfig)}
+
+
+def config_from_dict(table: dict[str, Any], base: TuningConfig | None = None) -> TuningConfig:
+    """Apply a ``[tuning]`` table (module docstring) on top of ``base`` (default: defaults)."""
+    base = TuningConfig() if base is None else base
+    if not isinstance(table, dict):
+        raise ValueError("tuning: expected a table")
+    unknown = [k for k in table if k not in _FIELDS]
+    if unknown:
+        raise ValueError(
+            f"tuning: unknown field(s) {', '.join(unknown)}; "
+            f"choose from {', '.join(sorted(_FIELDS))}"
+        )
+    changes: dict[str, Any] = {}
+    for key, value in table.items():
+        if key == "trainable":
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise ValueError("tuning.trainable: must be a list of gain names")
+            changes[key] = tuple(value)
+        elif key == "bounds":
+            if not isinstance(value, dict):
+                raise ValueError("tuning.bounds: must be a table of gain = [lower, upper]")
+            items = []
+            for name, pair in value.items():
+                if not (isinstance(pair, list) and len(pair) == 2):
+                    raise ValueError(f"tuning.bounds.{name}: must be [lower, upper]")
+                items.append((name, float(pair[0]), float(pair[1])))
+            changes[key] = tuple(sorted(items))
+        elif key == "loss":
+            if not isinstance(value, dict):
+                raise ValueError("tuning.loss: must be a table of LossConfig fields")
+            changes[key] = tuple(sorted(value.items()))
+        elif key == "uncertainty":
+            if not isinstance(value, dict):
+                raise ValueError("tuning.uncertainty: must be a table of quantities")
+            changes[key] = _freeze(value)
+        else:
+            expected = type(getattr(base, key))
+            if expected is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if not isinstance(value, expected) or isinstance(value, bool) != (expected is bool):
+                raise ValueError(f"tuning.{key}: expected {expected.__name__}, got {value!r}")
+            changes[key] = value
+    return dataclasses.replace(base, **changes)
+
+
+def load_config(path: str | Path, base: TuningConfig | None = None) -> TuningConfig:
+    """Read a TOML config file (module docstring)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML: {err}") from None
+    unknown = [k for k in data if k != "tuning"]
+    if unknown:
+        raise ValueError(f"{path}: unknown top-level table(s) {', '.join(unknown)}")
+    try:
+        return config_from_dict(data.get("tuning", {}), base)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None

@@ -1,0 +1,560 @@
+"""A tuning run: problem setup, validation, the Adam loop and the CMA-ES baseline.
+
+Both methods minimise the same robust loss (:mod:`jaxhydro._losses`) of minibatches drawn
+from the same training pool, and are validated on the same held-out plants (another seed),
+with the full 20 s task, through :func:`jaxhydro.run_sweep` and :func:`jaxhydro.summarize`.
+Budgets are counted in simulated trajectories (one plant simulated once over the training
+horizon): Adam uses ``steps x batch``; CMA-ES gets as many (``generations x popsize x
+cmaes_batch``).
+
+Reproducibility and ``--resume``: the training pool, the validation set and every minibatch
+are functions of the seed and the step index only (``fold_in(key, step)``), and a checkpoint
+holds the optimiser state (Adam moments and step count, or the pickled CMA-ES state, which
+includes its own random generator) and the history. A resumed run therefore repeats the
+computation an uninterrupted run would do, bit for bit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import pickle
+import time
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import jaxhydro as jh
+
+from ._config import TuningConfig
+from ._gains import GainParametrisation
+from ._io import ResumeError, load_checkpoint, save_checkpoint
+from ._objective import Objective, cast_floats
+
+
+@dataclasses.dataclass
+class Setup:
+    """Everything fixed for one run (built by :func:`make_setup`)."""
+
+    config: TuningConfig
+    nominal: jh.PlantParams
+    param: GainParametrisation
+    objective: Objective  # training horizon
+    pool: jh.Scenarios  # training pool
+    val: jh.Scenarios  # held-out validation plants
+    val_options: jh.SimulationOptions
+    uncertainty: jh.UncertaintyModel
+    dtype: Any
+
+    @property
+    def model(self) -> jh.NominalModel:
+        return self.objective.model
+
+
+@functools.lru_cache(maxsize=8)
+def make_setup(config: TuningConfig) -> Setup:
+    """Sample the training pool and validation set and build the objective.
+
+    Cached on the (hashable, frozen) config: the same config gives the same :class:`Setup`
+    object, so that compiled functions (:func:`cached`) are reused across runs in one
+    process (tests, ``--resume`` in a notebook). Use ``dataclasses.replace`` to vary it.
+    """
+    dtype = jnp.dtype(config.dtype)
+    nominal = jh.load_axis(config.axis)
+    uncertainty = config.uncertainty_model()
+    param = GainParametrisation(jh.design_gains(nominal), config.trainable, config.gain_bounds())
+    # Sample in float64 (when enabled) and cast, so float32 runs see the same plants.
+    pool = jh.sample_scenarios(
+        jax.random.key(config.seed), nominal, config.samples_train, uncertainty
+    )
+    val = jh.sample_scenarios(
+        jax.random.key(config.seed + config.val_seed_offset),
+        nominal,
+        config.samples_val,
+        uncertainty,
+    )
+    pool, val = cast_floats(pool, dtype), cast_floats(val, dtype)
+    model = cast_floats(jh.NominalModel.from_plant(nominal), dtype)
+    objective = Objective(param, model, config.train_options(), config.loss_config())
+    return Setup(
+        config, nominal, param, objective, pool, val, config.val_options(), uncertainty, dtype
+    )
+
+
+_CACHE: dict = {}
+
+
+def cached(setup: Setup, name: str, build):
+    """``build()`` once per (name, objective, config, dtype), e.g. a jitted function.
+
+    Keyed on the objective's identity (a strong reference is kept, so the id stays unique), so
+    a ``dataclasses.replace(setup, objective=custom)`` gets its own compiled functions.
+    """
+    key = (name, id(setup.objective), setup.config, str(setup.dtype))
+    hit = _CACHE.get(key)
+    if hit is None:
+        if len(_CACHE) > 32:
+            _CACHE.clear()
+        hit = _CACHE[key] = (setup.objective, build())
+    return hit[1]
+
+
+# -- validation ---------------------------------------------------------------------------
+
+
+def evaluate(setup: Setup, theta: jh.Gains, scenarios=None, options=None):
+    """Sweep ``scenarios`` (default: the validation set) with the gains of ``theta``.
+
+    Returns ``(summary, result)``: ``summary`` is :func:`jaxhydro.summarize`'s dict (the sweep
+    CLI's ``summary.json`` form) plus a ``"loss"`` entry with the robust loss of the set and
+    its parts; ``result`` the per-sample :class:`~jaxhydro.SweepResult`.
+    """
+    scenarios = setup.val if scenarios is None else scenarios
+    options = setup.val_options if options is None else options
+    gains = setup.param.gains(theta)
+    # Sharded over all host devices when there are several (jh.configure_cpu(devices="auto")):
+    # the sweep's results are then identical to a single-device run.
+    sharded = len(jax.devices()) > 1
+    result = jh.run_sweep(scenarios, gains, setup.model, options=options, sharded=sharded)
+    summary = jh.summarize(result)
+    metrics = jax.tree.map(lambda x: jnp.asarray(x, setup.dtype), result.metrics)
+    _, info = jh.robust_loss(
+        metrics,
+        jnp.asarray(result.status),
+        setup.objective.loss_config,
+        scored_time=jh.scored_time(options),
+    )
+    summary["loss"] = {f.name: float(getattr(info, f.name)) for f in dataclasses.fields(info)}
+    return summary, result
+
+
+def validation_record(step: int, trajectories: int, summary: dict) -> dict:
+    """One row of the validation history."""
+    pos = summary["rms_position_error_m"]
+    return {
+        "step": step,
+        "trajectories": trajectories,
+        "loss": summary["loss"]["loss"],
+        "loss_mean": summary["loss"]["mean"],
+        "loss_cvar": summary["loss"]["cvar"],
+        "failed": summary["failed"]["count"],
+        "rms_position_mean_m": pos["mean"],
+        "rms_position_p95_m": pos["p95"],
+        "rms_position_cvar90_m": pos["cvar90"],
+        "saturation_mean": summary["saturation_fraction"]["mean"],
+        "control_tv_p95_V": summary["control_total_variation_V"]["p95"],
+    }
+
+
+def minibatch(pool: jh.Scenarios, key, step, size: int) -> jh.Scenarios:
+    """Minibatch ``step``: ``size`` distinct pool samples, a function of (key, step) only."""
+    index = jax.random.choice(jax.random.fold_in(key, step), pool.size, (size,), replace=False)
+    return pool.take(index)
+
+
+# -- Adam ---------------------------------------------------------------------------------
+
+
+def make_optimizer(config: TuningConfig):
+    """Adam with linear warm-up and cosine decay, after global-norm gradient clipping."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=config.learning_rate * 0.1,
+        peak_value=config.learning_rate,
+        warmup_steps=min(config.warmup_steps, max(config.steps - 1, 0)),
+        decay_steps=max(config.steps, config.warmup_steps + 1),
+        end_value=config.learning_rate * config.final_lr_fraction,
+    )
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule)), schedule
+
+
+class TraceCounter:
+    """Counts how often a function is traced (a retrace means a recompile)."""
+
+    def __init__(self):
+        self.count = 0
+
+
+def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
+    """The jitted Adam step ``(trainable, opt_state, step) -> (trainable, opt_state, stats)``.
+
+    The minibatch is selected inside (from the pool, by step index), so the function's
+    argument shapes never change and it compiles once.
+    """
+    config, param, objective = setup.config, setup.param, setup.objective
+    key = jax.random.key(config.seed)
+
+    @jax.jit
+    def update(trainable, fixed, opt_state, pool, step):
+        if counter is not None:
+            counter.count += 1  # Python side effect: runs only while tracing
+        batch = minibatch(pool, key, step, config.batch)
+        loss, grad, info = objective.value_and_grad(trainable, fixed, batch, config.gradient_mode)
+        # optax computes decay ** count with an int32 count: allowed under the standard
+        # promotion rules, refused under "strict" (which the test suite enables).
+        with jax.numpy_dtype_promotion("standard"):
+            updates, opt_state = optimizer.update(grad, opt_state, trainable)
+        trainable = param.project(optax.apply_updates(trainable, updates))
+        stats = {
+            "loss": loss,
+            "grad_norm": optax.tree.norm(grad),
+            "info": info,
+        }
+        return trainable, opt_state, stats
+
+    return update
+
+
+def _counted_update(setup, optimizer):
+    counter = TraceCounter()
+    return counter, make_update(setup, optimizer, counter)
+
+
+def _progress(total, desc, initial=0, enabled=True):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="step", disable=not enabled)
+
+
+def _info_dict(info) -> dict[str, float]:
+    return {f.name: float(getattr(info, f.name)) for f in dataclasses.fields(info)}
+
+
+@dataclasses.dataclass
+class RunResult:
+    theta: jh.Gains  # final log-gains (complete)
+    history: dict  # {"train": [...], "validation": [...]}
+    before: dict  # validation summary of the design-rule gains
+    after: dict  # validation summary of the tuned gains
+    before_result: jh.SweepResult
+    after_result: jh.SweepResult
+    trace_count: int = 0
+    wall_s: float = 0.0
+
+
+def _validate_into(setup, theta, step, trajectories, history, bar=None):
+    summary, result = evaluate(setup, theta)
+    record = validation_record(step, trajectories, summary)
+    history["validation"].append(record)
+    if bar is not None:
+        bar.write(
+            f"validation @ step {step}: loss {record['loss']:.4g}, RMS position error "
+            f"CVaR90 {record['rms_position_cvar90_m'] * 1e3:.3f} mm, "
+            f"p95 {record['rms_position_p95_m'] * 1e3:.3f} mm, failed {record['failed']}"
+        )
+    return summary, result
+
+
+def _check_resume(payload: dict, config: TuningConfig, out_dir: Path):
+    saved = payload.get("config")
+    if saved != _config_key(config):
+        raise ResumeError(
+            f"--resume: the checkpoint in {out_dir} was written with another configuration; "
+            "resume with the same arguments and config file, or start afresh without --resume"
+        )
+
+
+def _config_key(config: TuningConfig) -> dict:
+    return config.to_dict()
+
+
+def run_adam(
+    setup: Setup,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+    on_checkpoint=None,
+) -> RunResult | None:
+    """Gradient descent (Adam) on the log-gains. Returns ``None`` if stopped early."""
+    config, param = setup.config, setup.param
+    out_dir = Path(out_dir)
+    t_start = time.perf_counter()
+    optimizer, schedule = make_optimizer(config)
+    theta0 = param.init(setup.dtype)
+    trainable, fixed = param.partition(theta0)
+    opt_state = optimizer.init(trainable)
+    step = 0
+    history: dict[str, list] = {"train": [], "validation": []}
+    before = None
+    if resume:
+        payload, (trainable, opt_state) = load_checkpoint(out_dir, (trainable, opt_state))
+        _check_resume(payload, config, out_dir)
+        step, history, before = payload["step"], payload["history"], payload["before"]
+    # counter.count: how often the update step was traced (compiled) in this process for this
+    # setup, over every run that reused it; 1 means it compiled once.
+    counter, update = cached(setup, "adam_update", lambda: _counted_update(setup, optimizer))
+    bar = _progress(config.steps, f"adam {config.axis}", step, progress)
+    before_result = None
+    try:
+        if before is None:
+            before, before_result = _validate_into(setup, theta0, 0, 0, history, bar)
+            _save(out_dir, config, step, history, before, (trainable, opt_state), on_checkpoint)
+        done_here = 0
+        while step < config.steps:
+            trainable, opt_state, stats = update(
+                trainable, fixed, opt_state, setup.pool, jnp.asarray(step)
+            )
+            info = _info_dict(stats["info"])
+            jh.check_failures(stats["info"], setup.objective.loss_config, f"training step {step}")
+            step += 1
+            done_here += 1
+            record = {
+                "step": step,
+                "trajectories": step * config.batch,
+                "loss": float(stats["loss"]),
+                "grad_norm": float(stats["grad_norm"]),
+                "learning_rate": float(schedule(step - 1)),
+                **{f"info_{k}": v for k, v in info.items() if k != "loss"},
+                **{
+                    f"gain_{k}": v
+                    for k, v in param.gains_dict(eqx.combine(trainable, fixed)).items()
+                },
+            }
+            history["train"].append(record)
+            bar.update(1)
+            bar.set_postfix(loss=f"{record['loss']:.4g}", failed=int(info["failed"]))
+            if step % config.val_every == 0 and step < config.steps:
+                _validate_into(
+                    setup, eqx.combine(trainable, fixed), step, step * config.batch, history, bar
+                )
+            if step % config.checkpoint_every == 0 or step == config.steps:
+                _save(out_dir, config, step, history, before, (trainable, opt_state), on_checkpoint)
+            if stop_after is not None and done_here >= stop_after and step < config.steps:
+                return None
+        theta = eqx.combine(trainable, fixed)
+        after, after_result = _validate_into(setup, theta, step, step * config.batch, history, bar)
+    finally:
+        bar.close()
+    if before_result is None:  # resumed: the sweep of the design gains is cheap to redo
+        before_result = evaluate(setup, theta0)[1]
+    return RunResult(
+        theta,
+        history,
+        before,
+        after,
+        before_result,
+        after_result,
+        counter.count,
+        time.perf_counter() - t_start,
+    )
+
+
+def _save(out_dir, config, step, history, before, arrays, on_checkpoint, extra=None):
+    payload = {"config": _config_key(config), "step": step, "history": history, "before": before}
+    if extra:
+        payload.update(extra)
+    save_checkpoint(out_dir, payload, arrays)
+    if on_checkpoint is not None:
+        on_checkpoint(step)
+
+
+# -- CMA-ES -------------------------------------------------------------------------------
+
+
+def cmaes_generations(config: TuningConfig) -> int:
+    """Generations that spend the Adam budget (``steps x batch`` trajectories)."""
+    per_generation = config.cmaes_popsize * config.cmaes_batch
+    return max(1, (config.steps * config.batch) // per_generation)
+
+
+def make_population_loss(setup: Setup):
+    """Jitted ``(vectors [P, n], pool, generation) -> losses [P], failed [P]``."""
+    config, param, objective = setup.config, setup.param, setup.objective
+    key = jax.random.fold_in(jax.random.key(config.seed), 0x434D41)  # "CMA"
+
+    @jax.jit
+    def population_loss(vectors, pool, generation):
+        batch = minibatch(pool, key, generation, config.cmaes_batch)
+
+        def one(v):
+            loss, info = objective.loss(param.theta_from_vector(v, setup.dtype), batch)
+            return loss, info.failed
+
+        return jax.vmap(one)(vectors)
+
+    return population_loss
+
+
+def run_cmaes(
+    setup: Setup,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+    on_checkpoint=None,
+) -> RunResult | None:
+    """CMA-ES (pycma) on the same loss, log-gains in the same box, the same budget."""
+    import cma
+
+    config, param = setup.config, setup.param
+    out_dir = Path(out_dir)
+    t_start = time.perf_counter()
+    generations = cmaes_generations(config)
+    lo, hi = param.vector_bounds()
+    theta0 = param.init(setup.dtype)
+    per_generation = config.cmaes_popsize * config.cmaes_batch
+    history: dict[str, list] = {"train": [], "validation": []}
+    before = None
+    gen = 0
+    # pycma draws from NumPy's global generator: keep a private copy of its state, swapped in
+    # around every call into pycma and saved in the checkpoint, so a resumed run draws the
+    # same candidates as an uninterrupted one whatever else uses np.random meanwhile.
+    caller_state = np.random.get_state()
+    if resume:
+        payload, _ = load_checkpoint(out_dir, ())
+        _check_resume(payload, config, out_dir)
+        gen, history, before = payload["step"], payload["history"], payload["before"]
+        es = pickle.loads(payload["cmaes_state"])
+        rng_state = payload["numpy_rng_state"]
+    else:
+        np.random.seed(config.seed + 1)
+        es = cma.CMAEvolutionStrategy(
+            np.zeros(len(param.trainable)),
+            config.cmaes_sigma0,
+            {
+                "bounds": [lo.tolist(), hi.tolist()],
+                "popsize": config.cmaes_popsize,
+                "seed": config.seed + 1,  # pycma treats seed 0 as "random"
+                "verbose": -9,
+                "maxiter": generations,
+                # A private generator for the samples: pickled with the strategy (a bound
+                # np.random.randn would be pickled as a copy of the global generator).
+                "randn": np.random.RandomState(config.seed + 1).randn,
+            },
+        )
+        rng_state = np.random.get_state()
+    np.random.set_state(caller_state)
+    population_loss = cached(setup, "cmaes_population", lambda: make_population_loss(setup))
+    bar = _progress(generations, f"cmaes {config.axis}", gen, progress)
+    before_result = None
+    # Validate when the budget crosses a multiple of the Adam run's validation interval.
+    val_budget = config.val_every * config.batch
+    try:
+        if before is None:
+            before, before_result = _validate_into(setup, theta0, 0, 0, history, bar)
+            _save_cma(out_dir, config, gen, history, before, es, rng_state, on_checkpoint)
+        done_here = 0
+        while gen < generations:
+            with _numpy_rng(rng_state) as state:
+                candidates = np.asarray(es.ask())
+            rng_state = state[0]
+            losses, failed = population_loss(
+                jnp.asarray(candidates, setup.dtype), setup.pool, jnp.asarray(gen)
+            )
+            losses, failed = np.asarray(losses, np.float64), np.asarray(failed)
+            fraction = failed.sum() / (config.cmaes_popsize * config.cmaes_batch)
+            if fraction > setup.objective.loss_config.max_failure_fraction:
+                raise jh.TooManyFailuresError(
+                    f"CMA-ES generation {gen}: {int(failed.sum())} of "
+                    f"{config.cmaes_popsize * config.cmaes_batch} simulations failed, more than "
+                    f"max_failure_fraction = {setup.objective.loss_config.max_failure_fraction:g}"
+                )
+            with _numpy_rng(rng_state) as state:
+                es.tell(list(candidates), losses.tolist())
+            rng_state = state[0]
+            gen += 1
+            done_here += 1
+            trajectories = gen * per_generation
+            mean = np.asarray(es.mean)
+            record = {
+                "step": gen,
+                "trajectories": trajectories,
+                "loss": float(np.min(losses)),
+                "loss_median": float(np.median(losses)),
+                "sigma": float(es.sigma),
+                **{
+                    f"gain_{k}": v
+                    for k, v in param.gains_dict(param.theta_from_vector(mean)).items()
+                },
+            }
+            history["train"].append(record)
+            bar.update(1)
+            bar.set_postfix(loss=f"{record['loss']:.4g}", sigma=f"{es.sigma:.3g}")
+            crossed = trajectories // val_budget > (trajectories - per_generation) // val_budget
+            if crossed and gen < generations:
+                _validate_into(
+                    setup,
+                    param.theta_from_vector(mean, setup.dtype),
+                    gen,
+                    trajectories,
+                    history,
+                    bar,
+                )
+            if gen % config.checkpoint_every == 0 or gen == generations:
+                _save_cma(out_dir, config, gen, history, before, es, rng_state, on_checkpoint)
+            if stop_after is not None and done_here >= stop_after and gen < generations:
+                return None
+        # The distribution mean: the estimate of the optimum pycma recommends under noise.
+        theta = param.theta_from_vector(np.asarray(es.mean), setup.dtype)
+        after, after_result = _validate_into(setup, theta, gen, gen * per_generation, history, bar)
+    finally:
+        bar.close()
+    if before_result is None:
+        before_result = evaluate(setup, theta0)[1]
+    return RunResult(
+        theta,
+        history,
+        before,
+        after,
+        before_result,
+        after_result,
+        0,
+        time.perf_counter() - t_start,
+    )
+
+
+def _save_cma(out_dir, config, gen, history, before, es, rng_state, on_checkpoint):
+    _save(
+        out_dir,
+        config,
+        gen,
+        history,
+        before,
+        (),
+        on_checkpoint,
+        extra={"cmaes_state": pickle.dumps(es, protocol=4), "numpy_rng_state": rng_state},
+    )
+
+
+@contextlib.contextmanager
+def _numpy_rng(state):
+    """Run with NumPy's global generator in ``state``; yields a list holding the new state."""
+    caller = np.random.get_state()
+    np.random.set_state(state)
+    out = [state]
+    try:
+        yield out
+    finally:
+        out[0] = np.random.get_state()
+        np.random.set_state(caller)
+
+
+def trajectories_to_reach(history: dict, target: float) -> int | None:
+    """Simulated trajectories at the first validation whose loss is <= ``target``."""
+    for rec in history["validation"]:
+        if rec["loss"] is not None and rec["loss"] <= target and rec["trajectories"] > 0:
+            return int(rec["trajectories"])
+    return None
+
+
+__all__ = [
+    "Setup",
+    "RunResult",
+    "make_setup",
+    "evaluate",
+    "run_adam",
+    "run_cmaes",
+    "make_update",
+    "make_optimizer",
+    "make_population_loss",
+    "cmaes_generations",
+    "trajectories_to_reach",
+]

@@ -1,0 +1,131 @@
+"""Gradient descent against CMA-ES at equal budget: ``python -m tuning.compare``.
+
+    python -m tuning.optimize --axis bucket --config tuning/configs/compare.toml \\
+        --out runs/compare/bucket-adam
+    python -m tuning.optimize --axis bucket --config tuning/configs/compare.toml \\
+        --method cmaes --out runs/compare/bucket-cmaes
+    python -m tuning.compare --adam runs/compare/bucket-adam --cmaes runs/compare/bucket-cmaes
+
+Both runs minimise the same loss on minibatches of the same training pool and are validated
+on the same held-out plants; the budget is counted in simulated training trajectories. The
+comparison reports both final results side by side and the number of trajectories Adam needed
+to first reach (at a validation) the validation loss CMA-ES ended with: the ratio of the
+CMA-ES budget to that number measures what the gradient is worth. With validations every
+``val_every`` steps the Adam count is rounded up to a validation point, so the ratio is a
+lower bound. Writes ``comparison.md`` (default: in the Adam run's folder) and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ._io import atomic_write_text
+from ._run import trajectories_to_reach
+
+
+def _load(folder: Path) -> dict:
+    out = {}
+    for name in ("history", "validation", "config"):
+        path = folder / f"{name}.json"
+        if not path.exists():
+            raise ValueError(f"{path}: missing (run python -m tuning.optimize first)")
+        out[name] = json.loads(path.read_text())
+    return out
+
+
+def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
+    adam, cma = _load(adam_dir), _load(cmaes_dir)
+    keys = ("axis", "seed", "samples_train", "samples_val", "train_duration_s", "loss", "dtype")
+    for k in keys:
+        if adam["config"][k] != cma["config"][k]:
+            raise ValueError(f"the runs differ in {k!r}: {adam['config'][k]} vs {cma['config'][k]}")
+    cma_final = cma["history"]["validation"][-1]
+    cma_budget = cma_final["trajectories"]
+    reached = trajectories_to_reach(adam["history"], cma_final["loss"])
+    adam_final = adam["history"]["validation"][-1]
+    result = {
+        "axis": adam["config"]["axis"],
+        "cmaes_final_validation_loss": cma_final["loss"],
+        "cmaes_trajectories": cma_budget,
+        "adam_final_validation_loss": adam_final["loss"],
+        "adam_trajectories": adam_final["trajectories"],
+        "adam_trajectories_to_reach_cmaes_final": reached,
+        "trajectory_ratio": (cma_budget / reached) if reached else None,
+    }
+    rows = [
+        ("validation loss", "loss", "{:.4g}", 1.0),
+        ("RMS position error CVaR90 [mm]", "rms_position_cvar90_m", "{:.4g}", 1e3),
+        ("RMS position error p95 [mm]", "rms_position_p95_m", "{:.4g}", 1e3),
+        ("RMS position error mean [mm]", "rms_position_mean_m", "{:.4g}", 1e3),
+        ("saturated share mean", "saturation_mean", "{:.3g}", 1.0),
+        ("control TV p95 [V]", "control_tv_p95_V", "{:.4g}", 1.0),
+        ("failed samples", "failed", "{}", 1),
+    ]
+    design = adam["history"]["validation"][0]
+    lines = [
+        f"# Adam (forward-mode gradients) vs CMA-ES: {result['axis']} axis",
+        "",
+        f"Same loss, training pool (seed {adam['config']['seed']}), "
+        f"{adam['config']['samples_val']} held-out validation plants, "
+        f"{adam['config']['val_duration_s']:g} s validation task; budgets in simulated "
+        f"{adam['config']['train_duration_s']:g} s training trajectories.",
+        "",
+        "| | design-rule gains | Adam | CMA-ES |",
+        "|---|---|---|---|",
+        f"| training trajectories | 0 | {adam_final['trajectories']} | {cma_budget} |",
+    ]
+    for label, key, fmt, scale in rows:
+
+        def f(rec, key=key, fmt=fmt, scale=scale):
+            v = rec.get(key)
+            return "n/a" if v is None else fmt.format(v * scale if scale != 1 else v)
+
+        lines.append(f"| {label} | {f(design)} | {f(adam_final)} | {f(cma_final)} |")
+    lines += [""]
+    if reached:
+        lines.append(
+            f"Adam first reached CMA-ES's final validation loss ({cma_final['loss']:.4g}) after "
+            f"**{reached}** trajectories (at a validation point), against CMA-ES's {cma_budget}: "
+            f"**{cma_budget / reached:.1f}x fewer** simulated trajectories (a lower bound: "
+            "validations are every "
+            f"{adam['config']['val_every']} steps)."
+        )
+    else:
+        lines.append(
+            f"Adam did not reach CMA-ES's final validation loss ({cma_final['loss']:.4g}) "
+            "within its budget."
+        )
+    lines += [
+        "",
+        "Validation history (trajectories: loss):",
+        "",
+        "- Adam: "
+        + ", ".join(f"{r['trajectories']}: {r['loss']:.4g}" for r in adam["history"]["validation"]),
+        "- CMA-ES: "
+        + ", ".join(f"{r['trajectories']}: {r['loss']:.4g}" for r in cma["history"]["validation"]),
+        "",
+    ]
+    return "\n".join(lines), result
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tuning.compare", description=__doc__.split("\n")[0])
+    p.add_argument("--adam", type=Path, required=True, help="output folder of the Adam run")
+    p.add_argument("--cmaes", type=Path, required=True, help="output folder of the CMA-ES run")
+    p.add_argument("--out", type=Path, help="markdown file (default <adam>/comparison.md)")
+    args = p.parse_args(argv)
+    try:
+        text, result = compare(args.adam, args.cmaes)
+    except ValueError as err:
+        p.error(str(err))
+    out = args.out if args.out is not None else args.adam / "comparison.md"
+    atomic_write_text(out, text)
+    atomic_write_text(out.with_suffix(".json"), json.dumps(result, indent=2) + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,147 @@
+"""Robust gain tuning of one excavator axis: ``python -m tuning.optimize --axis bucket``.
+
+    python -m tuning.optimize --axis {boom,stick,bucket} [--steps N] [--batch B]
+        [--samples-val N] [--seed S] [--config F] [--out DIR] [--resume]
+        [--method {adam,cmaes}] [--dtype {float32,float64}] [--samples-train N]
+
+Minimises the robust loss (mean + lambda CVaR90 of a per-sample tracking/chattering/
+saturation cost, :mod:`jaxhydro._losses`) over minibatches of uncertain plants, by Adam on
+the log-gains with forward-mode gradients through the simulation (``--method adam``, the
+default) or by CMA-ES at the same budget of simulated trajectories (``--method cmaes``).
+Validates on held-out plants (another seed, the full 20 s task) at the start, every
+``val_every`` steps and at the end. Writes to ``--out`` (default ``runs/tune/<axis>`` for adam,
+``runs/tune/<axis>-cmaes`` for CMA-ES):
+
+- ``gains.json``: ``{gain: value}``, loadable by :func:`jaxhydro.gains_from_dict` and the
+  sweep CLI's ``--gains``;
+- ``validation.json``: ``before`` (design-rule gains) and ``after`` (tuned), each in the sweep's
+  ``summary.json`` form plus the robust loss, on the same held-out plants; the saturation and
+  chattering limits; the eq. 19 sliding-condition check;
+- ``history.json`` / ``history.csv`` / ``validation_history.csv``: loss, gradient norm, gains
+  per step and every validation;
+- ``report.md`` with ``loss_curve.png``, ``validation_distribution.png``,
+  ``trajectories.png``;
+- ``checkpoint.pkl`` every ``checkpoint_every`` steps (atomic); ``--resume`` continues from it
+  to the result an uninterrupted run gives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import warnings
+from pathlib import Path
+
+import jax
+
+from ._config import DTYPES, METHODS, TuningConfig, load_config
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m tuning.optimize", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--axis", choices=("boom", "stick", "bucket"), default=None)
+    p.add_argument("--steps", type=int, help="optimiser steps (CMA-ES: same trajectory budget)")
+    p.add_argument("--batch", type=int, help="training plants per step")
+    p.add_argument("--samples-val", type=int, help="held-out validation plants (default 4096)")
+    p.add_argument("--samples-train", type=int, help="training pool size")
+    p.add_argument("--seed", type=int, help="seed of the training pool (validation: seed + offset)")
+    p.add_argument("--config", type=Path, help="TOML file with a [tuning] table")
+    p.add_argument("--out", type=Path, help="output directory (default runs/tune/<axis>)")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument("--method", choices=METHODS, default=None)
+    p.add_argument("--dtype", choices=DTYPES, default=None)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    # Stops after N steps of this invocation, as an interruption would (tests of --resume).
+    p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
+    return p
+
+
+def config_from_args(args, parser) -> TuningConfig:
+    try:
+        config = TuningConfig()
+        if args.config is not None:
+            config = load_config(args.config, config)
+        changes = {}
+        for attr, field in (
+            ("axis", "axis"),
+            ("steps", "steps"),
+            ("batch", "batch"),
+            ("samples_val", "samples_val"),
+            ("samples_train", "samples_train"),
+            ("seed", "seed"),
+            ("method", "method"),
+            ("dtype", "dtype"),
+        ):
+            value = getattr(args, attr)
+            if value is not None:
+                changes[field] = value
+        return config.replace(**changes)
+    except ValueError as err:
+        parser.error(str(err))
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    import jaxhydro as jh
+
+    # XLA CPU options (whole scans as one kernel; one host device per core, which the
+    # validation sweep shards over) must be set before JAX starts; when main() is called
+    # in a process where JAX already runs (tests, notebooks), they can not change any more.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        jh.configure_cpu(devices="auto")
+    # float64 must be available for --dtype float64 and for sampling (float32 runs sample in
+    # float64 and cast, so both see the same plants).
+    jax.config.update("jax_enable_x64", True)
+    config = config_from_args(args, parser)
+
+    from ._io import ResumeError
+    from ._report import write_outputs
+    from ._run import make_setup, run_adam, run_cmaes
+
+    default_out = Path("runs/tune") / (
+        config.axis if config.method == "adam" else f"{config.axis}-{config.method}"
+    )
+    out = args.out if args.out is not None else default_out
+    out.mkdir(parents=True, exist_ok=True)
+    command = "python -m tuning.optimize " + " ".join(
+        shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
+    )
+    setup = make_setup(config)
+    runner = run_adam if config.method == "adam" else run_cmaes
+    try:
+        run = runner(
+            setup,
+            out,
+            resume=args.resume,
+            progress=not args.no_progress,
+            stop_after=args.stop_after,
+        )
+    except jh.TooManyFailuresError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except ResumeError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if run is None:
+        print(f"stopped after {args.stop_after} step(s); checkpoint in {out} (use --resume)")
+        return 0
+    validation = write_outputs(out, setup, run, method=config.method, command=command)
+    lim = validation["limits"]
+    b = validation["before"]["rms_position_error_m"]["cvar90"]
+    a = validation["after"]["rms_position_error_m"]["cvar90"]
+    print(
+        f"{config.axis} ({config.method}): validation CVaR90 RMS position error "
+        f"{b * 1e3:.3f} mm -> {a * 1e3:.3f} mm ({lim['cvar90_rms_position_improvement']:.2f}x); "
+        f"saturation {'ok' if lim['saturation_ok'] else 'EXCEEDED'}, chattering "
+        f"{'ok' if lim['chattering_ok'] else 'EXCEEDED'}; {run.wall_s:.0f} s; outputs in {out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
