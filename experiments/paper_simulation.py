@@ -466,6 +466,8 @@ def _load_gains(parser, path: Path) -> jh.Gains:
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    # Fast XLA CPU options (whole scan as one kernel, a device per core) before JAX starts.
+    jh.configure_cpu(devices="auto", warn_if_started=False)
     if not (math.isfinite(args.duration) and args.duration > METRIC_START_S):
         parser.error(
             f"--duration must be a finite number > {METRIC_START_S:g} s "

@@ -306,6 +306,8 @@ def make_figures(out, result, table, nominal_plant, uncertainty, worst, trajecto
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    # Fast XLA CPU options (whole scan as one kernel, a device per core) before JAX starts.
+    jh.configure_cpu(devices="auto", warn_if_started=False)
     if not (math.isfinite(args.duration) and args.duration > METRIC_START_S):
         parser.error(f"--duration must be a finite number > {METRIC_START_S:g} s")
     if args.samples < 1:

@@ -53,6 +53,8 @@ from ._valve import spool_position as spool_position
 from ._valve import valve_flows as valve_flows
 
 __version__ = "0.1.0"
+from ._closed_loop import STATUS_NONFINITE_INPUT as STATUS_NONFINITE_INPUT
+from ._cpu import configure_cpu as configure_cpu
 from ._design import DesignRules as DesignRules
 from ._design import SlidingConditionBox as SlidingConditionBox
 from ._design import check_sliding_condition as check_sliding_condition
@@ -60,23 +62,6 @@ from ._design import design_gains as design_gains
 from ._design import design_report as design_report
 from ._design import drift_uncertainty_bound as drift_uncertainty_bound
 from ._design import sliding_gain_bound as sliding_gain_bound
-from ._uncertainty import UNCERTAIN_QUANTITIES as UNCERTAIN_QUANTITIES
-from ._uncertainty import Scenarios as Scenarios
-from ._uncertainty import Uncertain as Uncertain
-from ._uncertainty import UncertaintyModel as UncertaintyModel
-from ._uncertainty import default_uncertainty as default_uncertainty
-from ._uncertainty import load_uncertainty as load_uncertainty
-from ._uncertainty import nominal_scenario as nominal_scenario
-from ._uncertainty import sample_scenarios as sample_scenarios
-from ._uncertainty import uncertainty_from_dict as uncertainty_from_dict
-from ._sweep import SweepResult as SweepResult
-from ._sweep import auto_chunk_size as auto_chunk_size
-from ._sweep import run_sweep as run_sweep
-from ._sweep import simulate_scenarios as simulate_scenarios
-from ._sweep import summarize as summarize
-from ._sweep import nominal_model as nominal_model
-from ._sweep import sweep_dtype as sweep_dtype
-from ._closed_loop import STATUS_NONFINITE_INPUT as STATUS_NONFINITE_INPUT
 from ._losses import COST_TERMS as COST_TERMS
 from ._losses import LossConfig as LossConfig
 from ._losses import LossInfo as LossInfo
@@ -89,4 +74,19 @@ from ._losses import robust_loss as robust_loss
 from ._losses import sample_costs as sample_costs
 from ._losses import sample_valid as sample_valid
 from ._losses import scored_time as scored_time
-from ._cpu import configure_cpu as configure_cpu
+from ._sweep import SweepResult as SweepResult
+from ._sweep import auto_chunk_size as auto_chunk_size
+from ._sweep import nominal_model as nominal_model
+from ._sweep import run_sweep as run_sweep
+from ._sweep import simulate_scenarios as simulate_scenarios
+from ._sweep import summarize as summarize
+from ._sweep import sweep_dtype as sweep_dtype
+from ._uncertainty import UNCERTAIN_QUANTITIES as UNCERTAIN_QUANTITIES
+from ._uncertainty import Scenarios as Scenarios
+from ._uncertainty import Uncertain as Uncertain
+from ._uncertainty import UncertaintyModel as UncertaintyModel
+from ._uncertainty import default_uncertainty as default_uncertainty
+from ._uncertainty import load_uncertainty as load_uncertainty
+from ._uncertainty import nominal_scenario as nominal_scenario
+from ._uncertainty import sample_scenarios as sample_scenarios
+from ._uncertainty import uncertainty_from_dict as uncertainty_from_dict

@@ -425,7 +425,5 @@ def simulate(
     # the scan stores only each step's carry and recomputes the body in the backward pass,
     # which on CPU is ~2x faster than storing every residual and ~16x smaller
     # (benchmarks/bench_gradient.py).
-    (final, acc, status), traj = jax.lax.scan(
-        jax.checkpoint(step, prevent_cse=False), carry0, xs
-    )
+    (final, acc, status), traj = jax.lax.scan(jax.checkpoint(step, prevent_cse=False), carry0, xs)
     return SimulationResult(finalize(acc), status, final, traj)

@@ -64,6 +64,7 @@ def configure_cpu(
     *,
     small_while_loops: bool = True,
     small_while_loop_bytes: int = DEFAULT_SMALL_WHILE_LOOP_BYTES,
+    warn_if_started: bool = True,
 ) -> dict:
     """Set the XLA CPU options for fast simulation; call before any JAX computation.
 
@@ -79,7 +80,9 @@ def configure_cpu(
     A value the user already set in ``XLA_FLAGS`` (or ``JAX_NUM_CPU_DEVICES`` /
     ``jax.config``) wins and is reported under ``"kept"``; nothing the user set is removed.
     If JAX's backend has already started, nothing can change any more: a ``RuntimeWarning``
-    says so (unless nothing was requested) and ``"applied"`` is empty.
+    says so (unless nothing was requested or ``warn_if_started=False``, as command-line
+    entry points pass so that calling their ``main`` from a running session stays quiet) and
+    ``"applied"`` is empty.
 
     Returns ``{"applied": [...], "kept": [...], "xla_flags": str, "backend_started": bool}``.
     """
@@ -101,7 +104,7 @@ def configure_cpu(
     wanted = small_while_loops or devices is not None
     started = _backend_started()
     if started:
-        if wanted:
+        if wanted and warn_if_started:
             warnings.warn(
                 "jaxhydro.configure_cpu: JAX's backend is already initialised, so XLA CPU "
                 "options can no longer change; call configure_cpu() before the first JAX "

@@ -97,9 +97,9 @@ def _smooth_setup():
 def test_gradient_matches_finite_differences_through_the_whole_loss():
     setup = _smooth_setup()
     obj = setup.objective
-    # Four smooth plants and one that fails (infinite mass): masked, counted, no NaN leak.
+    # Four smooth plants and one that fails (NaN mass): masked, counted, no NaN leak.
     pool = setup.pool
-    batch = eqx.tree_at(lambda s: s.plant.mass, pool, pool.plant.mass.at[4].set(jnp.inf))
+    batch = eqx.tree_at(lambda s: s.plant.mass, pool, pool.plant.mass.at[4].set(jnp.nan))
     theta = setup.param.init(jnp.float64)
     step = jh.Gains(0.05, -0.05, 0.1, 0.05, 0.0, 0.1, -0.1, 0.0)  # away from the design point
     theta = jax.tree.map(lambda x, d: x + d, theta, step)

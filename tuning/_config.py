@@ -60,6 +60,11 @@ class TuningConfig:
     val_metric_start_s: float = 1.0
     val_every: int = 25  # validate every this many steps (and at the start and the end)
     checkpoint_every: int = 10
+    # Pool monitor (run_adam): robust loss of the whole training pool every monitor_every
+    # steps; a step that raises it above reject_factor x the best is undone (lr halved), and
+    # the result is the point with the best pool loss.
+    monitor_every: int = 5
+    reject_factor: float = 2.0
     # Optimiser (Adam on the log-gains).
     learning_rate: float = 0.05  # peak, in log-gain units per step (5 % relative change)
     warmup_steps: int = 5
@@ -98,6 +103,7 @@ class TuningConfig:
             "samples_val",
             "val_every",
             "checkpoint_every",
+            "monitor_every",
             "cmaes_popsize",
             "cmaes_batch",
         ):
@@ -121,10 +127,13 @@ class TuningConfig:
             "clip_norm",
             "cmaes_sigma0",
             "chattering_limit_ratio",
+            "reject_factor",
         ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(name, f"must be a finite number > 0, got {v!r}")
+        if not self.reject_factor >= 1:
+            bad("reject_factor", f"must be >= 1, got {self.reject_factor!r}")
         for name in ("final_lr_fraction", "saturation_limit_increase"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v <= 1):

@@ -302,6 +302,7 @@ def _write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comm
         f"- Validation: {config.samples_val} held-out plants (seed "
         f"{config.seed + config.val_seed_offset}), the full {config.val_duration_s:g} s task, "
         "the same samples before and after.",
+        _monitor_line(run, config),
         f"- Wall time of the run: {run.wall_s:.0f} s on {platform.machine()} "
         f"({jax.devices()[0].platform}); update step traced {run.trace_count} time(s).",
         "",
@@ -393,6 +394,24 @@ def _write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comm
         "",
     ]
     atomic_write_text(out_dir / "report.md", "\n".join(lines))
+
+
+def _monitor_line(run: RunResult, config) -> str:
+    checks = run.history.get("monitor", [])
+    rejected = [m["step"] for m in checks if str(m.get("action", "")).startswith("rejected")]
+    selected = run.after.get("selected_step")
+    text = (
+        f"- Pool monitor: the robust loss of all {config.samples_train} training plants "
+        f"({config.train_duration_s:g} s, forward only) at {len(checks)} points "
+        f"({len(checks) * config.samples_train} extra trajectories); the result is the point "
+        f"with the best pool loss (step {selected})."
+    )
+    if rejected:
+        text += (
+            f" Steps undone (pool loss above {config.reject_factor:g}x the best, learning "
+            f"rate halved): {', '.join(map(str, rejected))}."
+        )
+    return text
 
 
 def _loss_text(setup: Setup) -> str:

@@ -181,16 +181,18 @@ class TraceCounter:
 
 
 def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
-    """The jitted Adam step ``(trainable, opt_state, step) -> (trainable, opt_state, stats)``.
+    """The jitted Adam step ``(trainable, fixed, opt_state, pool, step, lr_scale) ->
+    (trainable, opt_state, stats)``.
 
     The minibatch is selected inside (from the pool, by step index), so the function's
-    argument shapes never change and it compiles once.
+    argument shapes never change and it compiles once. ``lr_scale`` multiplies the step (the
+    pool monitor halves it after a rejected step).
     """
     config, param, objective = setup.config, setup.param, setup.objective
     key = jax.random.key(config.seed)
 
     @jax.jit
-    def update(trainable, fixed, opt_state, pool, step):
+    def update(trainable, fixed, opt_state, pool, step, lr_scale):
         if counter is not None:
             counter.count += 1  # Python side effect: runs only while tracing
         batch = minibatch(pool, key, step, config.batch)
@@ -199,6 +201,7 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
         # promotion rules, refused under "strict" (which the test suite enables).
         with jax.numpy_dtype_promotion("standard"):
             updates, opt_state = optimizer.update(grad, opt_state, trainable)
+        updates = jax.tree.map(lambda u: u * lr_scale.astype(u.dtype), updates)
         trainable = param.project(optax.apply_updates(trainable, updates))
         stats = {
             "loss": loss,
@@ -263,6 +266,17 @@ def _config_key(config: TuningConfig) -> dict:
     return config.to_dict()
 
 
+def make_pool_loss(setup: Setup):
+    """Jitted robust loss of the whole training pool (training horizon, forward only)."""
+    objective = setup.objective
+
+    @jax.jit
+    def pool_loss(trainable, fixed, pool):
+        return objective.split_loss(trainable, fixed, pool)
+
+    return pool_loss
+
+
 def run_adam(
     setup: Setup,
     out_dir: str | Path,
@@ -272,7 +286,18 @@ def run_adam(
     stop_after: int | None = None,
     on_checkpoint=None,
 ) -> RunResult | None:
-    """Gradient descent (Adam) on the log-gains. Returns ``None`` if stopped early."""
+    """Gradient descent (Adam) on the log-gains. Returns ``None`` if stopped early.
+
+    **Pool monitor.** Minibatch gradients can not see a cliff coming: the loss stays smooth
+    while a gain drifts towards the edge of the region where a rare plant's loop is stable,
+    and once over the edge that plant's cost jumps by orders of magnitude and its gradient is
+    noise. So every ``monitor_every`` steps the robust loss of the whole training pool (its
+    empirical objective; training horizon, forward only) is evaluated. A step that raises it
+    above ``reject_factor`` times the best value so far is rejected: the parameters and
+    optimiser state go back to the best point and the learning rate is halved. The result is
+    the point with the best pool loss (early stopping on training data only; the held-out
+    validation plays no part in it).
+    """
     config, param = setup.config, setup.param
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
@@ -280,26 +305,76 @@ def run_adam(
     theta0 = param.init(setup.dtype)
     trainable, fixed = param.partition(theta0)
     opt_state = optimizer.init(trainable)
+    best = (trainable, opt_state)
+    monitor = {"best_loss": None, "best_step": 0, "lr_scale": 1.0, "rejected": []}
     step = 0
-    history: dict[str, list] = {"train": [], "validation": []}
+    history: dict[str, list] = {"train": [], "validation": [], "monitor": []}
     before = None
     if resume:
-        payload, (trainable, opt_state) = load_checkpoint(out_dir, (trainable, opt_state))
+        like = (trainable, opt_state, trainable, opt_state)
+        payload, arrays = load_checkpoint(out_dir, like)
         _check_resume(payload, config, out_dir)
+        trainable, opt_state = arrays[0], arrays[1]
+        best = (arrays[2], arrays[3])
         step, history, before = payload["step"], payload["history"], payload["before"]
+        monitor = payload["monitor"]
     # counter.count: how often the update step was traced (compiled) in this process for this
     # setup, over every run that reused it; 1 means it compiled once.
     counter, update = cached(setup, "adam_update", lambda: _counted_update(setup, optimizer))
+    pool_loss = cached(setup, "pool_loss", lambda: make_pool_loss(setup))
     bar = _progress(config.steps, f"adam {config.axis}", step, progress)
     before_result = None
+
+    def save():
+        _save(
+            out_dir,
+            config,
+            step,
+            history,
+            before,
+            (trainable, opt_state, *best),
+            on_checkpoint,
+            extra={"monitor": monitor},
+        )
+
+    def check_pool():
+        nonlocal trainable, opt_state, best
+        value, info = pool_loss(trainable, fixed, setup.pool)
+        value = float(value)
+        record = {"step": step, "pool_loss": value, "failed": float(info.failed)}
+        finite = np.isfinite(value)
+        if monitor["best_loss"] is None or (finite and value <= monitor["best_loss"]):
+            monitor["best_loss"], monitor["best_step"] = value, step
+            best = (trainable, opt_state)
+            record["action"] = "best"
+        elif not finite or value > config.reject_factor * monitor["best_loss"]:
+            trainable, opt_state = best
+            monitor["lr_scale"] *= 0.5
+            monitor["rejected"].append(step)
+            record["action"] = f"rejected: back to step {monitor['best_step']}"
+            bar.write(
+                f"step {step}: pool loss {value:.4g} > {config.reject_factor:g} x best "
+                f"{monitor['best_loss']:.4g} (step {monitor['best_step']}); back to the best "
+                f"point, learning rate x {monitor['lr_scale']:g}"
+            )
+        else:
+            record["action"] = "kept"
+        history["monitor"].append(record)
+
     try:
         if before is None:
             before, before_result = _validate_into(setup, theta0, 0, 0, history, bar)
-            _save(out_dir, config, step, history, before, (trainable, opt_state), on_checkpoint)
+            check_pool()
+            save()
         done_here = 0
         while step < config.steps:
             trainable, opt_state, stats = update(
-                trainable, fixed, opt_state, setup.pool, jnp.asarray(step)
+                trainable,
+                fixed,
+                opt_state,
+                setup.pool,
+                jnp.asarray(step),
+                jnp.asarray(monitor["lr_scale"], setup.dtype),
             )
             info = _info_dict(stats["info"])
             jh.check_failures(stats["info"], setup.objective.loss_config, f"training step {step}")
@@ -310,7 +385,7 @@ def run_adam(
                 "trajectories": step * config.batch,
                 "loss": float(stats["loss"]),
                 "grad_norm": float(stats["grad_norm"]),
-                "learning_rate": float(schedule(step - 1)),
+                "learning_rate": float(schedule(step - 1)) * monitor["lr_scale"],
                 **{f"info_{k}": v for k, v in info.items() if k != "loss"},
                 **{
                     f"gain_{k}": v
@@ -320,16 +395,19 @@ def run_adam(
             history["train"].append(record)
             bar.update(1)
             bar.set_postfix(loss=f"{record['loss']:.4g}", failed=int(info["failed"]))
+            if step % config.monitor_every == 0 or step == config.steps:
+                check_pool()
             if step % config.val_every == 0 and step < config.steps:
                 _validate_into(
                     setup, eqx.combine(trainable, fixed), step, step * config.batch, history, bar
                 )
             if step % config.checkpoint_every == 0 or step == config.steps:
-                _save(out_dir, config, step, history, before, (trainable, opt_state), on_checkpoint)
+                save()
             if stop_after is not None and done_here >= stop_after and step < config.steps:
                 return None
-        theta = eqx.combine(trainable, fixed)
+        theta = eqx.combine(best[0], fixed)
         after, after_result = _validate_into(setup, theta, step, step * config.batch, history, bar)
+        after["selected_step"] = monitor["best_step"]
     finally:
         bar.close()
     if before_result is None:  # resumed: the sweep of the design gains is cheap to redo
@@ -401,13 +479,14 @@ def run_cmaes(
     lo, hi = param.vector_bounds()
     theta0 = param.init(setup.dtype)
     per_generation = config.cmaes_popsize * config.cmaes_batch
-    history: dict[str, list] = {"train": [], "validation": []}
+    history: dict[str, list] = {"train": [], "validation": [], "monitor": []}
     before = None
     gen = 0
     # pycma draws from NumPy's global generator: keep a private copy of its state, swapped in
     # around every call into pycma and saved in the checkpoint, so a resumed run draws the
     # same candidates as an uninterrupted one whatever else uses np.random meanwhile.
     caller_state = np.random.get_state()
+    payload = None
     if resume:
         payload, _ = load_checkpoint(out_dir, ())
         _check_resume(payload, config, out_dir)
@@ -433,6 +512,19 @@ def run_cmaes(
         rng_state = np.random.get_state()
     np.random.set_state(caller_state)
     population_loss = cached(setup, "cmaes_population", lambda: make_population_loss(setup))
+    pool_loss = cached(setup, "pool_loss", lambda: make_pool_loss(setup))
+    # The same pool monitor as Adam's, at the same budget points: the result is the
+    # distribution mean with the best pool loss (early stopping on training data).
+    monitor = payload["monitor"] if resume else {"best_loss": None, "best_step": 0, "best": None}
+    monitor_budget = config.monitor_every * config.batch
+
+    def check_pool(vector):
+        train, fixed = param.partition(param.theta_from_vector(vector, setup.dtype))
+        value = float(pool_loss(train, fixed, setup.pool)[0])
+        history.setdefault("monitor", []).append({"step": gen, "pool_loss": value})
+        if monitor["best_loss"] is None or (np.isfinite(value) and value <= monitor["best_loss"]):
+            monitor.update(best_loss=value, best_step=gen, best=np.asarray(vector).tolist())
+
     bar = _progress(generations, f"cmaes {config.axis}", gen, progress)
     before_result = None
     # Validate when the budget crosses a multiple of the Adam run's validation interval.
@@ -440,7 +532,8 @@ def run_cmaes(
     try:
         if before is None:
             before, before_result = _validate_into(setup, theta0, 0, 0, history, bar)
-            _save_cma(out_dir, config, gen, history, before, es, rng_state, on_checkpoint)
+            check_pool(np.zeros(len(param.trainable)))
+            _save_cma(out_dir, config, gen, history, before, es, rng_state, monitor, on_checkpoint)
         done_here = 0
         while gen < generations:
             with _numpy_rng(rng_state) as state:
@@ -478,7 +571,10 @@ def run_cmaes(
             history["train"].append(record)
             bar.update(1)
             bar.set_postfix(loss=f"{record['loss']:.4g}", sigma=f"{es.sigma:.3g}")
-            crossed = trajectories // val_budget > (trajectories - per_generation) // val_budget
+            previous = trajectories - per_generation
+            if trajectories // monitor_budget > previous // monitor_budget or gen == generations:
+                check_pool(mean)
+            crossed = trajectories // val_budget > previous // val_budget
             if crossed and gen < generations:
                 _validate_into(
                     setup,
@@ -489,12 +585,16 @@ def run_cmaes(
                     bar,
                 )
             if gen % config.checkpoint_every == 0 or gen == generations:
-                _save_cma(out_dir, config, gen, history, before, es, rng_state, on_checkpoint)
+                _save_cma(
+                    out_dir, config, gen, history, before, es, rng_state, monitor, on_checkpoint
+                )
             if stop_after is not None and done_here >= stop_after and gen < generations:
                 return None
-        # The distribution mean: the estimate of the optimum pycma recommends under noise.
-        theta = param.theta_from_vector(np.asarray(es.mean), setup.dtype)
+        # The distribution mean (pycma's estimate of the optimum under noise) with the best
+        # pool loss.
+        theta = param.theta_from_vector(np.asarray(monitor["best"]), setup.dtype)
         after, after_result = _validate_into(setup, theta, gen, gen * per_generation, history, bar)
+        after["selected_step"] = monitor["best_step"]
     finally:
         bar.close()
     if before_result is None:
@@ -511,7 +611,7 @@ def run_cmaes(
     )
 
 
-def _save_cma(out_dir, config, gen, history, before, es, rng_state, on_checkpoint):
+def _save_cma(out_dir, config, gen, history, before, es, rng_state, monitor, on_checkpoint):
     _save(
         out_dir,
         config,
@@ -520,7 +620,11 @@ def _save_cma(out_dir, config, gen, history, before, es, rng_state, on_checkpoin
         before,
         (),
         on_checkpoint,
-        extra={"cmaes_state": pickle.dumps(es, protocol=4), "numpy_rng_state": rng_state},
+        extra={
+            "cmaes_state": pickle.dumps(es, protocol=4),
+            "numpy_rng_state": rng_state,
+            "monitor": monitor,
+        },
     )
 
 
@@ -555,6 +659,7 @@ __all__ = [
     "make_update",
     "make_optimizer",
     "make_population_loss",
+    "make_pool_loss",
     "cmaes_generations",
     "trajectories_to_reach",
 ]
