@@ -54,6 +54,10 @@ def test_parametrisation_design_point_box_and_partition():
     projected = param.project(big)
     np.testing.assert_allclose(float(projected.K), np.log(2.0))
     np.testing.assert_allclose(float(projected.k_p), np.log(10.0))
+    # M may not fall below its design value (the observer's sliding requirement).
+    low = param.project(jax.tree.map(lambda x: x - 5.0, trainable))
+    np.testing.assert_allclose(float(low.M), 0.0)
+    np.testing.assert_allclose(float(low.k_v), np.log(0.1))
     gains = param.gains(eqx.combine(projected, fixed))
     np.testing.assert_allclose(float(gains.K), 2.0 * design.K)
     np.testing.assert_allclose(float(gains.gamma), design.gamma)

@@ -29,6 +29,14 @@ DEFAULT_TRAINABLE = ("K", "phi", "k_p", "k_v", "L1", "L2", "M")
 # every loop at a deliberate margin (force-loop slope, bandwidth ratios); a factor of 10 either
 # way leaves the optimiser room without letting it reach gains no design rule would consider.
 DEFAULT_BOUNDS = (0.1, 10.0)
+# Except the observer's switching gain M: the design rules size it so that the observer keeps
+# sliding for velocity errors up to M/m (eq. 25; notes "Friction observer"), which the initial
+# transient from arbitrary chamber pressures needs. Below it the loss is flat for typical
+# plants (a smaller M passes less sensor noise) until the observer of a rare plant loses
+# sliding and the loop diverges: a cliff the minibatch gradient can not see coming (measured:
+# unbounded runs drifted to M = 0.4-0.7x design and then diverged on 0.1-10 % of the
+# validation plants). So M may rise but not fall below its design value.
+GAIN_BOUNDS = {"M": (1.0, 10.0)}
 
 
 class GainParametrisation(eqx.Module):
@@ -61,7 +69,7 @@ class GainParametrisation(eqx.Module):
             raise ValueError(f"tuning.bounds: unknown gain(s) {', '.join(unknown)}")
         full = {}
         for k in jh.GAIN_NAMES:
-            lo, hi = bounds.get(k, DEFAULT_BOUNDS)
+            lo, hi = bounds.get(k, GAIN_BOUNDS.get(k, DEFAULT_BOUNDS))
             lo, hi = float(lo), float(hi)
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= 1 <= hi):
                 raise ValueError(
