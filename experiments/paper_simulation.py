@@ -448,19 +448,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def _load_gains(parser, path: Path) -> jh.Gains:
     try:
-        values = json.loads(path.read_text())
-    except FileNotFoundError:
-        parser.error(f"--gains {path}: file not found")
-    except (OSError, UnicodeDecodeError) as err:
-        parser.error(f"--gains {path}: cannot read: {err}")
-    except json.JSONDecodeError as err:
-        parser.error(f"--gains {path}: not valid JSON: {err}")
-    if not isinstance(values, dict):
-        parser.error(f"--gains {path}: expected a JSON object {{name: value}}")
-    try:
-        return jh.gains_from_dict(values)
+        return jh.load_gains(path)
     except ValueError as err:
-        parser.error(f"--gains {path}: {err}")
+        parser.error(f"--gains {err}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,6 +19,7 @@ from ._controller import desired_force as desired_force
 from ._controller import force_drift as force_drift
 from ._controller import gains_from_dict as gains_from_dict
 from ._controller import gains_to_dict as gains_to_dict
+from ._controller import load_gains as load_gains
 from ._controller import sliding_mode_control as sliding_mode_control
 from ._controller import valve_gain_factor as valve_gain_factor
 from ._friction import friction_force as friction_force

@@ -6,6 +6,9 @@ position and chamber pressures; the true plant is in :class:`~jaxhydro.PlantPara
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import ArrayLike
@@ -49,6 +52,28 @@ def gains_from_dict(values: dict) -> Gains:
         if not jnp.isfinite(out[k]):
             raise ValueError(f"gains: field {k!r} must be finite, got {values[k]!r}")
     return Gains(**out)
+
+
+def load_gains(path) -> Gains:
+    """Read a gains JSON file (a flat ``{name: value}`` object, as the tuner writes).
+
+    Raises ``ValueError`` starting with the path for a missing, unreadable or malformed file.
+    """
+    path = Path(path)
+    try:
+        values = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: cannot read: {err}") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON: {err}") from None
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: expected a JSON object {{name: value}}")
+    try:
+        return gains_from_dict(values)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
 
 
 def gains_to_dict(gains: Gains) -> dict[str, float]:
