@@ -1,6 +1,6 @@
 """Robust gain tuning of the excavator axes (``python -m tuning.optimize --axis bucket``).
 
-Gradient descent (Adam, forward-mode gradients through the closed-loop simulation) or CMA-ES
+Gradient descent (Adam, gradients through the closed-loop simulation) or CMA-ES
 on a robust loss over uncertain plants; see :mod:`tuning.optimize`.
 """
 

@@ -294,8 +294,9 @@ def run_adam(
     noise. So every ``monitor_every`` steps the robust loss of the whole training pool (its
     empirical objective; training horizon, forward only) is evaluated. A step that raises it
     above ``reject_factor`` times the best value so far is rejected: the parameters and
-    optimiser state go back to the best point and the learning rate is halved. The result is
-    the point with the best pool loss (early stopping on training data only; the held-out
+    optimiser state go back to the best point and the learning rate is halved (and doubled
+    again, up to the schedule's, at each new best). The result is the point with the best
+    pool loss (early stopping on training data only; the held-out
     validation plays no part in it).
     """
     config, param = setup.config, setup.param
@@ -346,6 +347,8 @@ def run_adam(
         if monitor["best_loss"] is None or (finite and value <= monitor["best_loss"]):
             monitor["best_loss"], monitor["best_step"] = value, step
             best = (trainable, opt_state)
+            # A new best: let the step size recover (doubling, up to the schedule's own).
+            monitor["lr_scale"] = min(1.0, 2.0 * monitor["lr_scale"])
             record["action"] = "best"
         elif not finite or value > config.reject_factor * monitor["best_loss"]:
             trainable, opt_state = best

@@ -65,7 +65,7 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
     ]
     design = adam["history"]["validation"][0]
     lines = [
-        f"# Adam (forward-mode gradients) vs CMA-ES: {result['axis']} axis",
+        f"# Adam (gradients through the simulation) vs CMA-ES: {result['axis']} axis",
         "",
         f"Same loss, training pool (seed {adam['config']['seed']}), "
         f"{adam['config']['samples_val']} held-out validation plants, "

@@ -6,7 +6,7 @@
 
 Minimises the robust loss (mean + lambda CVaR90 of a per-sample tracking/chattering/
 saturation cost, :mod:`jaxhydro._losses`) over minibatches of uncertain plants, by Adam on
-the log-gains with forward-mode gradients through the simulation (``--method adam``, the
+the log-gains with reverse-mode gradients through the simulation (``--method adam``, the
 default) or by CMA-ES at the same budget of simulated trajectories (``--method cmaes``).
 Validates on held-out plants (another seed, the full 20 s task) at the start, every
 ``val_every`` steps and at the end. Writes to ``--out`` (default ``runs/tune/<axis>`` for adam,
