@@ -4,11 +4,9 @@ from ._closed_loop import STATUS_NONFINITE as STATUS_NONFINITE
 from ._closed_loop import STATUS_OK as STATUS_OK
 from ._closed_loop import STATUS_SOLVER_FAILED as STATUS_SOLVER_FAILED
 from ._closed_loop import LoopState as LoopState
-from ._closed_loop import PeriodArgs as PeriodArgs
 from ._closed_loop import SimulationOptions as SimulationOptions
 from ._closed_loop import SimulationResult as SimulationResult
 from ._closed_loop import Trajectory as Trajectory
-from ._closed_loop import integrate_period as integrate_period
 from ._closed_loop import simulate as simulate
 from ._closed_loop import status_message as status_message
 from ._controller import GAIN_NAMES as GAIN_NAMES
@@ -24,6 +22,8 @@ from ._controller import sliding_mode_control as sliding_mode_control
 from ._controller import valve_gain_factor as valve_gain_factor
 from ._friction import friction_force as friction_force
 from ._friction import total_friction as total_friction
+from ._integrate import PeriodArgs as PeriodArgs
+from ._integrate import integrate_period as integrate_period
 from ._metrics import METRIC_NAMES as METRIC_NAMES
 from ._metrics import Metrics as Metrics
 from ._observer import ObserverState as ObserverState

@@ -52,15 +52,25 @@ def _gate(dp, p, lower, upper):
     return jnp.where(((p <= lower) & (dp < 0)) | ((p >= upper) & (dp > 0)), 0.0, dp)
 
 
-def plant_vector_field(state: PlantState, spool, plant: PlantParams) -> PlantState:
-    """Time derivative of the plant state for effective spool opening ``spool`` [V]."""
+def plant_vector_field(
+    state: PlantState, spool, plant: PlantParams, task_load: ArrayLike = 0.0
+) -> PlantState:
+    """Time derivative of the plant state for effective spool opening ``spool`` [V].
+
+    ``task_load``: a task force opposing extension [N] (:mod:`jaxhydro._loads`), on top of
+    the plant's constant ``external_load``.
+    """
     y, v, p1, p2 = state.position, state.velocity, state.p_cap, state.p_rod
     v1, v2 = chamber_volumes(y, plant)
     q1, q2 = valve_flows(spool, p1, p2, plant)
     leak = plant.leakage * (p1 - p2)
     force = hydraulic_force(p1, p2, plant)
     accel = (
-        force - total_friction(v, plant) - plant.external_load + end_stop_force(y, v, plant)
+        force
+        - total_friction(v, plant)
+        - plant.external_load
+        - task_load
+        + end_stop_force(y, v, plant)
     ) / plant.mass
     dp1 = plant.bulk_modulus / v1 * (q1 - plant.area_cap * v - leak)
     dp2 = plant.bulk_modulus / v2 * (-q2 + plant.area_rod * v + leak)
