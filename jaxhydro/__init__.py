@@ -4,7 +4,6 @@ from ._closed_loop import STATUS_NONFINITE as STATUS_NONFINITE
 from ._closed_loop import STATUS_OK as STATUS_OK
 from ._closed_loop import STATUS_SOLVER_FAILED as STATUS_SOLVER_FAILED
 from ._closed_loop import LoopState as LoopState
-from ._closed_loop import SimulationOptions as SimulationOptions
 from ._closed_loop import SimulationResult as SimulationResult
 from ._closed_loop import Trajectory as Trajectory
 from ._closed_loop import simulate as simulate
@@ -31,6 +30,7 @@ from ._observer import observer_error_matrix as observer_error_matrix
 from ._observer import observer_error_polynomial as observer_error_polynomial
 from ._observer import observer_spectral_radius as observer_spectral_radius
 from ._observer import observer_vector_field as observer_vector_field
+from ._options import SimulationOptions as SimulationOptions
 from ._params import AXES as AXES
 from ._params import PLANT_FIELDS as PLANT_FIELDS
 from ._params import PlantParams as PlantParams
