@@ -96,7 +96,7 @@ def _rk4_sweep(jax, jh, scen, gains, opts, sharded):
     n = scen.size
     dtype = jnp.result_type(scen.plant.mass)
     devices = jax.device_count() if sharded else 1
-    chunk = jh.auto_chunk_size(n, opts, np.dtype(dtype).itemsize, devices) * devices
+    chunk = jh.blocks.auto_chunk_size(n, opts, np.dtype(dtype).itemsize, devices) * devices
     model = jax.tree.map(lambda x: jnp.asarray(x, dtype), jh.NominalModel.from_plant(scen.nominal))
     gains = jax.tree.map(lambda x: jnp.asarray(x, dtype), gains)
     key_impl = jax.random.key_impl(scen.noise_key)
@@ -178,7 +178,7 @@ def _measure_jax(spec: dict) -> dict:
             out["last"] = (r.metrics, r.status)
 
         devices = jax.device_count() if sharded else 1
-        chunk = jh.auto_chunk_size(n, opts, dtype.itemsize, devices) * devices
+        chunk = jh.blocks.auto_chunk_size(n, opts, dtype.itemsize, devices) * devices
     else:
         rk4, chunk = _rk4_sweep(jax, jh, scen, gains, opts, sharded)
 

@@ -186,7 +186,7 @@ def simulate_rk4(
         return (x_next, obs_next, s_next, u, acc, status), None
 
     y0 = center + jnp.zeros((), dtype)
-    p10, p20 = jh.null_pressures(plant) if initial_pressures is None else initial_pressures
+    p10, p20 = jh.blocks.null_pressures(plant) if initial_pressures is None else initial_pressures
     zero = jnp.zeros((), dtype)
     x0 = (y0, zero, jnp.asarray(p10, dtype) + zero, jnp.asarray(p20, dtype) + zero)
     obs0 = (y0, zero, jnp.asarray(m.external_load, dtype) + zero)

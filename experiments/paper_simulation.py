@@ -105,7 +105,7 @@ def build_runs(plant: jh.PlantParams, duration: float) -> list[Run]:
     """The Section V runs for one axis (see the module docstring)."""
     opts = jh.SimulationOptions(duration=duration, metric_start=METRIC_START_S)
     opts_off = dataclasses.replace(opts, friction_compensation=False)
-    null = jh.null_pressures(plant)
+    null = jh.blocks.null_pressures(plant)
     ps, pt = float(plant.supply_pressure), float(plant.tank_pressure)
     runs = [Run("nominal", "matched model, null initial pressures", plant, null, opts)]
     for scale in CGAIN_SCALES:
@@ -360,7 +360,7 @@ def make_figures(out: Path, results: dict, plant: jh.PlantParams, axis: str) -> 
 
     def true_friction(tr):
         # What the observer's Ff_hat estimates: friction except the modelled w v, plus load.
-        return np.asarray(jh.friction_force(jnp.asarray(tr.velocity), plant)) + float(
+        return np.asarray(jh.blocks.friction_force(jnp.asarray(tr.velocity), plant)) + float(
             plant.external_load
         )
 

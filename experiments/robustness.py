@@ -177,7 +177,7 @@ def worst_indices(result: jh.SweepResult, k: int, metric="rms_position_error_m")
 
 def resimulate(scenarios, indices, gains, model, options):
     """Nominal plant (first) and the given samples, with trajectories, in one vmapped call."""
-    nominal = jh.nominal_scenario(scenarios.nominal).astype(jh.sweep_dtype(scenarios))
+    nominal = jh.nominal_scenario(scenarios.nominal).astype(jh.blocks.sweep_dtype(scenarios))
     batch = nominal.concatenate(scenarios.take(jnp.asarray(indices, int)))
     return jax.jit(
         lambda b, g: jh.simulate_scenarios(b, g, model, options=options, save_trajectory=True)
@@ -323,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     # Sample in float64 and cast: float32 and float64 runs see the same plants.
     scenarios = jh.sample_scenarios(jax.random.key(args.seed), plant, args.samples, uncertainty)
     scenarios = scenarios.astype(dtype)
-    model = jh.nominal_model(scenarios)
+    model = jh.blocks.nominal_model(scenarios)
     sharded = len(jax.devices()) > 1 and not args.single_device
 
     t0 = time.perf_counter()

@@ -1,68 +1,49 @@
-"""jaxhydro: differentiable simulation and tuning of electrohydraulic excavator axes."""
+"""jaxhydro: differentiable simulation and tuning of electrohydraulic excavator axes.
 
+The user-facing API is this namespace; the model's building blocks (vector fields, valve
+and friction laws, the equations of the controller and observer) are in
+:mod:`jaxhydro.blocks`.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from . import blocks as blocks
+from ._closed_loop import STATUS_LARGE_ERROR as STATUS_LARGE_ERROR
+from ._closed_loop import STATUS_LEFT_STROKE as STATUS_LEFT_STROKE
 from ._closed_loop import STATUS_NONFINITE as STATUS_NONFINITE
+from ._closed_loop import STATUS_NONFINITE_INPUT as STATUS_NONFINITE_INPUT
+from ._closed_loop import STATUS_OBSERVER_IMPLAUSIBLE as STATUS_OBSERVER_IMPLAUSIBLE
 from ._closed_loop import STATUS_OK as STATUS_OK
+from ._closed_loop import STATUS_PRESSURE_PINNED as STATUS_PRESSURE_PINNED
 from ._closed_loop import STATUS_SOLVER_FAILED as STATUS_SOLVER_FAILED
-from ._closed_loop import LoopState as LoopState
 from ._closed_loop import SimulationResult as SimulationResult
 from ._closed_loop import Trajectory as Trajectory
 from ._closed_loop import simulate as simulate
 from ._closed_loop import status_message as status_message
+from ._control import AbstractController as AbstractController
+from ._control import ControllerInput as ControllerInput
+from ._control import ControlOutput as ControlOutput
+from ._control import ControlSystem as ControlSystem
+from ._control import DirectionalSlidingModeController as DirectionalSlidingModeController
+from ._control import PIDController as PIDController
+from ._control import SlidingModeController as SlidingModeController
+from ._control import as_control_system as as_control_system
 from ._controller import GAIN_NAMES as GAIN_NAMES
-from ._controller import ControlOutput as ControlOutput
 from ._controller import Gains as Gains
 from ._controller import NominalModel as NominalModel
-from ._controller import desired_force as desired_force
-from ._controller import force_drift as force_drift
 from ._controller import gains_from_dict as gains_from_dict
 from ._controller import gains_to_dict as gains_to_dict
 from ._controller import load_gains as load_gains
-from ._controller import sliding_mode_control as sliding_mode_control
-from ._controller import valve_gain_factor as valve_gain_factor
-from ._friction import friction_force as friction_force
-from ._friction import total_friction as total_friction
-from ._integrate import PeriodArgs as PeriodArgs
-from ._integrate import integrate_period as integrate_period
-from ._metrics import METRIC_NAMES as METRIC_NAMES
-from ._metrics import Metrics as Metrics
-from ._observer import ObserverState as ObserverState
-from ._observer import observer_error_matrix as observer_error_matrix
-from ._observer import observer_error_polynomial as observer_error_polynomial
-from ._observer import observer_spectral_radius as observer_spectral_radius
-from ._observer import observer_vector_field as observer_vector_field
-from ._options import SimulationOptions as SimulationOptions
-from ._params import AXES as AXES
-from ._params import PLANT_FIELDS as PLANT_FIELDS
-from ._params import PlantParams as PlantParams
-from ._params import axis_provenance as axis_provenance
-from ._params import hydraulic_natural_frequency as hydraulic_natural_frequency
-from ._params import load_axis as load_axis
-from ._params import plant_from_dict as plant_from_dict
-from ._params import read_axis_file as read_axis_file
-from ._plant import PlantState as PlantState
-from ._plant import chamber_volumes as chamber_volumes
-from ._plant import hydraulic_force as hydraulic_force
-from ._plant import initial_plant_state as initial_plant_state
-from ._plant import null_pressures as null_pressures
-from ._plant import plant_vector_field as plant_vector_field
-from ._reference import SinusoidReference as SinusoidReference
-from ._reference import paper_reference as paper_reference
-from ._solvers import RK4 as RK4
-from ._solvers import SOLVERS as SOLVERS
-from ._valve import regularised_sqrt as regularised_sqrt
-from ._valve import spool_position as spool_position
-from ._valve import valve_flows as valve_flows
-
-__version__ = "0.1.0"
-from ._closed_loop import STATUS_NONFINITE_INPUT as STATUS_NONFINITE_INPUT
 from ._cpu import configure_cpu as configure_cpu
 from ._design import DesignRules as DesignRules
 from ._design import SlidingConditionBox as SlidingConditionBox
 from ._design import check_sliding_condition as check_sliding_condition
 from ._design import design_gains as design_gains
 from ._design import design_report as design_report
-from ._design import drift_uncertainty_bound as drift_uncertainty_bound
 from ._design import sliding_gain_bound as sliding_gain_bound
+from ._loads import AbstractLoad as AbstractLoad
+from ._loads import ConstantLoad as ConstantLoad
+from ._loads import NoLoad as NoLoad
 from ._losses import COST_TERMS as COST_TERMS
 from ._losses import LossConfig as LossConfig
 from ._losses import LossInfo as LossInfo
@@ -75,13 +56,35 @@ from ._losses import robust_loss as robust_loss
 from ._losses import sample_costs as sample_costs
 from ._losses import sample_valid as sample_valid
 from ._losses import scored_time as scored_time
+from ._metrics import METRIC_NAMES as METRIC_NAMES
+from ._metrics import AbstractMetric as AbstractMetric
+from ._metrics import HydraulicEnergy as HydraulicEnergy
+from ._metrics import Metrics as Metrics
+from ._metrics import MotionRestError as MotionRestError
+from ._metrics import PressureMetrics as PressureMetrics
+from ._metrics import SettlingTime as SettlingTime
+from ._metrics import StepSample as StepSample
+from ._observer import AbstractObserver as AbstractObserver
+from ._observer import ObserverEstimate as ObserverEstimate
+from ._observer import SlidingObserver as SlidingObserver
+from ._options import SimulationOptions as SimulationOptions
+from ._params import AXES as AXES
+from ._params import PLANT_FIELDS as PLANT_FIELDS
+from ._params import PlantParams as PlantParams
+from ._params import axis_provenance as axis_provenance
+from ._params import hydraulic_natural_frequency as hydraulic_natural_frequency
+from ._params import load_axis as load_axis
+from ._params import plant_from_dict as plant_from_dict
+from ._params import read_axis_file as read_axis_file
+from ._reference import SinusoidReference as SinusoidReference
+from ._reference import paper_reference as paper_reference
+from ._sensors import AbstractSensor as AbstractSensor
+from ._sensors import Measurement as Measurement
+from ._sensors import PressureNoiseSensor as PressureNoiseSensor
 from ._sweep import SweepResult as SweepResult
-from ._sweep import auto_chunk_size as auto_chunk_size
-from ._sweep import nominal_model as nominal_model
 from ._sweep import run_sweep as run_sweep
 from ._sweep import simulate_scenarios as simulate_scenarios
 from ._sweep import summarize as summarize
-from ._sweep import sweep_dtype as sweep_dtype
 from ._uncertainty import UNCERTAIN_QUANTITIES as UNCERTAIN_QUANTITIES
 from ._uncertainty import Scenarios as Scenarios
 from ._uncertainty import Uncertain as Uncertain
@@ -91,3 +94,8 @@ from ._uncertainty import load_uncertainty as load_uncertainty
 from ._uncertainty import nominal_scenario as nominal_scenario
 from ._uncertainty import sample_scenarios as sample_scenarios
 from ._uncertainty import uncertainty_from_dict as uncertainty_from_dict
+
+try:
+    __version__ = version("jaxhydro")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree, not installed
+    __version__ = "0+unknown"

@@ -154,7 +154,7 @@ def valve_gain_factor(position, p_cap, p_rod, extend, model):
     return jnp.maximum(z, z_floor)
 
 
-class ControlOutput(eqx.Module):
+class SlidingModeOutput(eqx.Module):
     """Valve command and the quantities it was computed from."""
 
     u: ArrayLike  # saturated valve command [V]
@@ -173,7 +173,7 @@ def sliding_mode_control(
     force_desired_dot,
     gains: Gains,
     model: NominalModel,
-) -> ControlOutput:
+) -> SlidingModeOutput:
     """Smoothed sliding-mode law, eq. 20: ``u = (F_d' - A_hat - K tanh(S/phi)) / (C_hat Z)``.
 
     Since ``C_hat Z > 0`` on both valve branches, u has the sign of the numerator, so the
@@ -188,7 +188,7 @@ def sliding_mode_control(
     z = valve_gain_factor(position, p_cap, p_rod, numerator >= 0, model)
     u_raw = numerator / (model.c_gain * z)
     u = jnp.clip(u_raw, -model.max_voltage, model.max_voltage)
-    return ControlOutput(u, u_raw, sliding, drift_hat, z)
+    return SlidingModeOutput(u, u_raw, sliding, drift_hat, z)
 
 
 def desired_force(

@@ -23,7 +23,11 @@ linearised error dynamics are then ``x+ = (I + T A) x``, stable when
 
 from __future__ import annotations
 
+import abc
+from typing import Any
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike
 
@@ -84,3 +88,57 @@ def observer_spectral_radius(gains, model, period):
     """
     a = observer_error_matrix(gains, model)
     return jnp.max(jnp.abs(jnp.linalg.eigvals(jnp.eye(3) + period * a)))
+
+
+class ObserverEstimate(eqx.Module):
+    """What an observer reports at a sample (the controller's view of the unmeasured state)."""
+
+    position_hat: ArrayLike  # [m]
+    velocity_hat: ArrayLike  # [m/s]
+    friction_hat: ArrayLike  # lumped friction + load estimate [N]
+    acceleration_hat: ArrayLike  # v_hat' [m/s^2]
+    friction_rate_hat: ArrayLike  # Ff_hat' [N/s]
+
+
+class AbstractObserver(eqx.Module):
+    """A digital state observer (extension point). Array fields are its gains.
+
+    ``init`` gives the state at t = 0 from the first measured position; ``__call__`` returns
+    the estimate at the current sample and the state at the next one.
+    """
+
+    @abc.abstractmethod
+    def init(self, position: ArrayLike, model) -> Any:
+        raise NotImplementedError
+
+    @abc.abstractmethod
+    def __call__(
+        self, state: Any, position_measured: ArrayLike, force_measured: ArrayLike, model, period
+    ) -> tuple[ObserverEstimate, Any]:
+        raise NotImplementedError
+
+
+class SlidingObserver(AbstractObserver):
+    """The paper's friction and velocity sliding observer (eqs. 23-25, module docstring),
+    run digitally: one forward-Euler update per control period ``T``."""
+
+    L1: ArrayLike  # velocity-injection gain, eq. 23 [1/s]
+    L2: ArrayLike  # friction-injection gain, eq. 23 [1/s^2]
+    M: ArrayLike  # switching gain, eq. 25 [kg m/s]
+    gamma: ArrayLike  # boundary layer on the position error, eq. 25 [m]
+
+    def init(self, position, model):
+        """At the measured position, at rest, with the nominal load as friction estimate."""
+        zero = jnp.zeros_like(position)
+        return ObserverState(position, zero, model.external_load + zero)
+
+    def __call__(self, state, position_measured, force_measured, model, period):
+        rate = observer_vector_field(state, position_measured, force_measured, self, model)
+        estimate = ObserverEstimate(
+            state.position_hat,
+            state.velocity_hat,
+            state.friction_hat,
+            rate.velocity_hat,
+            rate.friction_hat,
+        )
+        return estimate, jax.tree.map(lambda x, dx: x + period * dx, state, rate)

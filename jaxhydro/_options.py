@@ -6,7 +6,7 @@ import equinox as eqx
 
 from ._solvers import SOLVERS
 
-INTEGRATORS = ("steps", "diffeqsolve", "adaptive")
+INTEGRATORS = ("steps", "diffeqsolve", "adaptive", "reference")
 FORCE_RATE_METHODS = ("model", "difference")
 
 
@@ -23,7 +23,23 @@ class SimulationOptions(eqx.Module):
       using the observer's acceleration estimate (no noise amplification); ``"difference"``
       is the paper's "by differentiation", a backward difference of sampled F_d over T.
     - ``metric_start``: metrics ignore samples before this time [s] (initial transient).
-    - ``rtol``, ``atol``: tolerances of the ``"adaptive"`` integrator.
+    - ``rtol``, ``atol``: tolerances of the ``"adaptive"`` and ``"reference"`` integrators
+      (``"reference"``: relative to stroke, 1 m/s and P_S; see :func:`integrate_period`).
+    - ``reference_solver``: adaptive method of ``integrator="reference"``: ``"tsit5"``,
+      ``"dopri8"`` or ``"kvaerno5"``.
+
+    Physical validity (a run that breaks one of these is reported in ``status`` and counted
+    as failed, like a non-finite one):
+
+    - ``stroke_tolerance``: the piston may pass an end stop by this fraction of the stroke
+      (end-stop compression) before the run counts as having left the stroke [-].
+    - ``max_rms_error_fraction``: an RMS position error above this fraction of the stroke
+      is not tracking [-].
+    - ``observer_speed_factor``: the observer's speed estimate may exceed the valve's flow
+      limit ``k_v u_max sqrt(P_S) / A2`` by this factor; its position estimate may leave the
+      stroke by half a stroke [-].
+    - ``max_pinned_time``: longest time a chamber pressure may sit at a clip bound (0 or
+      relief) without interruption [s].
     """
 
     control_period: float = eqx.field(static=True, default=0.002)
@@ -36,6 +52,11 @@ class SimulationOptions(eqx.Module):
     metric_start: float = eqx.field(static=True, default=1.0)
     rtol: float = eqx.field(static=True, default=1e-8)
     atol: float = eqx.field(static=True, default=1e-8)
+    reference_solver: str = eqx.field(static=True, default="tsit5")
+    stroke_tolerance: float = eqx.field(static=True, default=0.02)
+    max_rms_error_fraction: float = eqx.field(static=True, default=0.05)
+    observer_speed_factor: float = eqx.field(static=True, default=2.0)
+    max_pinned_time: float = eqx.field(static=True, default=0.5)
 
     def __check_init__(self):
         def bad(field, why):
@@ -53,10 +74,23 @@ class SimulationOptions(eqx.Module):
             bad("integrator", f"unknown {self.integrator!r}; choose from {INTEGRATORS}")
         if self.integrator == "adaptive" and self.solver in ("rk4", "euler"):
             bad("solver", f"{self.solver!r} has no error estimate for the adaptive integrator")
+        if self.solver == "etdrk4" and self.integrator != "steps":
+            bad("solver", "'etdrk4' is a fixed-step method: use integrator='steps'")
+        if self.reference_solver not in ("tsit5", "dopri8", "kvaerno5"):
+            bad("reference_solver", f"unknown {self.reference_solver!r}")
         if self.force_rate not in FORCE_RATE_METHODS:
             bad("force_rate", f"unknown {self.force_rate!r}; choose from {FORCE_RATE_METHODS}")
         if not 0 <= self.metric_start < self.duration:
             bad("metric_start", f"must lie in [0, duration), got {self.metric_start!r}")
+        for name in (
+            "stroke_tolerance",
+            "max_rms_error_fraction",
+            "observer_speed_factor",
+            "max_pinned_time",
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and v > 0):
+                bad(name, f"must be a number > 0, got {v!r}")
 
     @property
     def num_steps(self) -> int:

@@ -234,7 +234,7 @@ def _smooth_control_variation(plant, periods):
     """
     q = {k: float(getattr(plant, k)) for k in jh.PLANT_FIELDS}
     v_peak = 0.4 * q["stroke"] * 0.1 * math.pi
-    p1, p2 = (float(x) for x in jh.null_pressures(plant))
+    p1, p2 = (float(x) for x in jh.blocks.null_pressures(plant))
     u_ext = q["area_cap"] * v_peak / (q["valve_flow_gain"] * math.sqrt(q["supply_pressure"] - p1))
     u_ret = q["area_rod"] * v_peak / (q["valve_flow_gain"] * math.sqrt(q["supply_pressure"] - p2))
     return 2.0 * (u_ext + u_ret) * periods

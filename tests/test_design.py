@@ -57,7 +57,7 @@ def test_sliding_gain_bound_hand_computed():
     #   = (5/3)(13e5/3 + 1e4) + (2/3)(2e5 + 11e5/3) = 11e5 + 5e4/3.
     expected = 11e5 + 5e4 / 3
     state = (POINT["position"], POINT["velocity"], POINT["p_cap"], POINT["p_rod"])
-    alpha = jh.drift_uncertainty_bound(*state, model, jh.SlidingConditionBox())
+    alpha = jh.blocks.drift_uncertainty_bound(*state, model, jh.SlidingConditionBox())
     np.testing.assert_allclose(float(alpha), 13e5 / 3, rtol=1e-12)
     bound = _bound(model, jh.SlidingConditionBox())
     np.testing.assert_allclose(bound, expected, rtol=1e-12)

@@ -161,11 +161,11 @@ def test_summary_statistics_exact():
 
 def test_chunk_size_rules():
     opts = jh.SimulationOptions()  # 10,000 steps
-    c = jh.auto_chunk_size(100_000, opts, itemsize=8)
+    c = jh.blocks.auto_chunk_size(100_000, opts, itemsize=8)
     assert c & (c - 1) == 0 and 4 * 10_000 * 2 * 8 * c <= jh._sweep.DEFAULT_CHUNK_BYTES
-    assert jh.auto_chunk_size(5, opts) == 5
-    assert jh.auto_chunk_size(5, opts, devices=2) == 3  # per device
-    assert jh.auto_chunk_size(100_000, opts, devices=3) == c
+    assert jh.blocks.auto_chunk_size(5, opts) == 5
+    assert jh.blocks.auto_chunk_size(5, opts, devices=2) == 3  # per device
+    assert jh.blocks.auto_chunk_size(100_000, opts, devices=3) == c
     with pytest.raises(ValueError, match="chunk_size"):
         jh.run_sweep(jh.nominal_scenario(NOMINAL, 2), GAINS, options=OPTIONS, chunk_size=0)
 

@@ -137,7 +137,7 @@ def test_absolute_mode_and_empty_model():
     assert m.min() >= 100 and m.max() <= 200 and abs(m.mean() - 150) < 5
     # No uncertainty: every sample is the nominal plant at its null pressures.
     nom = jh.nominal_scenario(NOMINAL, 3)
-    p1, p2 = jh.null_pressures(NOMINAL)
+    p1, p2 = jh.blocks.null_pressures(NOMINAL)
     np.testing.assert_allclose(nom.initial_pressures[0], p1, rtol=1e-15)
     np.testing.assert_allclose(nom.initial_pressures[1], p2, rtol=1e-15)
     # The null pressures hold the load: A1 p1 - A2 p2 = F_ext.
