@@ -83,6 +83,7 @@ from ._sensors import Measurement as Measurement
 from ._sensors import PressureNoiseSensor as PressureNoiseSensor
 from ._sweep import SweepResult as SweepResult
 from ._sweep import run_sweep as run_sweep
+from ._sweep import simulate_scenario as simulate_scenario
 from ._sweep import simulate_scenarios as simulate_scenarios
 from ._sweep import summarize as summarize
 from ._uncertainty import UNCERTAIN_QUANTITIES as UNCERTAIN_QUANTITIES

@@ -50,9 +50,12 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Int
 
-from ._closed_loop import STATUS_OK, SimulationOptions, SimulationResult, simulate, status_message
+from ._closed_loop import STATUS_OK, SimulationResult, simulate, status_message
+from ._control import ControlSystem
 from ._controller import Gains, NominalModel
-from ._metrics import METRIC_NAMES, Metrics
+from ._metrics import METRIC_NAMES, AbstractMetric, Metrics
+from ._options import SimulationOptions
+from ._sensors import AbstractSensor
 from ._uncertainty import Scenarios
 
 # Memory bound of one chunk's per-sample arrays (noise drawn up front, scan inputs).
@@ -67,7 +70,8 @@ class SweepResult(eqx.Module):
     """Per-sample output of :func:`run_sweep` (host NumPy arrays, leading axis N)."""
 
     metrics: Metrics  # every field [N]
-    status: Int[np.ndarray, " N"]  # simulate's bit field per sample: 0 ok, 1 non-finite, 2 solver
+    status: Int[np.ndarray, " N"]  # simulate's bit field per sample (0 ok; status_message)
+    extra_metrics: dict = eqx.field(default_factory=dict)  # {name: [N]} of metrics=(...)
 
     @property
     def size(self) -> int:
@@ -114,7 +118,7 @@ def nominal_model(scenarios: Scenarios, model: NominalModel | None = None) -> No
     return _cast(model, sweep_dtype(scenarios))
 
 
-def _gains_axis(gains: Gains, n: int):
+def _gains_axis(gains, n: int):
     nd = {np.ndim(x) for x in jax.tree.leaves(gains)}
     if nd == {0}:
         return None
@@ -123,50 +127,82 @@ def _gains_axis(gains: Gains, n: int):
     raise ValueError(f"run_sweep: gains must be scalars or batched with leading axis {n}")
 
 
+def simulate_scenario(
+    scenario: Scenarios,
+    gains: Gains | ControlSystem,
+    model: NominalModel,
+    *,
+    options: SimulationOptions = SimulationOptions(),
+    sensor: AbstractSensor | None = None,
+    metrics: tuple[AbstractMetric, ...] = (),
+    save_trajectory: bool = False,
+) -> SimulationResult:
+    """:func:`~jaxhydro.simulate` of ONE scenario (a ``Scenarios`` whose leaves are unbatched,
+    e.g. inside ``jax.vmap``): its plant, initial pressures, noise key and task."""
+    return simulate(
+        scenario.plant,
+        gains,
+        model,
+        options=options,
+        task=scenario.task,
+        sensor=sensor,
+        metrics=metrics,
+        initial_pressures=scenario.initial_pressures,
+        noise_key=scenario.noise_key,
+        save_trajectory=save_trajectory,
+    )
+
+
 def simulate_scenarios(
     scenarios: Scenarios,
-    gains: Gains,
+    gains: Gains | ControlSystem,
     model: NominalModel | None = None,
     *,
     options: SimulationOptions = SimulationOptions(),
+    sensor: AbstractSensor | None = None,
+    metrics: tuple[AbstractMetric, ...] = (),
     save_trajectory: bool = False,
 ) -> SimulationResult:
     """``jax.vmap(simulate)`` over a whole batch, in one call (no chunking, no host transfer).
 
     Pure and differentiable: the building block for robust losses (e.g. the mean over the
-    batch of ``metrics.rms_position_error_m`` as a function of ``gains``). ``gains`` is shared
-    by all samples (scalars) or batched with leading axis N.
+    batch of ``metrics.rms_position_error_m`` as a function of ``gains``). ``gains`` (flat
+    :class:`Gains` or a :class:`ControlSystem`) is shared by all samples (scalar leaves) or
+    batched with leading axis N. Each scenario's task (if any) is simulated with it.
     """
     model = nominal_model(scenarios, model)
     dtype = sweep_dtype(scenarios)
     gains = _cast(gains, dtype)
 
-    def one(plant, p0, key, g):
-        return simulate(
-            plant,
+    def one(scenario, g):
+        return simulate_scenario(
+            scenario,
             g,
             model,
             options=options,
-            initial_pressures=p0,
-            noise_key=key,
+            sensor=sensor,
+            metrics=metrics,
             save_trajectory=save_trajectory,
         )
 
     axis = _gains_axis(gains, scenarios.size)
-    batch = (scenarios.plant, scenarios.initial_pressures, scenarios.noise_key)
-    return jax.vmap(one, in_axes=(0, 0, 0, axis))(*batch, gains)
+    batch = Scenarios(*scenarios._batch()[:3], None, scenarios.task)
+    return jax.vmap(one, in_axes=(0, axis))(batch, gains)
 
 
 @functools.lru_cache(maxsize=32)
-def _chunk_function(options: SimulationOptions, gains_axis, with_noise: bool, key_impl, mesh):
-    """Jitted (plant, p1, p2, key data, gains, model) -> (metrics, status) for one chunk.
+def _chunk_function(
+    options: SimulationOptions, gains_axis, with_noise: bool, key_impl, mesh, sensor, metrics
+):
+    """Jitted (plant, p1, p2, key data, task, gains, model) -> (metrics, status, extra) for
+    one chunk.
 
     With a ``mesh``, ``shard_map`` runs the same vmapped per-sample program on each device's
     block of the batch (gains and model replicated), so a device computes exactly what the
     single-device function computes for a block of the same size.
     """
 
-    def one(plant, p1, p2, key_data, gains, model):
+    def one(plant, p1, p2, key_data, task, gains, model):
         key = None
         if with_noise and key_impl is None:
             key = key_data
@@ -177,20 +213,23 @@ def _chunk_function(options: SimulationOptions, gains_axis, with_noise: bool, ke
             gains,
             model,
             options=options,
+            task=task,
+            sensor=sensor,
+            metrics=metrics,
             initial_pressures=(p1, p2),
             noise_key=key,
             save_trajectory=False,
         )
-        return result.metrics, result.status
+        return result.metrics, result.status, result.extra_metrics
 
-    fn = jax.vmap(one, in_axes=(0, 0, 0, 0, gains_axis, None))
+    fn = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, gains_axis, None))
     if mesh is not None:
         batch, shared = PartitionSpec(_BATCH_AXIS), PartitionSpec()
         gains_spec = shared if gains_axis is None else batch
         fn = jax.shard_map(
             fn,
             mesh=mesh,
-            in_specs=(batch, batch, batch, batch, gains_spec, shared),
+            in_specs=(batch, batch, batch, batch, batch, gains_spec, shared),
             out_specs=batch,
             # The scan's initial carry is built from replicated values and becomes
             # per-device inside the loop; the body has no collectives to check.
@@ -238,10 +277,12 @@ def _to_host(x: jax.Array) -> np.ndarray:
 
 def run_sweep(
     scenarios: Scenarios,
-    gains: Gains,
+    gains: Gains | ControlSystem,
     model: NominalModel | None = None,
     *,
     options: SimulationOptions = SimulationOptions(),
+    sensor: AbstractSensor | None = None,
+    metrics: tuple[AbstractMetric, ...] = (),
     chunk_size: int | None = None,
     sharded: bool = False,
     progress: bool = False,
@@ -250,8 +291,12 @@ def run_sweep(
 
     **Arguments:**
 
-    - ``scenarios``: batch of N true plants (:func:`~jaxhydro.sample_scenarios`).
-    - ``gains``: controller gains, shared (scalars) or per sample (leading axis N).
+    - ``scenarios``: batch of N true plants, each with its task if the batch has one
+      (:func:`~jaxhydro.sample_scenarios`, :meth:`~jaxhydro.Scenarios.with_task`).
+    - ``gains``: flat :class:`Gains` or any :class:`ControlSystem`, shared (scalar leaves)
+      or per sample (leading axis N).
+    - ``sensor``, ``metrics``: as in :func:`~jaxhydro.simulate` (extra metrics come back in
+      ``SweepResult.extra_metrics``).
     - ``model``: the controller's nominal model; default
       ``NominalModel.from_plant(scenarios.nominal)``: only the true plant varies.
     - ``options``: static simulation configuration.
@@ -287,8 +332,9 @@ def run_sweep(
     # Noise of zero rms is exactly zero: skip drawing it when no sample is noisy.
     with_noise = bool(np.any(plant_np.pressure_noise_std != 0))
     gains_np = jax.tree.map(np.asarray, gains)
+    task_np = jax.tree.map(np.asarray, scenarios.task)
     mesh = _batch_mesh() if sharded else None
-    fn = _chunk_function(options, gains_axis, with_noise, key_impl, mesh)
+    fn = _chunk_function(options, gains_axis, with_noise, key_impl, mesh, sensor, tuple(metrics))
     if sharded:
         batch_sharding = NamedSharding(mesh, PartitionSpec(_BATCH_AXIS))
         replicated = NamedSharding(mesh, PartitionSpec())
@@ -309,12 +355,13 @@ def run_sweep(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n, unit="sample", desc="sweep")
-    metric_parts, status_parts = [], []
+    metric_parts, status_parts, extra_parts = [], [], []
 
     def collect(pending):
-        (metrics, status), count = pending
-        metric_parts.append(jax.tree.map(lambda x: _to_host(x)[:count], metrics))
+        (chunk_metrics, status, extra), count = pending
+        metric_parts.append(jax.tree.map(lambda x: _to_host(x)[:count], chunk_metrics))
         status_parts.append(_to_host(status)[:count])
+        extra_parts.append(jax.tree.map(lambda x: _to_host(x)[:count], extra))
         if bar is not None:
             bar.update(count)
 
@@ -334,6 +381,7 @@ def run_sweep(
                 take(p1_np),
                 take(p2_np),
                 take(keys_np),
+                jax.tree.map(take, task_np),
                 gains_dev if gains_axis is None else jax.tree.map(take, gains_np),
                 model_dev,
             )
@@ -348,8 +396,12 @@ def run_sweep(
     finally:
         if bar is not None:
             bar.close()
-    metrics = jax.tree.map(lambda *xs: np.concatenate(xs), *metric_parts)
-    return SweepResult(metrics, np.concatenate(status_parts).astype(np.int32))
+    concat = functools.partial(jax.tree.map, lambda *xs: np.concatenate(xs))
+    return SweepResult(
+        concat(*metric_parts),
+        np.concatenate(status_parts).astype(np.int32),
+        concat(*extra_parts),
+    )
 
 
 def _statistics(values: np.ndarray) -> dict[str, float | None]:
@@ -368,13 +420,14 @@ def _statistics(values: np.ndarray) -> dict[str, float | None]:
     }
 
 
-def summarize(result: SweepResult, metrics: tuple[str, ...] = METRIC_NAMES) -> dict[str, Any]:
+def summarize(result: SweepResult, metrics: tuple[str, ...] | None = None) -> dict[str, Any]:
     """Summary of a sweep (the content of ``summary.json``).
 
     ``{"samples": N, "succeeded": n_ok, "failed": {"count": n, "reasons": {text: count}},
     <metric>: {"mean", "p50", "p95", "p99", "max", "cvar90"}, ...}`` for every metric in
     ``metrics`` (by default all of :data:`~jaxhydro.METRIC_NAMES`, which include
-    rms_position_error_m, rms_force_error_N and saturation_fraction). Statistics are over
+    rms_position_error_m, rms_force_error_N and saturation_fraction, then the sweep's extra
+    metrics). Statistics are over
     the successful samples only (status ok and finite metrics); a failed sample is never
     folded in. ``cvar90`` is the mean of the worst (largest) 10 %, at least one sample.
     Percentiles interpolate linearly (``numpy.percentile``). Statistics are ``None`` when
@@ -390,8 +443,16 @@ def summarize(result: SweepResult, metrics: tuple[str, ...] = METRIC_NAMES) -> d
         "succeeded": int(ok.sum()),
         "failed": {"count": int((~ok).sum()), "reasons": reasons},
     }
+    if metrics is None:
+        metrics = METRIC_NAMES + tuple(result.extra_metrics)
     for name in metrics:
-        out[name] = _statistics(np.asarray(getattr(result.metrics, name))[ok])
+        if name in result.extra_metrics:
+            values = result.extra_metrics[name]
+        elif name in METRIC_NAMES:
+            values = getattr(result.metrics, name)
+        else:
+            raise ValueError(f"summarize: unknown metric {name!r}")
+        out[name] = _statistics(np.asarray(values)[ok])
     return out
 
 
@@ -403,6 +464,7 @@ def failed_indices(result: SweepResult) -> Int[np.ndarray, " F"]:
 __all__ = [
     "SweepResult",
     "run_sweep",
+    "simulate_scenario",
     "simulate_scenarios",
     "summarize",
     "auto_chunk_size",

@@ -309,18 +309,25 @@ def default_uncertainty(axis: str = "bucket") -> UncertaintyModel:
 class Scenarios(eqx.Module):
     """A batch of robustness scenarios: one batched pytree with leading axis N.
 
-    ``nominal`` is the unbatched nominal plant the samples were drawn around (the controller's
-    model is ``NominalModel.from_plant(nominal)``); it is not part of the batch.
+    A scenario is a true plant, its initial chamber pressures, its sensor-noise key and,
+    optionally, its **task** (a :class:`~jaxhydro.Task`: reference and load, every array leaf
+    batched with leading axis N; ``None``: the paper's sinusoid without task load).
+    ``nominal`` is the unbatched nominal plant the samples were drawn around (the
+    controller's model is ``NominalModel.from_plant(nominal)``); it is not part of the batch.
     """
 
     plant: PlantParams  # batched true plants, every field [N]
     initial_pressures: tuple  # (p1[N], p2[N]) at t = 0 [Pa]
     noise_key: PRNGKeyArray  # [N] keys of the pressure-sensor noise
     nominal: PlantParams | None = None  # unbatched
+    task: Any = None  # batched Task [N], or None
 
     @property
     def size(self) -> int:
         return int(np.shape(self.plant.mass)[0])
+
+    def _batch(self):
+        return (self.plant, self.initial_pressures, self.noise_key, self.task)
 
     def values(self, names) -> dict[str, np.ndarray]:
         """Sampled values of ``names`` (plant fields or initial pressures), SI units, [N]."""
@@ -337,32 +344,50 @@ class Scenarios(eqx.Module):
         return out
 
     def astype(self, dtype) -> Scenarios:
-        """The same scenarios with plant parameters and initial pressures cast to ``dtype``.
+        """The same scenarios with every float (plant, initial pressures, task) in ``dtype``.
 
         Sample in float64 and cast, so that float32 and float64 runs see the same plants.
         """
 
         def cast(x):
-            return jnp.asarray(x, dtype)
+            if eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.floating):
+                return jnp.asarray(x, dtype)
+            if isinstance(x, float):
+                return jnp.asarray(x, dtype)
+            return x
 
         nominal = None if self.nominal is None else jax.tree.map(cast, self.nominal)
-        p0 = tuple(cast(p) for p in self.initial_pressures)
-        return Scenarios(jax.tree.map(cast, self.plant), p0, self.noise_key, nominal)
+        p0 = tuple(cast(jnp.asarray(p)) for p in self.initial_pressures)
+        task = None if self.task is None else jax.tree.map(cast, self.task)
+        return Scenarios(jax.tree.map(cast, self.plant), p0, self.noise_key, nominal, task)
+
+    def with_task(self, task) -> Scenarios:
+        """The same plants with ``task``: batched (leading axis N) or one task for all."""
+        n = self.size
+        leaves = [x for x in jax.tree.leaves(task) if eqx.is_array_like(x)]
+        batched = bool(leaves) and all(np.ndim(x) >= 1 and np.shape(x)[0] == n for x in leaves)
+        if not batched:
+            task = jax.tree.map(
+                lambda x: (
+                    jnp.broadcast_to(jnp.asarray(x), (n,) + np.shape(x))
+                    if eqx.is_array_like(x)
+                    else x
+                ),
+                task,
+            )
+        return Scenarios(self.plant, self.initial_pressures, self.noise_key, self.nominal, task)
 
     def concatenate(self, other: Scenarios) -> Scenarios:
-        """This batch followed by ``other`` (same nominal plant)."""
-        batch = jax.tree.map(
-            lambda a, b: jnp.concatenate([a, b]),
-            (self.plant, self.initial_pressures, self.noise_key),
-            (other.plant, other.initial_pressures, other.noise_key),
-        )
-        return Scenarios(*batch, self.nominal)
+        """This batch followed by ``other`` (same nominal plant, same kind of task)."""
+        if (self.task is None) != (other.task is None):
+            raise ValueError("scenarios: can not concatenate batches with and without tasks")
+        batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), self._batch(), other._batch())
+        return Scenarios(*batch[:3], self.nominal, batch[3])
 
     def take(self, index) -> Scenarios:
         """A sub-batch (``index``: slice, integer array or boolean mask)."""
-        batch = (self.plant, self.initial_pressures, self.noise_key)
-        plant, p0, keys = jax.tree.map(lambda x: x[index], batch)
-        return Scenarios(plant, p0, keys, self.nominal)
+        plant, p0, keys, task = jax.tree.map(lambda x: x[index], self._batch())
+        return Scenarios(plant, p0, keys, self.nominal, task)
 
 
 def sample_scenarios(
@@ -370,12 +395,15 @@ def sample_scenarios(
     nominal: PlantParams,
     n: int,
     uncertainty: UncertaintyModel | None = None,
+    task=None,
 ) -> Scenarios:
     """Draw ``n`` true plants around ``nominal`` (default: :func:`default_uncertainty`).
 
     Seeded and reproducible: the same ``key`` gives identical samples. Fields that are not
     uncertain are broadcast from ``nominal``. Float dtype: that of ``nominal``'s fields
-    (float64 with x64 enabled unless they were cast).
+    (float64 with x64 enabled unless they were cast). ``task``: a :class:`~jaxhydro.Task`
+    for every scenario (one task, broadcast, or a batch of ``n``, e.g. from
+    :func:`~jaxhydro.sample_tasks`); default none (the paper's sinusoid).
     """
     if uncertainty is None:
         uncertainty = default_uncertainty()
@@ -390,7 +418,8 @@ def sample_scenarios(
             raise ValueError(f"sample_scenarios: nominal field {name!r} must be a scalar")
     fields, p0, noise_key = _draw(key, base, n, uncertainty)
     # Built outside the jitted draw, so PlantParams checks concrete samples (ValueError).
-    return Scenarios(PlantParams(**fields), p0, noise_key, nominal)
+    scenarios = Scenarios(PlantParams(**fields), p0, noise_key, nominal)
+    return scenarios if task is None else scenarios.with_task(task)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
