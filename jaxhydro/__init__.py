@@ -35,10 +35,14 @@ from ._controller import gains_from_dict as gains_from_dict
 from ._controller import gains_to_dict as gains_to_dict
 from ._controller import load_gains as load_gains
 from ._cpu import configure_cpu as configure_cpu
+from ._design import CONTROLLERS as CONTROLLERS
 from ._design import DesignRules as DesignRules
+from ._design import PIDRules as PIDRules
 from ._design import SlidingConditionBox as SlidingConditionBox
 from ._design import check_sliding_condition as check_sliding_condition
+from ._design import design_control_system as design_control_system
 from ._design import design_gains as design_gains
+from ._design import design_pid as design_pid
 from ._design import design_report as design_report
 from ._design import sliding_gain_bound as sliding_gain_bound
 from ._loads import AbstractLoad as AbstractLoad
@@ -69,6 +73,7 @@ from ._observer import ObserverEstimate as ObserverEstimate
 from ._observer import SlidingObserver as SlidingObserver
 from ._options import SimulationOptions as SimulationOptions
 from ._params import AXES as AXES
+from ._params import PLANT_FIELD_INFO as PLANT_FIELD_INFO
 from ._params import PLANT_FIELDS as PLANT_FIELDS
 from ._params import PlantParams as PlantParams
 from ._params import axis_provenance as axis_provenance
@@ -76,8 +81,9 @@ from ._params import hydraulic_natural_frequency as hydraulic_natural_frequency
 from ._params import load_axis as load_axis
 from ._params import plant_from_dict as plant_from_dict
 from ._params import read_axis_file as read_axis_file
-from ._reference import SinusoidReference as SinusoidReference
-from ._reference import paper_reference as paper_reference
+from ._references import AbstractReference as AbstractReference
+from ._references import SinusoidReference as SinusoidReference
+from ._references import paper_reference as paper_reference
 from ._sensors import AbstractSensor as AbstractSensor
 from ._sensors import Measurement as Measurement
 from ._sensors import PressureNoiseSensor as PressureNoiseSensor
@@ -86,6 +92,7 @@ from ._sweep import run_sweep as run_sweep
 from ._sweep import simulate_scenario as simulate_scenario
 from ._sweep import simulate_scenarios as simulate_scenarios
 from ._sweep import summarize as summarize
+from ._tasks import Task as Task
 from ._uncertainty import UNCERTAIN_QUANTITIES as UNCERTAIN_QUANTITIES
 from ._uncertainty import Scenarios as Scenarios
 from ._uncertainty import Uncertain as Uncertain

@@ -42,7 +42,7 @@ from ._metrics import AbstractMetric, Metrics, StepSample, accumulate, finalize,
 from ._options import SimulationOptions
 from ._params import PlantParams
 from ._plant import PlantState, clip_pressures, hydraulic_force, initial_plant_state
-from ._reference import paper_reference
+from ._references import paper_reference
 from ._sensors import AbstractSensor, PressureNoiseSensor
 from ._valve import spool_position
 
@@ -244,7 +244,7 @@ def simulate(
         t = k.astype(dtype) * period
         ps = loop.plant
         meas = sensor(ps, plant, noise_key, k)
-        force_m = model.area_cap * meas.p_cap - model.area_rod * meas.p_rod
+        force_m = hydraulic_force(meas.p_cap, meas.p_rod, model)
         ref = reference(t)
         est, obs_next = control.observer(loop.observer, meas.position, force_m, model, period)
         inputs = ControllerInput(t, k, ref, meas, force_m, est)

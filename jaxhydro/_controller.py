@@ -13,7 +13,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import ArrayLike
 
-from ._params import PlantParams
+from ._params import NOMINAL_FIELDS, PlantParams, chamber_volumes, hydraulic_force
 from ._valve import regularised_sqrt
 
 
@@ -80,45 +80,32 @@ def gains_to_dict(gains: Gains) -> dict[str, float]:
     return {k: float(getattr(gains, k)) for k in GAIN_NAMES}
 
 
-class NominalModel(eqx.Module):
-    """The controller's nominal model of the axis (the paper's hat values), SI units."""
+def _from_plant(cls, plant: PlantParams, c_gain_scale: float = 1.0):
+    """The nominal model that matches ``plant`` (optionally with a scaled C_gain_hat)."""
+    values = {name: getattr(plant, name) for name in NOMINAL_FIELDS}
+    return cls(**values, c_gain=plant.c_gain * c_gain_scale)
 
-    area_cap: ArrayLike
-    area_rod: ArrayLike
-    stroke: ArrayLike
-    dead_volume_cap: ArrayLike
-    dead_volume_rod: ArrayLike
-    mass: ArrayLike
-    viscous_friction: ArrayLike
-    external_load: ArrayLike
-    bulk_modulus: ArrayLike
-    leakage: ArrayLike
-    c_gain: ArrayLike  # C_gain_hat = k_v_hat beta_hat, eq. 8
-    supply_pressure: ArrayLike
-    tank_pressure: ArrayLike
-    transition_pressure: ArrayLike
-    max_voltage: ArrayLike
 
-    @classmethod
-    def from_plant(cls, plant: PlantParams, c_gain_scale: float = 1.0) -> NominalModel:
-        """The nominal model that matches ``plant`` (optionally with a scaled C_gain_hat)."""
-        return cls(
-            area_cap=plant.area_cap,
-            area_rod=plant.area_rod,
-            stroke=plant.stroke,
-            dead_volume_cap=plant.dead_volume_cap,
-            dead_volume_rod=plant.dead_volume_rod,
-            mass=plant.mass,
-            viscous_friction=plant.viscous_friction,
-            external_load=plant.external_load,
-            bulk_modulus=plant.bulk_modulus,
-            leakage=plant.leakage,
-            c_gain=plant.c_gain * c_gain_scale,
-            supply_pressure=plant.supply_pressure,
-            tank_pressure=plant.tank_pressure,
-            transition_pressure=plant.transition_pressure,
-            max_voltage=plant.max_voltage,
-        )
+# The controller's model holds the "hat" value of every plant field marked ``nominal`` in
+# PlantParams' metadata (declared there once), plus C_gain_hat = k_v_hat beta_hat (eq. 8),
+# which the controller uses instead of the valve gain.
+NominalModel = type(eqx.Module)(
+    "NominalModel",
+    (eqx.Module,),
+    {
+        "__module__": __name__,
+        "__qualname__": "NominalModel",
+        "__doc__": (
+            "The controller's nominal model of the axis (the paper's hat values), SI units.\n\n"
+            "Fields: the plant fields marked ``nominal`` in :data:`~jaxhydro.PLANT_FIELD_INFO` "
+            f"({', '.join(NOMINAL_FIELDS)}) and ``c_gain`` (C_gain_hat of eq. 8 "
+            "[m^3 Pa^0.5/(s V)]). ``NominalModel.from_plant(plant, c_gain_scale=1.0)`` builds "
+            "the model that matches a plant."
+        ),
+        "__annotations__": {name: ArrayLike for name in (*NOMINAL_FIELDS, "c_gain")},
+        "from_plant": classmethod(_from_plant),
+    },
+)
 
 
 def force_drift(position, velocity, p_cap, p_rod, bulk_modulus, leakage, model):
@@ -127,8 +114,7 @@ def force_drift(position, velocity, p_cap, p_rod, bulk_modulus, leakage, model):
     ``A = -beta (A1^2/V1 + A2^2/V2) v - beta C_ip (p1 - p2) (A1/V1 + A2/V2)``. The first term
     is the hydraulic damping that eq. 20 cancels with its nominal value.
     """
-    v1 = model.dead_volume_cap + model.area_cap * position
-    v2 = model.dead_volume_rod + model.area_rod * (model.stroke - position)
+    v1, v2 = chamber_volumes(position, model)
     a1, a2 = model.area_cap, model.area_rod
     return -bulk_modulus * (a1**2 / v1 + a2**2 / v2) * velocity - bulk_modulus * leakage * (
         p_cap - p_rod
@@ -141,8 +127,7 @@ def valve_gain_factor(position, p_cap, p_rod, extend, model):
     ``extend`` selects the u >= 0 branch. Square roots are regularised as in the plant's
     orifice model; Z is floored at a small positive value so eq. 20 never divides by zero.
     """
-    v1 = model.dead_volume_cap + model.area_cap * position
-    v2 = model.dead_volume_rod + model.area_rod * (model.stroke - position)
+    v1, v2 = chamber_volumes(position, model)
     ps, pt, ptr = model.supply_pressure, model.tank_pressure, model.transition_pressure
     dp1 = jnp.where(extend, ps - p_cap, p_cap - pt)
     dp2 = jnp.where(extend, p_rod - pt, ps - p_rod)
@@ -179,7 +164,7 @@ def sliding_mode_control(
     Since ``C_hat Z > 0`` on both valve branches, u has the sign of the numerator, so the
     branch of Z is chosen by the numerator's sign (notes "Force dynamics").
     """
-    force = model.area_cap * p_cap - model.area_rod * p_rod
+    force = hydraulic_force(p_cap, p_rod, model)
     sliding = force - force_desired
     drift_hat = force_drift(
         position, velocity, p_cap, p_rod, model.bulk_modulus, model.leakage, model

@@ -35,9 +35,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._control import (
+    ControlSystem,
+    DirectionalSlidingModeController,
+    PIDController,
+    as_control_system,
+)
 from ._controller import Gains, NominalModel, force_drift
 from ._observer import observer_spectral_radius
-from ._params import PlantParams, hydraulic_natural_frequency
+from ._params import PlantParams, hydraulic_natural_frequency, hydraulic_stiffness
 from ._plant import null_pressures
 from ._reference import paper_reference
 
@@ -211,9 +217,7 @@ def design_report(
     k_p = m * omega_p**2
     k_v = 2.0 * rules.damping * m * omega_p
     y, v, p1, p2, f_rate = _reference_states(plant, model, reference, duration)
-    v1 = model.dead_volume_cap + model.area_cap * y
-    v2 = model.dead_volume_rod + model.area_rod * (model.stroke - y)
-    k_h = float(jnp.max(model.bulk_modulus * (model.area_cap**2 / v1 + model.area_rod**2 / v2)))
+    k_h = float(jnp.max(hydraulic_stiffness(model, y)))
     r_max = box.c_gain_max
     k_v_routh = ((1.0 - 1.0 / r_max) * k_h + k_p / r_max) / lam_f
     k_v = max(k_v, rules.negative_damping_margin * k_v_routh)
@@ -239,3 +243,66 @@ def design_report(
         "observer_max_velocity_error_m_s": big_m / m,
         "K_required_along_reference": k,
     }
+
+
+class PIDRules(eqx.Module):
+    """Constants of the PID baseline's design rules (:func:`design_pid`)."""
+
+    position_to_hydraulic_bandwidth: float = 0.05  # omega_c / omega_h
+    integral_to_position_bandwidth: float = 0.1  # omega_i / omega_c
+    derivative_fraction: float = 0.0  # k_d as a fraction of k_ff
+
+
+def design_pid(
+    plant: PlantParams, model: NominalModel | None = None, *, rules: PIDRules = PIDRules()
+) -> PIDController:
+    """Design-rule gains of the PID-with-feedforward baseline (:class:`PIDController`).
+
+    The valve's no-load velocity gain when extending, ``G = k_v sqrt(P_S - p1) / A1`` with
+    ``p1 = P_S / (1 + A2/A1)`` (the pressures of an unloaded asymmetric cylinder moving at
+    constant speed), gives the feedforward ``k_ff = 1/G`` [V s/m]. With it, ``u = k_ff y_d' +
+    k_p e`` leaves ``e' = -G k_p e``: a position bandwidth ``omega_c = G k_p``, chosen a
+    fraction of the hydraulic natural frequency (``omega_c = 0.05 omega_h``) so the loop stays
+    clear of the oil-column resonance, which a PID does not damp (on the light bucket axis
+    0.15 omega_h ends in a limit cycle at the 2 ms sampling and 0.075 still rings; 0.05 is
+    smooth on every axis). The integral gain removes steady load errors at
+    ``omega_i = omega_c / 10``: ``k_i = k_p omega_i``.
+    """
+    if model is None:
+        model = NominalModel.from_plant(plant)
+    a1, a2 = float(model.area_cap), float(model.area_rod)
+    ps = float(model.supply_pressure)
+    k_valve = float(model.c_gain) / float(model.bulk_modulus)
+    p1 = ps / (1.0 + a2 / a1)
+    velocity_gain = k_valve * np.sqrt(ps - p1) / a1  # [m/(s V)]
+    k_ff = 1.0 / velocity_gain
+    omega_c = rules.position_to_hydraulic_bandwidth * float(hydraulic_natural_frequency(plant))
+    k_p = omega_c / velocity_gain
+    k_i = k_p * rules.integral_to_position_bandwidth * omega_c
+    return PIDController(k_p=k_p, k_i=k_i, k_d=rules.derivative_fraction * k_ff, k_ff=k_ff)
+
+
+CONTROLLERS = ("sliding_mode", "directional", "pid")
+
+
+def design_control_system(
+    plant: PlantParams,
+    controller: str = "sliding_mode",
+    model: NominalModel | None = None,
+    **kwargs,
+) -> ControlSystem:
+    """Design-rule controller and observer of one kind (``"sliding_mode"``, the paper's;
+    ``"directional"``, direction-dependent k_p, k_v starting from the paper's values;
+    ``"pid"``, the PID baseline with the paper's observer for its velocity estimate).
+
+    ``kwargs`` go to :func:`design_gains` (period, box, rules, reference, duration).
+    """
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller: unknown {controller!r}; choose from {CONTROLLERS}")
+    gains = design_gains(plant, model, **kwargs)
+    system = as_control_system(gains)
+    if controller == "directional":
+        return ControlSystem(DirectionalSlidingModeController.from_gains(gains), system.observer)
+    if controller == "pid":
+        return ControlSystem(design_pid(plant, model), system.observer)
+    return system

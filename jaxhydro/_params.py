@@ -20,36 +20,78 @@ from jaxtyping import ArrayLike
 AXES = ("boom", "stick", "bucket")
 
 
+def _param(unit: str, sign: str, *, uncertain: bool = False, nominal: bool = False, doc: str):
+    """One plant field, declared once: its unit, sign constraint, whether the robustness box
+    may vary it (``uncertain``), whether the controller's nominal model holds its "hat" value
+    (``nominal``), and what it is. Validation, TOML loading, the nominal model and the
+    uncertainty model all read this metadata."""
+    return eqx.field(
+        metadata={
+            "unit": unit,
+            "sign": sign,
+            "uncertain": uncertain,
+            "nominal": nominal,
+            "doc": doc,
+        }
+    )
+
+
 class PlantParams(eqx.Module):
     """True physical parameters of one axis (paper eqs. 1-3; notes: "Plant").
 
-    Every field is a scalar (or, after batching, an array with a leading sample axis).
+    Every field is a scalar (or, after batching, an array with a leading sample axis); its
+    unit, sign constraint and role are declared once, in the field's metadata
+    (:data:`PLANT_FIELD_INFO`).
     """
 
-    area_cap: ArrayLike  # A1, cap-side piston area [m^2]
-    area_rod: ArrayLike  # A2, rod-side annulus area [m^2]
-    stroke: ArrayLike  # L [m]
-    dead_volume_cap: ArrayLike  # V_L1 [m^3]
-    dead_volume_rod: ArrayLike  # V_L2 [m^3]
-    mass: ArrayLike  # mass reflected to the rod [kg]
-    external_load: ArrayLike  # constant load opposing extension [N]
-    viscous_friction: ArrayLike  # w [N s/m]
-    coulomb_friction: ArrayLike  # F_c [N]
-    stribeck_ratio: ArrayLike  # F_s / F_c, 1 = no Stribeck effect [-]
-    stribeck_velocity: ArrayLike  # [m/s]
-    friction_smoothing_velocity: ArrayLike  # tanh smoothing of Coulomb friction [m/s]
-    valve_flow_gain: ArrayLike  # k_v = K_v C_d sqrt(2/rho) [m^3/(s V sqrt(Pa))]
-    supply_pressure: ArrayLike  # P_S [Pa]
-    tank_pressure: ArrayLike  # P_T [Pa]
-    relief_pressure: ArrayLike  # upper bound on chamber pressure [Pa]
-    bulk_modulus: ArrayLike  # beta [Pa]
-    leakage: ArrayLike  # C_ip, cross-piston leakage [m^3/(s Pa)]
-    max_voltage: ArrayLike  # valve input saturation [V]
-    spool_time_constant: ArrayLike  # first-order spool lag, 0 = none [s]
-    transition_pressure: ArrayLike  # laminar/turbulent transition of the orifice model [Pa]
-    end_stop_stiffness: ArrayLike  # [N/m]
-    end_stop_damping: ArrayLike  # [N s/m]
-    pressure_noise_std: ArrayLike  # rms noise of each pressure transducer [Pa]
+    area_cap: ArrayLike = _param("m^2", "positive", nominal=True, doc="A1, cap-side piston area")
+    area_rod: ArrayLike = _param("m^2", "positive", nominal=True, doc="A2, rod-side annulus area")
+    stroke: ArrayLike = _param("m", "positive", nominal=True, doc="L, cylinder stroke")
+    dead_volume_cap: ArrayLike = _param("m^3", "positive", nominal=True, doc="V_L1")
+    dead_volume_rod: ArrayLike = _param("m^3", "positive", nominal=True, doc="V_L2")
+    mass: ArrayLike = _param(
+        "kg", "positive", uncertain=True, nominal=True, doc="mass reflected to the rod"
+    )
+    external_load: ArrayLike = _param(
+        "N", "any", uncertain=True, nominal=True, doc="constant load opposing extension"
+    )
+    viscous_friction: ArrayLike = _param(
+        "N s/m", "non_negative", uncertain=True, nominal=True, doc="w"
+    )
+    coulomb_friction: ArrayLike = _param("N", "non_negative", uncertain=True, doc="F_c")
+    stribeck_ratio: ArrayLike = _param(
+        "1", "at_least_one", uncertain=True, doc="F_s / F_c, 1 = no Stribeck effect"
+    )
+    stribeck_velocity: ArrayLike = _param("m/s", "positive", uncertain=True, doc="v_s")
+    friction_smoothing_velocity: ArrayLike = _param(
+        "m/s", "positive", doc="tanh smoothing of Coulomb friction"
+    )
+    valve_flow_gain: ArrayLike = _param(
+        "m^3/(s V Pa^0.5)", "positive", uncertain=True, doc="k_v = K_v C_d sqrt(2/rho)"
+    )
+    supply_pressure: ArrayLike = _param("Pa", "positive", uncertain=True, nominal=True, doc="P_S")
+    tank_pressure: ArrayLike = _param("Pa", "non_negative", uncertain=True, nominal=True, doc="P_T")
+    relief_pressure: ArrayLike = _param(
+        "Pa", "positive", uncertain=True, doc="upper bound on chamber pressure"
+    )
+    bulk_modulus: ArrayLike = _param(
+        "Pa", "positive", uncertain=True, nominal=True, doc="beta, effective oil bulk modulus"
+    )
+    leakage: ArrayLike = _param(
+        "m^3/(s Pa)", "non_negative", uncertain=True, nominal=True, doc="C_ip, cross-piston"
+    )
+    max_voltage: ArrayLike = _param("V", "positive", nominal=True, doc="valve input saturation")
+    spool_time_constant: ArrayLike = _param(
+        "s", "non_negative", uncertain=True, doc="first-order spool lag, 0 = none"
+    )
+    transition_pressure: ArrayLike = _param(
+        "Pa", "positive", nominal=True, doc="laminar/turbulent transition of the orifice model"
+    )
+    end_stop_stiffness: ArrayLike = _param("N/m", "positive", doc="end-stop contact stiffness")
+    end_stop_damping: ArrayLike = _param("N s/m", "non_negative", doc="end-stop contact damping")
+    pressure_noise_std: ArrayLike = _param(
+        "Pa", "non_negative", uncertain=True, doc="rms noise of each pressure transducer"
+    )
 
     def __check_init__(self):
         # Only concrete values can be checked here; traced values (inside jit/vmap) are the
@@ -64,61 +106,13 @@ class PlantParams(eqx.Module):
         return self.valve_flow_gain * self.bulk_modulus
 
 
-PLANT_FIELDS = tuple(f.name for f in dataclasses.fields(PlantParams))
-
-UNITS = {
-    "area_cap": "m^2",
-    "area_rod": "m^2",
-    "stroke": "m",
-    "dead_volume_cap": "m^3",
-    "dead_volume_rod": "m^3",
-    "mass": "kg",
-    "external_load": "N",
-    "viscous_friction": "N s/m",
-    "coulomb_friction": "N",
-    "stribeck_ratio": "1",
-    "stribeck_velocity": "m/s",
-    "friction_smoothing_velocity": "m/s",
-    "valve_flow_gain": "m^3/(s V Pa^0.5)",
-    "supply_pressure": "Pa",
-    "tank_pressure": "Pa",
-    "relief_pressure": "Pa",
-    "bulk_modulus": "Pa",
-    "leakage": "m^3/(s Pa)",
-    "max_voltage": "V",
-    "spool_time_constant": "s",
-    "transition_pressure": "Pa",
-    "end_stop_stiffness": "N/m",
-    "end_stop_damping": "N s/m",
-    "pressure_noise_std": "Pa",
-}
-
-_POSITIVE = (
-    "area_cap",
-    "area_rod",
-    "stroke",
-    "dead_volume_cap",
-    "dead_volume_rod",
-    "mass",
-    "stribeck_velocity",
-    "friction_smoothing_velocity",
-    "valve_flow_gain",
-    "supply_pressure",
-    "relief_pressure",
-    "bulk_modulus",
-    "max_voltage",
-    "transition_pressure",
-    "end_stop_stiffness",
-)
-_NON_NEGATIVE = (
-    "viscous_friction",
-    "coulomb_friction",
-    "tank_pressure",
-    "leakage",
-    "spool_time_constant",
-    "end_stop_damping",
-    "pressure_noise_std",
-)
+PLANT_FIELD_INFO = {f.name: dict(f.metadata) for f in dataclasses.fields(PlantParams)}
+PLANT_FIELDS = tuple(PLANT_FIELD_INFO)
+UNITS = {k: v["unit"] for k, v in PLANT_FIELD_INFO.items()}
+UNCERTAIN_FIELDS = tuple(k for k, v in PLANT_FIELD_INFO.items() if v["uncertain"])
+NOMINAL_FIELDS = tuple(k for k, v in PLANT_FIELD_INFO.items() if v["nominal"])
+_POSITIVE = tuple(k for k, v in PLANT_FIELD_INFO.items() if v["sign"] == "positive")
+_NON_NEGATIVE = tuple(k for k, v in PLANT_FIELD_INFO.items() if v["sign"] == "non_negative")
 
 
 def _is_concrete(x: Any) -> bool:
@@ -148,8 +142,9 @@ def check_plant_values(values: dict[str, Any], where: str = "plant parameters") 
     for k in _NON_NEGATIVE:
         if not np.all(arr[k] >= 0):
             raise ValueError(f"{where}: field {k!r} must be >= 0 [{UNITS[k]}], got {values[k]!r}")
-    if not np.all(arr["stribeck_ratio"] >= 1):
-        raise ValueError(f"{where}: field 'stribeck_ratio' must be >= 1 (static >= Coulomb)")
+    for k in (k for k, v in PLANT_FIELD_INFO.items() if v["sign"] == "at_least_one"):
+        if not np.all(arr[k] >= 1):
+            raise ValueError(f"{where}: field {k!r} must be >= 1, got {values[k]!r}")
     if not np.all(arr["area_rod"] < arr["area_cap"]):
         raise ValueError(
             f"{where}: field 'area_rod' must be smaller than 'area_cap' (single-rod cylinder)"
@@ -218,10 +213,30 @@ def hydraulic_natural_frequency(plant: PlantParams, position: ArrayLike | None =
     omega_h^2 = beta/M (A1^2/V1 + A2^2/V2), the stiffness of the two oil columns.
     """
     y = plant.stroke / 2 if position is None else position
-    v1 = plant.dead_volume_cap + plant.area_cap * y
-    v2 = plant.dead_volume_rod + plant.area_rod * (plant.stroke - y)
-    k = plant.bulk_modulus * (plant.area_cap**2 / v1 + plant.area_rod**2 / v2)
-    return (k / plant.mass) ** 0.5
+    return (hydraulic_stiffness(plant, y) / plant.mass) ** 0.5
+
+
+def chamber_volumes(position, geometry):
+    """V1 = V_L1 + A1 y, V2 = V_L2 + A2 (L - y) [m^3] (the printed eq. 2 omits the areas).
+
+    ``geometry``: anything with the cylinder fields (:class:`PlantParams` or the controller's
+    :class:`~jaxhydro.NominalModel`): the one place the chamber volumes are written.
+    """
+    v1 = geometry.dead_volume_cap + geometry.area_cap * position
+    v2 = geometry.dead_volume_rod + geometry.area_rod * (geometry.stroke - position)
+    return v1, v2
+
+
+def hydraulic_force(p_cap, p_rod, geometry):
+    """F = A1 p1 - A2 p2 [N] (eq. 4), for the plant or the nominal model's areas."""
+    return geometry.area_cap * p_cap - geometry.area_rod * p_rod
+
+
+def hydraulic_stiffness(geometry, position, bulk_modulus=None):
+    """Oil-column stiffness ``beta (A1^2/V1 + A2^2/V2)`` [N/m] at ``position``."""
+    beta = geometry.bulk_modulus if bulk_modulus is None else bulk_modulus
+    v1, v2 = chamber_volumes(position, geometry)
+    return beta * (geometry.area_cap**2 / v1 + geometry.area_rod**2 / v2)
 
 
 __all__ = [
@@ -232,4 +247,7 @@ __all__ = [
     "read_axis_file",
     "plant_from_dict",
     "hydraulic_natural_frequency",
+    "chamber_volumes",
+    "hydraulic_force",
+    "hydraulic_stiffness",
 ]

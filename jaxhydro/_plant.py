@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from jaxtyping import ArrayLike
 
 from ._friction import total_friction
-from ._params import PlantParams
+from ._params import PlantParams, chamber_volumes, hydraulic_force
 from ._valve import valve_flows
 
 
@@ -24,26 +24,24 @@ class PlantState(eqx.Module):
     p_rod: ArrayLike  # p2 [Pa]
 
 
-def chamber_volumes(position, plant: PlantParams):
-    """V1 = V_L1 + A1 y, V2 = V_L2 + A2 (L - y) [m^3] (the printed eq. 2 omits the areas)."""
-    v1 = plant.dead_volume_cap + plant.area_cap * position
-    v2 = plant.dead_volume_rod + plant.area_rod * (plant.stroke - position)
-    return v1, v2
-
-
-def hydraulic_force(p_cap, p_rod, plant: PlantParams):
-    """F = A1 p1 - A2 p2 [N] (eq. 4)."""
-    return plant.area_cap * p_cap - plant.area_rod * p_rod
-
-
 def end_stop_force(position, velocity, plant: PlantParams):
-    """Spring-damper contact force at y = 0 and y = L, pushing back into the stroke [N]."""
-    below = jnp.minimum(position, 0.0)
-    above = jnp.maximum(position - plant.stroke, 0.0)
-    in_contact = (position < 0) | (position > plant.stroke)
-    spring = -plant.end_stop_stiffness * (below + above)
-    damper = jnp.where(in_contact, -plant.end_stop_damping * velocity, 0.0)
-    return spring + damper
+    """Spring-damper contact force at y = 0 and y = L, pushing back into the stroke [N].
+
+    ``F = -k d - clip(c v, -k |d|, k |d|)`` with the penetration ``d = min(y, 0) + max(y - L,
+    0)``: a Kelvin-Voigt contact whose damper force is bounded by the spring force. The
+    bound makes the force continuous in time at first contact and at separation (a plain
+    ``-c v`` jumps by ``c v`` there, e.g. 13 kN for the boom at 0.13 m/s) and keeps the stop
+    from pulling the piston back while it separates. A jump in the force limits every
+    fixed-step integrator to first order at each impact; with it continuous, RK steps keep
+    their accuracy (issue 8). The damper ramps in over the first ``c |v| / k`` of
+    penetration (0.1 mm at 0.1 m/s with the shipped k = 1e8 N/m, c = 1e5 N s/m), the role of
+    the penetration ramp of the damping in multibody contact models.
+    """
+    penetration = jnp.minimum(position, 0.0) + jnp.maximum(position - plant.stroke, 0.0)
+    spring = plant.end_stop_stiffness * penetration
+    bound = jnp.abs(spring)
+    damper = jnp.clip(plant.end_stop_damping * velocity, -bound, bound)
+    return -spring - damper
 
 
 def _gate(dp, p, lower, upper):

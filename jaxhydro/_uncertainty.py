@@ -49,7 +49,7 @@ import numpy as np
 import tomllib
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._params import AXES, PLANT_FIELDS, PlantParams
+from ._params import AXES, PLANT_FIELDS, UNCERTAIN_FIELDS, PlantParams
 from ._plant import null_pressures
 
 DISTRIBUTIONS = ("uniform", "log_uniform", "normal")
@@ -58,19 +58,9 @@ BOUNDS = ("truncate", "clip")
 INITIAL_PRESSURES = ("initial_pressure_cap", "initial_pressure_rod")
 QUANTITIES = PLANT_FIELDS + INITIAL_PRESSURES
 # Geometry and numerical settings are not physical uncertainties of a given machine (and the
-# nominal model's geometry must match the plant's), so they are not sampled.
-_NOT_UNCERTAIN = (
-    "area_cap",
-    "area_rod",
-    "stroke",
-    "dead_volume_cap",
-    "dead_volume_rod",
-    "friction_smoothing_velocity",
-    "transition_pressure",
-    "end_stop_stiffness",
-    "end_stop_damping",
-    "max_voltage",
-)
+# nominal model's geometry must match the plant's): PlantParams' field metadata says which
+# fields may vary.
+_NOT_UNCERTAIN = tuple(q for q in PLANT_FIELDS if q not in UNCERTAIN_FIELDS)
 UNCERTAIN_QUANTITIES = tuple(q for q in QUANTITIES if q not in _NOT_UNCERTAIN)
 _SPEC_KEYS = ("distribution", "mode", "lo", "hi", "mean", "std", "bounds", "note")
 

@@ -40,11 +40,12 @@ from ._observer import observer_error_matrix as observer_error_matrix
 from ._observer import observer_error_polynomial as observer_error_polynomial
 from ._observer import observer_spectral_radius as observer_spectral_radius
 from ._observer import observer_vector_field as observer_vector_field
+from ._params import chamber_volumes as chamber_volumes
+from ._params import hydraulic_force as hydraulic_force
+from ._params import hydraulic_stiffness as hydraulic_stiffness
 from ._plant import PlantState as PlantState
-from ._plant import chamber_volumes as chamber_volumes
 from ._plant import clip_pressures as clip_pressures
 from ._plant import end_stop_force as end_stop_force
-from ._plant import hydraulic_force as hydraulic_force
 from ._plant import initial_plant_state as initial_plant_state
 from ._plant import null_pressures as null_pressures
 from ._plant import plant_vector_field as plant_vector_field
