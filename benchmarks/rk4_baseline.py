@@ -37,8 +37,9 @@ def simulate_rk4(
     """Closed loop with a hand-written RK4; returns ``(metrics dict, status)``.
 
     ``initial_pressures``: ``(p1, p2)`` [Pa], default the null pressures. ``noise_key``:
-    pressure-sensor noise of rms ``plant.pressure_noise_std``, drawn up front as
-    ``simulate`` does. ``status`` is 1 where the state became non-finite.
+    pressure-sensor noise of rms ``plant.pressure_noise_std``, drawn step by step from the same
+    counter-based stream as ``simulate``'s sensor. ``status`` is 1 where the state became
+    non-finite.
     """
     p = plant
     a1, a2, L = p.area_cap, p.area_rod, p.stroke
@@ -139,7 +140,15 @@ def simulate_rk4(
 
     def step(carry, xs):
         (y, v, p1, p2), (yh, vh, fh), s0, u_prev, acc, status = carry
-        k, (n1, n2) = xs
+        k = xs
+        if noise_key is None:
+            n1 = n2 = jnp.zeros((), dtype)
+        else:
+            # The same counter-based stream as jaxhydro's sensor: normal(fold_in(key, k)),
+            # drawn in float32 and cast, inside the loop.
+            z = jax.random.normal(jax.random.fold_in(noise_key, k), (2,), jnp.float32)
+            noise = z.astype(dtype) * p.pressure_noise_std
+            n1, n2 = noise[0], noise[1]
         t = k.astype(dtype) * period
         yd, yd1, yd2, yd3 = reference(t)
         p1m, p2m = p1 + n1, p2 + n2  # measured pressures
@@ -192,12 +201,7 @@ def simulate_rk4(
     obs0 = (y0, zero, jnp.asarray(m.external_load, dtype) + zero)
     acc0 = (zero,) * 8
     carry0 = (x0, obs0, zero, zero, acc0, jnp.asarray(0, jnp.int32))
-    if noise_key is None:
-        noise = jnp.zeros((n, 2), dtype)
-    else:
-        noise = jax.random.normal(noise_key, (n, 2), dtype) * p.pressure_noise_std
-    xs = (jnp.arange(n), (noise[:, 0], noise[:, 1]))
-    (_, _, _, _, acc, status), _ = jax.lax.scan(step, carry0, xs)
+    (_, _, _, _, acc, status), _ = jax.lax.scan(step, carry0, jnp.arange(n))
     cnt, se, me, sf, ss, tv, cf, sfin = acc
 
     def rms(s, c):

@@ -10,12 +10,12 @@ write the figure with :func:`save_figure` (atomic: temp file in the same folder,
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import matplotlib
+
+from jaxhydro._io import atomic_savefig
 
 matplotlib.use("Agg")  # headless: scripts and tests never open a window
 
@@ -179,17 +179,8 @@ def save_figure(fig, path: str | Path, *, title: str | None = None, dpi: int = 1
             ax.set_xlabel("time [s]")
     if title:
         fig.suptitle(title)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=dpi)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        atomic_savefig(fig, path, dpi=dpi)
     finally:
         plt.close(fig)
     return path

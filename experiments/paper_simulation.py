@@ -25,9 +25,7 @@ import functools
 import io
 import json
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import jax
@@ -40,6 +38,7 @@ import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 import jaxhydro as jh  # noqa: E402
+from jaxhydro._io import atomic_write_bytes  # noqa: E402
 
 from . import _plotting as plotting  # noqa: E402
 
@@ -288,20 +287,6 @@ def metrics_markdown(summary: dict) -> str:
     return "\n".join(lines + runs_desc) + "\n"
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_trajectories(path: Path, results: dict) -> None:
     """``trajectories.npz`` with one array per ``{run}__{field}`` (SI units)."""
     arrays = {
@@ -311,7 +296,7 @@ def write_trajectories(path: Path, results: dict) -> None:
     }
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    _atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def make_figures(out: Path, results: dict, plant: jh.PlantParams, axis: str) -> list[Path]:
@@ -489,8 +474,8 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     make_figures(out, results, plant, args.axis)
     text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
-    _atomic_write_bytes(out / "metrics.json", text.encode())
-    _atomic_write_bytes(out / "metrics.md", metrics_markdown(summary).encode())
+    atomic_write_bytes(out / "metrics.json", text.encode())
+    atomic_write_bytes(out / "metrics.md", metrics_markdown(summary).encode())
     if args.save_trajectories:
         write_trajectories(out / "trajectories.npz", results)
 

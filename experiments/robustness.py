@@ -32,9 +32,7 @@ import argparse
 import io
 import json
 import math
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -46,6 +44,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxhydro as jh  # noqa: E402
+from jaxhydro._io import atomic_write_bytes  # noqa: E402
 
 from . import _plotting as plotting  # noqa: E402
 
@@ -54,20 +53,6 @@ SAMPLES_NPZ = "samples.npz"
 SAMPLES_CSV = "samples.csv"
 FIGURES = ("error_distribution.png", "worst_trajectories.png", "error_vs_parameters.png")
 METRIC_START_S = 1.0
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _json_safe(x):
@@ -157,7 +142,7 @@ def write_samples(out: Path, result: jh.SweepResult, table: dict) -> None:
         **metrics,
         **{f"param_{k}": v for k, v in table.items()},
     )
-    _atomic_write_bytes(out / SAMPLES_NPZ, buf.getvalue())
+    atomic_write_bytes(out / SAMPLES_NPZ, buf.getvalue())
     columns = ["index", "status", "reason", *metrics, *table]
     lines = [",".join(columns)]
     for i in range(result.size):
@@ -165,7 +150,7 @@ def write_samples(out: Path, result: jh.SweepResult, table: dict) -> None:
         row += [repr(float(metrics[k][i])) for k in metrics]
         row += [repr(float(table[k][i])) for k in table]
         lines.append(",".join(row))
-    _atomic_write_bytes(out / SAMPLES_CSV, ("\n".join(lines) + "\n").encode())
+    atomic_write_bytes(out / SAMPLES_CSV, ("\n".join(lines) + "\n").encode())
 
 
 def worst_indices(result: jh.SweepResult, k: int, metric="rms_position_error_m") -> np.ndarray:
@@ -377,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     write_samples(out, result, table)
     make_figures(out, result, table, plant, uncertainty, worst, traj, args.axis)
     text = json.dumps(_json_safe(summary), indent=2, allow_nan=False) + "\n"
-    _atomic_write_bytes(out / SUMMARY_NAME, text.encode())
+    atomic_write_bytes(out / SUMMARY_NAME, text.encode())
 
     rms = summary["rms_position_error_m"]
     print(f"wrote {out}")
