@@ -15,18 +15,27 @@ class SimulationOptions(eqx.Module):
 
     - ``control_period``: controller sampling time T [s] (paper: 2 ms).
     - ``duration``: simulated horizon [s].
-    - ``substeps``: fixed integration steps per control period.
-    - ``solver``: name of the explicit Runge-Kutta method (``"rk4"``, ``"tsit5"``, ...).
-    - ``integrator``: ``"steps"`` (default), ``"diffeqsolve"`` or ``"adaptive"``.
+    - ``substeps``: fixed integration steps per control period. Default 6 (h = T/6 =
+      0.33 ms with RK4; issue 8): the fewest that keep RK4 stable on the laminar orifice
+      mode everywhere in the default uncertainty box (h lambda <= 2.23 < 2.785 at the boom's
+      k_v x1.4, beta x1.2 corner) and within 0.1 % of stroke and of P_S of an independent
+      reference through valve steps, end-stop impacts and resting, and 0 Pa starts
+      (``benchmarks/results/integrators.md``). The pre-issue-8 default of 2 was unstable on
+      that mode (h lambda 4-6.7) and cost a third as much.
+    - ``solver``: ``"rk4"`` (default), another diffrax explicit RK name, or ``"etdrk4"``
+      (exponential RK4, stable on the orifice modes at any step; ``integrator="steps"``).
+    - ``integrator``: ``"steps"`` (default), ``"diffeqsolve"``, ``"adaptive"`` or
+      ``"reference"`` (adaptive, error-controlled, for checking the default).
     - ``friction_compensation``: use the observer's friction estimate in eq. 21.
     - ``force_rate``: how eq. 20 gets F_d'. ``"model"`` differentiates eq. 21 analytically
       using the observer's acceleration estimate (no noise amplification); ``"difference"``
       is the paper's "by differentiation", a backward difference of sampled F_d over T.
     - ``metric_start``: metrics ignore samples before this time [s] (initial transient).
-    - ``rtol``, ``atol``: tolerances of the ``"adaptive"`` and ``"reference"`` integrators
-      (``"reference"``: relative to stroke, 1 m/s and P_S; see :func:`integrate_period`).
-    - ``reference_solver``: adaptive method of ``integrator="reference"``: ``"tsit5"``,
-      ``"dopri8"`` or ``"kvaerno5"``.
+    - ``rtol``, ``atol``: tolerances of the ``"adaptive"`` integrator.
+    - ``reference_solver``, ``reference_rtol``, ``reference_atol``: the reference-accuracy
+      mode ``integrator="reference"`` (issue 8): ``"tsit5"`` (default), ``"dopri8"`` or
+      ``"kvaerno5"``, with tolerances relative to the stroke, 1 m/s and P_S (default 1e-10:
+      at 1e-8 Tsit5 accepted a step across the relief gate, 1.3e-3 of P_S off).
 
     Physical validity (a run that breaks one of these is reported in ``status`` and counted
     as failed, like a non-finite one):
@@ -37,14 +46,16 @@ class SimulationOptions(eqx.Module):
       is not tracking [-].
     - ``observer_speed_factor``: the observer's speed estimate may exceed the valve's flow
       limit ``k_v u_max sqrt(P_S) / A2`` by this factor; its position estimate may leave the
-      stroke by half a stroke [-].
+      stroke by half a stroke [-]. (The true speed itself can pass the flow limit for a few
+      milliseconds: an initial chamber-pressure imbalance accelerates a light axis to 2.4x it
+      on the default box; a diverged observer runs off to hundreds of m/s.)
     - ``max_pinned_time``: longest time a chamber pressure may sit at a clip bound (0 or
       relief) without interruption [s].
     """
 
     control_period: float = eqx.field(static=True, default=0.002)
     duration: float = eqx.field(static=True, default=20.0)
-    substeps: int = eqx.field(static=True, default=2)
+    substeps: int = eqx.field(static=True, default=6)
     solver: str = eqx.field(static=True, default="rk4")
     integrator: str = eqx.field(static=True, default="steps")
     friction_compensation: bool = eqx.field(static=True, default=True)
@@ -53,9 +64,11 @@ class SimulationOptions(eqx.Module):
     rtol: float = eqx.field(static=True, default=1e-8)
     atol: float = eqx.field(static=True, default=1e-8)
     reference_solver: str = eqx.field(static=True, default="tsit5")
+    reference_rtol: float = eqx.field(static=True, default=1e-10)
+    reference_atol: float = eqx.field(static=True, default=1e-10)
     stroke_tolerance: float = eqx.field(static=True, default=0.02)
     max_rms_error_fraction: float = eqx.field(static=True, default=0.05)
-    observer_speed_factor: float = eqx.field(static=True, default=2.0)
+    observer_speed_factor: float = eqx.field(static=True, default=5.0)
     max_pinned_time: float = eqx.field(static=True, default=0.5)
 
     def __check_init__(self):
