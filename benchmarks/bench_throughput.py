@@ -47,14 +47,15 @@ import jax.numpy as jnp
 import equinox as eqx
 import jaxhydro as jh
 n, steps, reps = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[4])
-dtype, noise = sys.argv[3], sys.argv[5]
+dtype, noise, substeps = sys.argv[3], sys.argv[5], sys.argv[6]
 plant = jh.load_axis("bucket")
 gains = jh.design_gains(plant)
 scen = jh.sample_scenarios(jax.random.key(0), plant, n)
 if noise == "none":
     scen = eqx.tree_at(lambda s: s.plant.pressure_noise_std, scen, jnp.zeros(n))
 scen = scen.astype(jnp.dtype(dtype))
-opts = jh.SimulationOptions(duration=steps * 0.002, metric_start=min(1.0, steps * 0.001))
+extra = {} if substeps == "default" else {"substeps": int(substeps)}
+opts = jh.SimulationOptions(duration=steps * 0.002, metric_start=min(1.0, steps * 0.001), **extra)
 t0 = time.perf_counter()
 r = jh.run_sweep(scen, gains, options=opts, chunk_size=None)
 first = time.perf_counter() - t0
@@ -84,7 +85,7 @@ def _run_sweep(cwd: Path, args, dtype: str, pythonpath: Path | None = None) -> d
     if pythonpath is not None:
         env["PYTHONPATH"] = str(pythonpath)
     cmd = [sys.executable, "-c", _SWEEP_WORKER, str(args.n), str(args.steps), dtype]
-    cmd += [str(args.repeats), args.noise]
+    cmd += [str(args.repeats), args.noise, str(args.substeps)]
     proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         return {"error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
@@ -128,6 +129,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3, help="timed calls per process")
     p.add_argument("--rounds", type=int, default=2, help="interleaved rounds")
     p.add_argument("--noise", choices=("default", "none"), default="default")
+    p.add_argument(
+        "--substeps",
+        default="default",
+        help="RK4 substeps per period for both jaxhydro kernels (default: each one's default)",
+    )
     p.add_argument("--baseline-rev", default=None, help="git revision of the previous code")
     p.add_argument("--yardstick", type=Path, default=DEFAULT_YARDSTICK, help="run.py's folder")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -207,9 +213,10 @@ def main(argv=None) -> int:
         f"Command: `python -m benchmarks.bench_throughput {' '.join(argv or sys.argv[1:])}`",
         "",
         f"N = {args.n} bucket samples (default box, noise {args.noise}), {args.steps} control "
-        f"steps, RK4 x 2 (each kernel's default), median of {args.repeats} calls after compile "
-        f"per process, {args.rounds} interleaved round(s); one host device, XLA small-while-"
-        f"loop option. Baseline revision: {args.baseline_rev or '-'}; yardstick: "
+        f"steps, RK4 x {args.substeps} substeps (yardstick: its own RK4 x 2), median of "
+        f"{args.repeats} calls after compile per process, {args.rounds} interleaved "
+        "round(s); one host device, XLA small-while-loop option."
+        f" Baseline revision: {args.baseline_rev or '-'}; yardstick: "
         f"{'yes' if yardstick else 'not found'}. A ratio above 1: run_sweep is faster.",
         "",
         markdown_table(header, rows),
