@@ -144,10 +144,10 @@ def simulate_rk4(
         if noise_key is None:
             n1 = n2 = jnp.zeros((), dtype)
         else:
-            # The same counter-based stream as jaxhydro's sensor: normal(fold_in(key, k)),
-            # drawn in float32 and cast, inside the loop.
-            z = jax.random.normal(jax.random.fold_in(noise_key, k), (2,), jnp.float32)
-            noise = z.astype(dtype) * p.pressure_noise_std
+            # The same counter-based stream as jaxhydro's sensor (the noise generator is
+            # shared so that both loops see the same noise; the loop is what is compared).
+            z = jnp.stack(jh.blocks.pressure_noise(noise_key, k, dtype))
+            noise = z * p.pressure_noise_std
             n1, n2 = noise[0], noise[1]
         t = k.astype(dtype) * period
         yd, yd1, yd2, yd3 = reference(t)

@@ -6,10 +6,12 @@ chamber pressure with additive Gaussian noise of rms ``plant.pressure_noise_std`
 uncertain plant quantity, so each sampled plant has its own noise level).
 
 **Noise at the cost of its use.** The noise of sample ``k`` is drawn inside the loop from a
-counter-based generator, ``normal(fold_in(key, k), (2,))`` (threefry): nothing is stored per
-step, memory is independent of the horizon, and a run's noise depends only on its key and the
-step index, so the same seed gives the same noise whatever the chunking or device count of a
-sweep, and float32 and float64 runs draw the same numbers. With no key (or ``key=None`` in :func:`~jaxhydro.simulate`) no noise is drawn at all.
+counter-based generator (one Threefry block of the run's key and the counter ``k``,
+:func:`pressure_noise`): nothing is stored per step, memory is independent of the horizon,
+and a run's noise depends only on its key and the step index, so the same seed gives the
+same noise whatever the chunking or device count of a sweep, and float32 and float64 runs
+draw the same numbers. With no key (``noise_key=None`` in :func:`~jaxhydro.simulate`) no
+noise is drawn at all.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.extend.random import threefry_2x32
 from jaxtyping import ArrayLike, PRNGKeyArray
 
 
@@ -42,11 +46,30 @@ class AbstractSensor(eqx.Module):
 def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
     """Two independent standard normals for sample ``step`` of the run keyed by ``key``.
 
-    Drawn in float32 whatever ``dtype`` (then cast), so float32 and float64 runs of the same
-    scenario see the same noise.
+    One Threefry-2x32 block (JAX's own counter-based generator, ``jax.extend.random``) of the
+    key and the counter ``(step, 0)`` gives two 32-bit words; each becomes a uniform in
+    (-1, 1) from its top 23 bits and a normal by ``sqrt(2) erfinv(u)``, the transform of
+    ``jax.random.normal``. Distinct steps are distinct counters, so the draws are independent
+    across steps and channels (tested: mean, variance, lag-1 autocorrelation, cross
+    correlation, Kolmogorov-Smirnov against the normal CDF); the tails are cut at
+    ``sqrt(2) erfinv(1 - 2^-23) = 5.3`` standard deviations (probability 1e-7). Computed in
+    float32 whatever ``dtype`` (then cast), so float32 and float64 runs of the same scenario
+    see the same noise. One block per step costs half of ``normal(fold_in(key, step))``
+    (which hashes twice). Keys of another PRNG implementation fall back to the latter.
     """
-    z = jax.random.normal(jax.random.fold_in(key, step), (2,), jnp.float32).astype(dtype)
-    return z[0], z[1]
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if "threefry" not in str(jax.random.key_impl(key)):
+            z = jax.random.normal(jax.random.fold_in(key, step), (2,), jnp.float32)
+            return z[0].astype(dtype), z[1].astype(dtype)
+        key = jax.random.key_data(key)
+    count = jnp.stack([jnp.asarray(step).astype(jnp.uint32), jnp.zeros((), jnp.uint32)])
+    bits = threefry_2x32(key, count)
+    # 23 random mantissa bits -> [1, 2) -> uniform in (-1, 1) (odd multiples of 2^-23).
+    mantissa = (bits >> jnp.uint32(9)) | jnp.uint32(0x3F800000)
+    u = jax.lax.bitcast_convert_type(mantissa, jnp.float32)  # [1, 2)
+    u = 2.0 * u - 3.0 + jnp.float32(2.0**-23)  # (-1, 1), symmetric
+    z = jnp.float32(np.sqrt(2.0)) * jax.lax.erf_inv(u)
+    return z[0].astype(dtype), z[1].astype(dtype)
 
 
 class PressureNoiseSensor(AbstractSensor):

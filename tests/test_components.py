@@ -302,6 +302,14 @@ def test_noise_statistics():
         lag1 = np.corrcoef(z[:-1, c], z[1:, c])[0, 1]
         assert abs(lag1) < 4 / np.sqrt(n)
     assert abs(np.corrcoef(z[:, 0], z[:, 1])[0, 1]) < 4 / np.sqrt(n)
+    # The distribution itself: Kolmogorov-Smirnov against the standard normal CDF.
+    from scipy import stats
+
+    for c in range(2):
+        assert stats.kstest(z[:, c], "norm").pvalue > 1e-3
+    # Another key gives other numbers.
+    other = jnp.stack(jh.blocks.pressure_noise(jax.random.key(12), 0, jnp.float64))
+    assert not np.allclose(np.asarray(other), z[0])
     # The same draws in float32 (cast), so float32 and float64 sweeps see the same noise.
     z32 = jax.vmap(lambda k: jnp.stack(jh.blocks.pressure_noise(key, k, jnp.float32)))(steps[:50])
     np.testing.assert_array_equal(np.asarray(z32, np.float64), z[:50])
