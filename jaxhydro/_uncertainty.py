@@ -285,7 +285,7 @@ def _from_toml(data: dict, where: str) -> UncertaintyModel:
 
 
 def default_uncertainty(axis: str = "bucket") -> UncertaintyModel:
-    """The default uncertainty box of an axis (``axis-parameters.md``, "Uncertainty ranges").
+    """The default uncertainty box of an axis (``docs/parameters.md``, "Uncertainty ranges").
 
     Shipped as ``jaxhydro/data/uncertainty_default.toml`` (the ranges are relative, so they
     are the same for every axis).

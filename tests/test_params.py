@@ -1,6 +1,6 @@
 """Parameter loading and validation: shipped axes, bad TOML files, bad gains and options.
 
-Expected values come from the design document (axis-parameters.md: bore/rod diameters,
+Expected values come from the design document (docs/parameters.md: bore/rod diameters,
 strokes, masses, natural frequencies), not from the shipped TOML files themselves.
 """
 
@@ -16,7 +16,7 @@ import tomllib
 
 import jaxhydro as jh
 
-# axis-parameters.md, "Per axis (nominal)": bore, rod [m], stroke [m], mass [kg],
+# docs/parameters.md, "Per axis (nominal)": bore, rod [m], stroke [m], mass [kg],
 # load [N], rated flow [L/min at 35 bar per land], natural frequency at mid-stroke [Hz].
 DOC = {
     "boom": (0.055, 0.030, 0.40, 3000.0, 5000.0, 20.0, 11.7),

@@ -1,7 +1,7 @@
 """Open-loop plant: valve, friction, volumes, and whole trajectories against scipy.
 
 References are independent: ``_reference_model`` re-implements the equations of
-model-notes.md in NumPy and scipy integrates them with Radau at rtol 1e-10; the steady state
+docs/model.md in NumPy and scipy integrates them with Radau at rtol 1e-10; the steady state
 under a constant valve opening is solved as an algebraic flow/force balance with brentq.
 """
 
@@ -25,7 +25,7 @@ REL = 1e-3  # issue 2: open-loop positions and pressures within 0.1 % of the ref
 
 
 def _plant(**changes):
-    """Bucket axis with Stribeck friction on (ratio 1.3 as in axis-parameters.md)."""
+    """Bucket axis with Stribeck friction on (ratio 1.3 as in docs/parameters.md)."""
     plant = jh.load_axis("bucket")
     changes = {"stribeck_ratio": 1.3, **changes}
     names = tuple(changes)

@@ -13,7 +13,7 @@ import jaxhydro as jh
 NOMINAL = jh.load_axis("bucket")
 N = 4000
 
-# The ranges of shared/design/axis-parameters.md ("Uncertainty ranges"), written out here
+# The ranges of docs/parameters.md ("Uncertainty ranges"), written out here
 # independently of the shipped TOML: (mode, lo, hi) of the draw.
 DOC_RANGES = {
     "valve_flow_gain": ("relative", 0.6, 1.4),  # C_gain +-40 %
