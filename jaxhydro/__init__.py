@@ -81,7 +81,9 @@ from ._options import SimulationOptions as SimulationOptions
 from ._params import AXES as AXES
 from ._params import PLANT_FIELD_INFO as PLANT_FIELD_INFO
 from ._params import PLANT_FIELDS as PLANT_FIELDS
+from ._params import PLAUSIBLE as PLAUSIBLE
 from ._params import PlantParams as PlantParams
+from ._params import PlausibilityWarning as PlausibilityWarning
 from ._params import axis_provenance as axis_provenance
 from ._params import hydraulic_natural_frequency as hydraulic_natural_frequency
 from ._params import load_axis as load_axis
@@ -120,6 +122,10 @@ from ._uncertainty import load_uncertainty as load_uncertainty
 from ._uncertainty import nominal_scenario as nominal_scenario
 from ._uncertainty import sample_scenarios as sample_scenarios
 from ._uncertainty import uncertainty_from_dict as uncertainty_from_dict
+from ._worst_case import WorstCaseResult as WorstCaseResult
+from ._worst_case import box_from_scenarios as box_from_scenarios
+from ._worst_case import scenarios_from_box as scenarios_from_box
+from ._worst_case import worst_case as worst_case
 
 try:
     __version__ = version("jaxhydro")

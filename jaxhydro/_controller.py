@@ -6,13 +6,15 @@ position and chamber pressures; the true plant is in :class:`~jaxhydro.PlantPara
 
 from __future__ import annotations
 
-import json
+import numbers
 from pathlib import Path
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import ArrayLike
 
+from ._io import read_json
 from ._params import NOMINAL_FIELDS, PlantParams, chamber_volumes, hydraulic_force
 from ._valve import regularised_sqrt
 
@@ -43,10 +45,12 @@ def gains_from_dict(values: dict) -> Gains:
         raise ValueError(f"gains: unknown field(s) {', '.join(unknown)}")
     out = {}
     for k in GAIN_NAMES:
-        try:
-            out[k] = float(values[k])
-        except (TypeError, ValueError):
-            raise ValueError(f"gains: field {k!r} is not a number: {values[k]!r}") from None
+        v = values[k]
+        # Strict: booleans and strings are not numbers (float("1e3") and float(True) would
+        # silently accept them).
+        if isinstance(v, (bool, np.bool_, str)) or not isinstance(v, numbers.Real):
+            raise ValueError(f"gains: field {k!r} is not a number: {v!r}")
+        out[k] = float(v)
         if not (jnp.isfinite(out[k]) and out[k] > 0) and k != "L1":
             raise ValueError(f"gains: field {k!r} must be finite and > 0, got {values[k]!r}")
         if not jnp.isfinite(out[k]):
@@ -60,14 +64,7 @@ def load_gains(path) -> Gains:
     Raises ``ValueError`` starting with the path for a missing, unreadable or malformed file.
     """
     path = Path(path)
-    try:
-        values = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: cannot read: {err}") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON: {err}") from None
+    values = read_json(path, "gains file")
     if not isinstance(values, dict):
         raise ValueError(f"{path}: expected a JSON object {{name: value}}")
     try:

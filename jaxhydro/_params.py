@@ -7,6 +7,8 @@ All values are SI: m, m^2, m^3, kg, N, Pa, s, V. Shipped axis files live in
 from __future__ import annotations
 
 import dataclasses
+import numbers
+import warnings
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -18,6 +20,40 @@ import tomllib
 from jaxtyping import ArrayLike
 
 AXES = ("boom", "stick", "bucket")
+
+
+# Documented physical ranges of each field (hydraulic axes from a 0.1 t robot to a 100 t
+# excavator, generously): a value outside gets a warning when a file or dict is loaded.
+PLAUSIBLE = {
+    "area_cap": (1e-05, 1.0),
+    "area_rod": (1e-05, 1.0),
+    "stroke": (0.01, 10.0),
+    "dead_volume_cap": (1e-07, 1.0),
+    "dead_volume_rod": (1e-07, 1.0),
+    "mass": (1.0, 1000000.0),
+    "external_load": (-10000000.0, 10000000.0),
+    "viscous_friction": (0.0, 10000000.0),
+    "coulomb_friction": (0.0, 1000000.0),
+    "stribeck_ratio": (1.0, 5.0),
+    "stribeck_velocity": (0.0001, 1.0),
+    "friction_smoothing_velocity": (1e-05, 0.1),
+    "valve_flow_gain": (1e-11, 1e-06),
+    "supply_pressure": (100000.0, 100000000.0),
+    "tank_pressure": (0.0, 10000000.0),
+    "relief_pressure": (100000.0, 100000000.0),
+    "bulk_modulus": (10000000.0, 10000000000.0),
+    "leakage": (0.0, 1e-09),
+    "max_voltage": (0.1, 100.0),
+    "spool_time_constant": (0.0, 1.0),
+    "transition_pressure": (100.0, 10000000.0),
+    "end_stop_stiffness": (10000.0, 1000000000000.0),
+    "end_stop_damping": (0.0, 1000000000.0),
+    "pressure_noise_std": (0.0, 10000000.0),
+}
+
+
+class PlausibilityWarning(UserWarning):
+    """A plant value outside the documented physical range of its field."""
 
 
 def _param(unit: str, sign: str, *, uncertain: bool = False, nominal: bool = False, doc: str):
@@ -156,8 +192,25 @@ def check_plant_values(values: dict[str, Any], where: str = "plant parameters") 
 
 
 def plant_from_dict(values: dict[str, Any], where: str = "plant parameters") -> PlantParams:
-    """Build validated :class:`PlantParams` from a ``{field: value}`` mapping."""
+    """Build validated :class:`PlantParams` from a ``{field: value}`` mapping of scalars.
+
+    Strict types: each value must be a real number (booleans, strings and lists are
+    rejected with a ``ValueError`` naming the field). A value outside the documented physical
+    range of its field (:data:`PLAUSIBLE`) gives a :class:`PlausibilityWarning`.
+    """
+    for k, v in values.items():
+        if isinstance(v, (bool, np.bool_, str)) or not isinstance(v, numbers.Real):
+            raise ValueError(f"{where}: field {k!r} must be a number, got {v!r}")
     check_plant_values(values, where)
+    for k in PLANT_FIELDS:
+        lo, hi = PLAUSIBLE[k]
+        if not lo <= float(values[k]) <= hi:
+            warnings.warn(
+                f"{where}: field {k!r} = {values[k]!r} [{UNITS[k]}] is outside its documented "
+                f"physical range [{lo:g}, {hi:g}]; check the unit and the value",
+                PlausibilityWarning,
+                stacklevel=2,
+            )
     return PlantParams(**{k: float(values[k]) for k in PLANT_FIELDS})
 
 
@@ -166,6 +219,12 @@ def read_axis_file(path: str | Path) -> tuple[PlantParams, dict[str, dict[str, s
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: axis file not found") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a directory, expected an axis TOML file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: cannot read axis file: {err}") from None
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"{path}: not valid TOML: {err}") from None
     return _from_toml(data, str(path))

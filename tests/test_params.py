@@ -6,6 +6,7 @@ strokes, masses, natural frequencies), not from the shipped TOML files themselve
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from importlib import resources
@@ -278,3 +279,64 @@ def test_simulation_options_defaults_are_valid():
     opt = jh.SimulationOptions()
     assert opt.num_steps == 10_000  # 20 s at T = 2 ms (paper Section V)
     assert jh.SimulationOptions(duration=0.5, metric_start=0.2).num_steps == 250
+
+
+# -- strict types, plausibility, metadata (each field declared once) ----------------------
+
+
+def _nominal_dict():
+    plant = jh.load_axis("bucket")
+    return {k: float(getattr(plant, k)) for k in jh.PLANT_FIELDS}
+
+
+@pytest.mark.parametrize("bad", ["120", True, [1.0, 2.0], None])
+def test_plant_values_must_be_numbers(bad):
+    values = _nominal_dict()
+    values["mass"] = bad
+    with pytest.raises(ValueError, match="'mass'"):
+        jh.plant_from_dict(values)
+
+
+@pytest.mark.parametrize(
+    ("field", "factor"), [("stroke", 1e6 / 0.3), ("bulk_modulus", 1e21), ("valve_flow_gain", 1e3)]
+)
+def test_implausible_magnitudes_warn(field, factor):
+    values = _nominal_dict()
+    values[field] *= factor
+    with pytest.warns(jh.PlausibilityWarning, match=field):
+        jh.plant_from_dict(values)
+
+
+def test_missing_or_directory_axis_file_is_a_value_error(tmp_path):
+    with pytest.raises(ValueError, match="not found"):
+        jh.read_axis_file(tmp_path / "none.toml")
+    with pytest.raises(ValueError, match="directory"):
+        jh.read_axis_file(tmp_path)
+
+
+def test_field_metadata_drives_the_nominal_model_and_the_box():
+    info = jh.PLANT_FIELD_INFO
+    assert tuple(info) == jh.PLANT_FIELDS
+    for name, meta in info.items():
+        assert (
+            meta["unit"]
+            and meta["doc"]
+            and meta["sign"] in ("positive", "non_negative", "any", "at_least_one")
+        ), name
+        assert name in jh.PLAUSIBLE
+    nominal = [k for k, m in info.items() if m["nominal"]]
+    model = jh.NominalModel.from_plant(jh.load_axis("boom"), c_gain_scale=0.5)
+    fields = [f.name for f in dataclasses.fields(model)]
+    assert fields == [*nominal, "c_gain"]
+    assert float(model.c_gain) == pytest.approx(0.5 * float(jh.load_axis("boom").c_gain))
+    uncertain = {k for k, m in info.items() if m["uncertain"]}
+    assert set(jh.UNCERTAIN_QUANTITIES) == uncertain | {
+        "initial_pressure_cap",
+        "initial_pressure_rod",
+    }
+    # Every positive field rejects 0 with the field named (validation reads the metadata).
+    for name in (k for k, m in info.items() if m["sign"] == "positive"):
+        values = _nominal_dict()
+        values[name] = 0.0
+        with pytest.raises(ValueError, match=repr(name)):
+            jh.plant_from_dict(values)

@@ -32,3 +32,22 @@ def test_readme_commands_match_ci():
     test_cmd = re.search(r'pip install -e "\.\[test\]" && (.+)', text).group(1).strip()
     assert test_cmd in ci, f"CI does not run the README's test command {test_cmd!r}"
     assert "python -m tuning.optimize --axis bucket" in text.splitlines()[3]
+
+
+def test_readme_extension_example_runs(capsys):
+    blocks = _python_blocks()
+    assert len(blocks) >= 2, "README has no extension example"
+    namespace: dict = {}
+    exec(compile(blocks[1], "README.md", "exec"), namespace)
+    out = capsys.readouterr().out
+    assert "sliding mode ok" in out and "proportional ok" in out, out
+    runs = namespace["runs"]
+    paper = float(runs["sliding mode"].metrics.rms_position_error_m)
+    mine = float(runs["proportional"].metrics.rms_position_error_m)
+    # A ramp at 0.02 m/s with a P loop of ~6 rad/s lags by millimetres; eq. 20-21 does not.
+    assert paper < 1e-4 < mine < 1e-2
+    # The spring load is in the force balance: at the end the piston pushes ~2e4 N/m * y.
+    peak = float(runs["proportional"].extra_metrics["peak_pressure_Pa"])
+    assert 0 < peak <= float(namespace["plant"].relief_pressure)
+    sweep = namespace["sweep"]
+    assert sweep.extra_metrics["peak_pressure_Pa"].shape == (64,)
