@@ -1,0 +1,48 @@
+"""Smoke tests of the throughput and GPU benchmark scripts (``--quick``): they run end to end
+on a CPU and write their tables. Measurements themselves are not tests."""
+
+import re
+
+from benchmarks import bench_gpu, bench_throughput
+
+
+def _rows(text):
+    return [
+        [c.strip() for c in line.strip("|").split("|")]
+        for line in text.splitlines()
+        if line.startswith("|") and not line.startswith("|---")
+    ][1:]
+
+
+def test_bench_gpu_quick_runs_on_cpu(tmp_path):
+    out = tmp_path / "gpu.md"
+    assert bench_gpu.main(["--quick", "--dtypes", "float32", "--out", str(out)]) == 0
+    rows = _rows(out.read_text())
+    assert [r[3] for r in rows] == ["64", "256"]
+    for r in rows:
+        assert r[0] == "cpu" and r[2] == "float32"
+        assert float(r[6]) > 0 and float(r[8]) == 1.0  # throughput; every nominal-box run ok
+
+
+def test_bench_throughput_quick_against_the_yardstick(tmp_path):
+    out = tmp_path / "tp.md"
+    code = bench_throughput.main(["--quick", "--dtypes", "float64", "--out", str(out)])
+    assert code == 0
+    text = out.read_text()
+    rows = _rows(text)
+    assert rows[0][0] == "run_sweep" and rows[0][3] == "1.000"
+    if "yardstick: yes" in text:  # the yardstick lives outside the repository
+        assert rows[-1][0] == "yardstick" and float(rows[-1][2]) > 0
+    assert re.search(r"RK4 x default substeps", text)
+
+
+def test_bench_scripts_reject_bad_arguments(tmp_path):
+    assert (
+        bench_throughput.main(["--quick", "--dtypes", "float16", "--out", str(tmp_path / "a")]) == 2
+    )
+    try:
+        bench_gpu.main(["--sizes", "a,b", "--out", str(tmp_path / "b")])
+    except SystemExit as err:
+        assert err.code == 2
+    else:  # pragma: no cover
+        raise AssertionError("bad --sizes accepted")
