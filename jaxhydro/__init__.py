@@ -45,6 +45,16 @@ from ._design import design_gains as design_gains
 from ._design import design_pid as design_pid
 from ._design import design_report as design_report
 from ._design import sliding_gain_bound as sliding_gain_bound
+from ._estimation import ESTIMABLE as ESTIMABLE
+from ._estimation import EstimationResult as EstimationResult
+from ._estimation import SensorNoise as SensorNoise
+from ._estimation import estimate_parameters as estimate_parameters
+from ._estimation import excitation_signal as excitation_signal
+from ._estimation import fitted_axis_text as fitted_axis_text
+from ._estimation import residual_function as residual_function
+from ._estimation import simulate_log as simulate_log
+from ._estimation import uncertainty_from_estimate as uncertainty_from_estimate
+from ._estimation import uncertainty_toml_text as uncertainty_toml_text
 from ._loads import AbstractLoad as AbstractLoad
 from ._loads import ConstantLoad as ConstantLoad
 from ._loads import LoadProfile as LoadProfile
@@ -54,6 +64,11 @@ from ._loads import SoilParams as SoilParams
 from ._loads import StepLoad as StepLoad
 from ._loads import SumLoad as SumLoad
 from ._loads import load_soil as load_soil
+from ._loads import soil_names as soil_names
+from ._logs import Log as Log
+from ._logs import read_log_csv as read_log_csv
+from ._logs import validate_log as validate_log
+from ._logs import write_log_csv as write_log_csv
 from ._losses import COST_TERMS as COST_TERMS
 from ._losses import LossConfig as LossConfig
 from ._losses import LossInfo as LossInfo
@@ -105,6 +120,7 @@ from ._sweep import run_sweep as run_sweep
 from ._sweep import simulate_scenario as simulate_scenario
 from ._sweep import simulate_scenarios as simulate_scenarios
 from ._sweep import summarize as summarize
+from ._tasks import Sampled as Sampled
 from ._tasks import Task as Task
 from ._tasks import TaskDistribution as TaskDistribution
 from ._tasks import default_task_distribution as default_task_distribution

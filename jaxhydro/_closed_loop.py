@@ -29,11 +29,6 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, PRNGKeyArray
 
-try:  # the references module (issue 12); the old single-reference module until it lands
-    from ._references import AbstractReference
-except ImportError:  # pragma: no cover
-    AbstractReference = eqx.Module
-
 from ._control import ControllerInput, ControlSystem, as_control_system
 from ._controller import Gains, NominalModel
 from ._integrate import PeriodArgs, integrate_period
@@ -42,7 +37,7 @@ from ._metrics import AbstractMetric, Metrics, StepSample, accumulate, finalize,
 from ._options import SimulationOptions
 from ._params import PlantParams
 from ._plant import PlantState, clip_pressures, hydraulic_force, initial_plant_state
-from ._references import paper_reference
+from ._references import AbstractReference, check_reference, paper_reference
 from ._sensors import AbstractSensor, PressureNoiseSensor
 from ._valve import spool_position
 
@@ -125,6 +120,11 @@ def _is_inexact(x) -> bool:
     if isinstance(x, (bool, int, str)) or x is None:
         return False
     return isinstance(x, float) or jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+
+
+def _all_concrete(*trees) -> bool:
+    leaves = [x for x in jax.tree.leaves(trees) if eqx.is_array(x)]
+    return not any(isinstance(x, jax.core.Tracer) for x in leaves)
 
 
 def _inexact_leaves(tree):
@@ -220,6 +220,10 @@ def simulate(
         load = NoLoad()
     if sensor is None:
         sensor = PressureNoiseSensor()
+    if _all_concrete(reference, plant.stroke):
+        # Eager calls check the reference up front (a clear error, not a run at an end stop);
+        # under jit the values are traced and the run's status reports what happens.
+        check_reference(reference, plant.stroke, options.duration, options.control_period)
     metrics = tuple(metrics)
     _metric_names(metrics)
     control = as_control_system(gains)

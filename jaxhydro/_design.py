@@ -45,7 +45,7 @@ from ._controller import Gains, NominalModel, force_drift
 from ._observer import observer_spectral_radius
 from ._params import PlantParams, hydraulic_natural_frequency, hydraulic_stiffness
 from ._plant import null_pressures
-from ._reference import paper_reference
+from ._references import paper_reference
 
 
 class SlidingConditionBox(eqx.Module):

@@ -55,6 +55,7 @@ from ._control import ControlSystem
 from ._controller import Gains, NominalModel
 from ._metrics import METRIC_NAMES, AbstractMetric, Metrics
 from ._options import SimulationOptions
+from ._references import check_reference
 from ._sensors import AbstractSensor
 from ._uncertainty import Scenarios
 
@@ -303,7 +304,8 @@ def run_sweep(
     - ``chunk_size``: samples per device per compiled call (a call takes
       ``chunk_size x devices`` samples when ``sharded``); default :func:`auto_chunk_size`.
     - ``sharded``: split each chunk over all ``jax.devices()`` (module docstring).
-    - ``progress``: show a tqdm progress bar over the chunks.
+    - ``progress``: report progress over the chunks on stderr (a compiling phase, then a
+      tqdm bar on a terminal or periodic plain lines in a log; :class:`jaxhydro._cli.Progress`).
 
     The float dtype is that of the sampled plants; gains and model are cast to it. Returns
     per-sample metrics and status as NumPy arrays; nothing is averaged here.
@@ -313,6 +315,13 @@ def run_sweep(
     model = nominal_model(scenarios, model)
     gains = _cast(gains, dtype)
     gains_axis = _gains_axis(gains, n)
+    if scenarios.task is not None:  # before any work: a clear error naming the sample
+        check_reference(
+            scenarios.task.reference,
+            scenarios.plant.stroke,
+            options.duration,
+            options.control_period,
+        )
     devices = len(jax.devices()) if sharded else 1
     if chunk_size is None:
         chunk_size = auto_chunk_size(n, options, np.dtype(dtype).itemsize, devices)
@@ -352,9 +361,10 @@ def run_sweep(
     starts = range(0, n, chunk_size)
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from ._cli import Progress
 
-        bar = tqdm(total=n, unit="sample", desc="sweep")
+        # A "compiling" phase first: the rate and ETA start after the first compiled call.
+        bar = Progress(n, "sweep", "sample")
     metric_parts, status_parts, extra_parts = [], [], []
 
     def collect(pending):
@@ -388,6 +398,8 @@ def run_sweep(
             # Dispatch this chunk (asynchronous), then fetch the previous one: at most two
             # chunks in flight, and the host work overlaps the computation.
             current = (fn(*args), stop - start)
+            if bar is not None:
+                bar.compiled()  # jit compiles synchronously at the first call
             if pending is not None:
                 collect(pending)
             pending = current

@@ -431,3 +431,12 @@ def test_scenarios_with_one_task_broadcast_match_simulate():
         np.testing.assert_allclose(
             sweep.metrics.rms_position_error_m[i], r.metrics.rms_position_error_m, rtol=1e-12
         )
+
+
+def test_reference_leaving_the_stroke_is_a_clear_error():
+    too_far = HoldReference(0.1, 0.5, 1.0)  # to 0.6 m on a 0.3 m stroke
+    with pytest.raises(ValueError, match="leaves the stroke"):
+        jh.simulate(PLANT, GAINS, options=SHORT, reference=too_far)
+    scen = jh.sample_scenarios(jax.random.key(1), PLANT, 2).with_task(jh.Task(too_far))
+    with pytest.raises(ValueError, match="leaves the stroke"):
+        jh.run_sweep(scen, GAINS, options=SHORT)
