@@ -46,3 +46,13 @@ def test_bench_scripts_reject_bad_arguments(tmp_path):
         assert err.code == 2
     else:  # pragma: no cover
         raise AssertionError("bad --sizes accepted")
+
+
+def test_bench_chunks_quick(tmp_path):
+    from benchmarks import bench_chunks
+
+    out = tmp_path / "chunks.md"
+    assert bench_chunks.main(["--quick", "--dtypes", "float64", "--out", str(out)]) == 0
+    rows = _rows(out.read_text())
+    assert [r[1] for r in rows] == ["4", "16"] and all(float(r[3]) > 0 for r in rows)
+    assert "Best: float64 chunk" in out.read_text()
