@@ -221,9 +221,11 @@ def simulate(
     if sensor is None:
         sensor = PressureNoiseSensor()
     if _all_concrete(reference, plant.stroke):
-        # Eager calls check the reference up front (a clear error, not a run at an end stop);
-        # under jit the values are traced and the run's status reports what happens.
-        check_reference(reference, plant.stroke, options.duration, options.control_period)
+        # A concrete reference (also one closed over by a jitted function) is checked up
+        # front: a clear error, not a run against an end stop. Traced ones (batched tasks
+        # inside vmap) are checked by run_sweep / sample_tasks, and the status reports runs.
+        with jax.ensure_compile_time_eval():
+            check_reference(reference, plant.stroke, options.duration, options.control_period)
     metrics = tuple(metrics)
     _metric_names(metrics)
     control = as_control_system(gains)
