@@ -98,6 +98,60 @@ class Trajectory(eqx.Module):
     reference: ArrayLike  # y_d [m]
     load: ArrayLike  # task load F(t_k, y, v) [N] (on top of plant.external_load)
 
+    # SI unit of each field (the CSV header of :meth:`to_csv`: ``t [s]``, ``position [m]``, ...).
+    UNITS = {
+        "t": "s",
+        "position": "m",
+        "velocity": "m/s",
+        "p_cap": "Pa",
+        "p_rod": "Pa",
+        "position_hat": "m",
+        "velocity_hat": "m/s",
+        "friction_hat": "N",
+        "u": "V",
+        "u_unsaturated": "V",
+        "force": "N",
+        "force_desired": "N",
+        "force_desired_rate": "N/s",
+        "reference": "m",
+        "load": "N",
+    }
+
+    def to_dict(self) -> dict:
+        """``{field: numpy array}`` in SI units (:attr:`UNITS`), in field order."""
+        import dataclasses
+
+        import numpy as np
+
+        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def to_csv(self, path) -> None:
+        """Write one run as CSV, one row per control instant, header with units
+        (``t [s],position [m],...``), written atomically (mode 0644). No pandas needed;
+        ``jaxhydro.RecordedReference``'s CSV reader reads the ``t [s]`` and ``position [m]``
+        columns back. ``ValueError`` for a batched trajectory (index one run first:
+        ``jax.tree.map(lambda x: x[i], traj)``)."""
+        import io
+
+        import numpy as np
+
+        from ._io import atomic_write_text
+
+        data = self.to_dict()
+        t = data["t"]
+        if t.ndim != 1:
+            raise ValueError(
+                f"to_csv: one run expected (t of shape [T]), got t of shape {t.shape}; index a "
+                "batched trajectory first"
+            )
+        columns = np.column_stack(
+            [np.broadcast_to(v, t.shape).astype(float) for v in data.values()]
+        )
+        buf = io.StringIO()
+        buf.write(",".join(f"{k} [{self.UNITS[k]}]" for k in data) + "\n")
+        np.savetxt(buf, columns, delimiter=",", fmt="%.17g")
+        atomic_write_text(path, buf.getvalue())
+
 
 class SimulationResult(eqx.Module):
     """Output of :func:`simulate`."""
@@ -135,16 +189,14 @@ def initial_loop_state(
     plant: PlantParams,
     model: NominalModel,
     reference,
+    control: ControlSystem,
     initial_pressures=None,
-    control: ControlSystem | None = None,
     dtype=None,
 ) -> LoopState:
     """Plant at rest at y_d(0); observer and controller in their initial states."""
     y0 = reference(0.0)[0] + jnp.zeros_like(jnp.asarray(plant.stroke))
     plant_state = initial_plant_state(plant, y0, initial_pressures)
     zero = jnp.zeros_like(y0)
-    if control is None:
-        control = as_control_system(Gains(*([1.0] * 8)))
     dtype = jnp.result_type(y0) if dtype is None else dtype
     observer = control.observer.init(y0, model)
     controller = control.controller.init(model, dtype)
@@ -232,7 +284,7 @@ def simulate(
     period = options.control_period
     n = options.num_steps
     dtype = jnp.result_type(plant.area_cap, *_inexact_leaves(control), float)
-    state0 = initial_loop_state(plant, model, reference, initial_pressures, control, dtype)
+    state0 = initial_loop_state(plant, model, reference, control, initial_pressures, dtype)
     state0 = jax.tree.map(lambda x: jnp.asarray(x, dtype), state0)
     final_start = options.duration * 0.9
     stroke = plant.stroke
