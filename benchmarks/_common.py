@@ -20,6 +20,57 @@ from jaxhydro._io import atomic_write_text as write_atomic  # noqa: F401 (re-exp
 
 REPO = Path(__file__).resolve().parents[1]
 RESULT_MARK = "@@BENCH-RESULT@@ "
+# Where a benchmark writes its table by default: a run output, never a tracked file (the
+# tables in benchmarks/results/ are updated only when --out names them).
+OUT_DIR = Path("runs") / "bench"
+
+
+def default_out(name: str) -> Path:
+    """``runs/bench/<name>.md`` (relative to the working directory)."""
+    return OUT_DIR / f"{name}.md"
+
+
+def check_out_file(parser, path: Path) -> Path:
+    """Refuse (``parser.error``: one line, exit 2) an ``--out`` that can not be written,
+    before any measurement: a directory, or a place whose nearest existing folder is not
+    writable."""
+    path = Path(path)
+    if path.is_dir():
+        parser.error(f"--out: {path} is a directory; name the markdown file to write")
+    existing = path.parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        parser.error(f"--out: {path}: {existing} is not a directory")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        parser.error(f"--out: {path}: {existing} is not writable")
+    if path.exists() and not os.access(path, os.W_OK):
+        parser.error(f"--out: {path} is not writable")
+    return path
+
+
+def int_list(parser, name: str, text: str, minimum: int = 1) -> list[int]:
+    """``"1,64,1e3"`` -> ``[1, 64, 1000]``; ``parser.error`` naming ``name`` otherwise."""
+    from jaxhydro._cli import count_arg
+
+    out = []
+    for part in text.split(","):
+        try:
+            value = count_arg(part.strip())
+        except Exception as err:  # argparse.ArgumentTypeError
+            parser.error(f"{name}: {err}")
+        if value < minimum:
+            parser.error(f"{name}: must be >= {minimum}, got {part!r}")
+        out.append(value)
+    return out
+
+
+def positive_float(parser, name: str, value: float | None) -> None:
+    """``parser.error`` unless ``value`` is ``None`` or a finite number > 0."""
+    import math
+
+    if value is not None and not (math.isfinite(value) and value > 0):
+        parser.error(f"{name}: must be a finite number > 0, got {value!r}")
 
 
 def run_workers(module: str, specs: list[dict], timeout: float) -> list[dict]:

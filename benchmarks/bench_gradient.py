@@ -19,7 +19,7 @@ alike) and after compilation:
 and reports the best time of each, its ratio to the loss, the compile time, and the temporary
 memory XLA allocates (``compiled.memory_analysis()``) at the horizon and at twice it, which
 shows whether memory grows with the number of control steps. Writes a markdown table to
-``--out`` (default ``results/bench_gradient.md``) and prints it.
+``--out`` (default ``runs/bench/gradient.md``) and prints it.
 """
 
 from __future__ import annotations
@@ -39,8 +39,12 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 import jaxhydro as jh  # noqa: E402
+from jaxhydro._cli import HelpFormatter, check_memory, sweep_memory_bytes  # noqa: E402
+from jaxhydro._io import atomic_write_text  # noqa: E402
 from tuning._gains import GainParametrisation  # noqa: E402
 from tuning._objective import Objective, cast_floats  # noqa: E402
+
+from ._common import check_out_file, default_out, int_list, positive_float  # noqa: E402
 
 MODES = ("reverse", "forward", "reverse_batch", "reverse_stored")
 
@@ -188,38 +192,76 @@ def table(rows, axis, horizon, repeats) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+DESCRIPTION = (
+    "Cost of one gradient of the robust tuning loss (reverse, forward and batch modes) against "
+    "one forward pass of the same batch, with compile times and XLA's temporary memory; "
+    "writes a markdown table and prints it."
+)
+
+
+def _parse(argv):
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.bench_gradient",
+        description=DESCRIPTION,
+        formatter_class=HelpFormatter,
+    )
     parser.add_argument("--axis", default="bucket", choices=jh.AXES)
     parser.add_argument("--batches", default="64", help="comma-separated batch sizes")
-    parser.add_argument("--horizon", type=float, default=4.0, help="simulated seconds")
+    parser.add_argument("--horizon", type=float, default=4.0, help="simulated time [s]")
     parser.add_argument("--dtypes", default="float32,float64")
     parser.add_argument("--modes", default=",".join(MODES))
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--out", default="results/bench_gradient.md")
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs of each mode")
+    parser.add_argument("--out", type=Path, default=default_out("gradient"))
     parser.add_argument("--no-memory", action="store_true", help="skip the 2x-horizon compile")
     parser.add_argument(
         "--no-cpu-config", action="store_true", help="XLA defaults (no jh.configure_cpu)"
     )
     args = parser.parse_args(argv)
+    args.modes = [m for m in args.modes.split(",") if m]
+    bad = [m for m in args.modes if m not in MODES]
+    if bad or not args.modes:
+        parser.error(f"--modes: unknown mode(s) {bad}; choose from {MODES}")
+    args.dtypes = [d for d in args.dtypes.split(",") if d]
+    for d in args.dtypes:
+        if d not in ("float32", "float64"):
+            parser.error(f"--dtypes: unknown dtype {d!r}; choose float32 or float64")
+    args.batches = int_list(parser, "--batches", args.batches)
+    positive_float(parser, "--horizon", args.horizon)
+    if args.repeats < 1:
+        parser.error(f"--repeats: must be >= 1, got {args.repeats}")
+    steps = int(round(args.horizon / 0.002))
+    try:
+        # The stored-residuals mode keeps every step of the batch (twice the horizon for the
+        # memory check): about a trajectory per sample.
+        check_memory(
+            sweep_memory_bytes(max(args.batches), 2 * steps, 8, trajectories=max(args.batches)),
+            f"--batches {max(args.batches)} x --horizon {args.horizon:g} s ({steps} steps)",
+        )
+    except ValueError as err:
+        parser.error(str(err))
+    check_out_file(parser, args.out)
+    return args
+
+
+def main(argv=None) -> int:
+    args = _parse(argv)
     if not args.no_cpu_config:
         # The CLI's XLA CPU options (scans as one kernel), set before JAX starts.
         jh.configure_cpu()
-    modes = [m for m in args.modes.split(",") if m]
-    bad = [m for m in modes if m not in MODES]
-    if bad:
-        parser.error(f"unknown mode(s) {bad}; choose from {MODES}")
-    dtypes = [d for d in args.dtypes.split(",") if d]
     rows = []
-    for batch in [int(b) for b in args.batches.split(",") if b]:
-        rows += run(args.axis, batch, args.horizon, dtypes, modes, args.repeats, not args.no_memory)
+    for batch in args.batches:
+        rows += run(
+            args.axis,
+            batch,
+            args.horizon,
+            args.dtypes,
+            args.modes,
+            args.repeats,
+            not args.no_memory,
+        )
     text = table(rows, args.axis, args.horizon, args.repeats)
     print(text)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(out)
+    atomic_write_text(args.out, text)
     return 0
 
 

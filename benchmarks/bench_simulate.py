@@ -1,4 +1,4 @@
-"""Single-trajectory benchmark (issue 2): ``python -m benchmarks.bench_simulate``.
+"""Single-trajectory benchmark: ``python -m benchmarks.bench_simulate``.
 
 One 20 s closed-loop run of the bucket axis with design-rule gains (``jax.jit(simulate)``,
 trajectory saved), in float32 and float64, with and without the XLA CPU options of
@@ -6,8 +6,9 @@ trajectory saved), in float32 and float64, with and without the XLA CPU options 
 when JAX starts): compile time and wall time after compile (median of ``--repeats``). Also
 ``jax.grad`` of the RMS tracking error with respect to all gains, the tuner's workload.
 
-Writes a markdown table to ``--out`` (default ``benchmarks/results/simulate.md``) and prints
-it; ``--quick`` runs a short smoke-test subset (float32, XLA options on, no gradient).
+Writes a markdown table to ``--out`` (default ``runs/bench/simulate.md``; the tracked table
+``benchmarks/results/simulate.md`` is updated only when ``--out`` names it) and prints it;
+``--quick`` runs a short smoke-test subset (float32, XLA options on, no gradient).
 """
 
 from __future__ import annotations
@@ -18,18 +19,29 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxhydro._cli import HelpFormatter, Progress, check_memory, sweep_memory_bytes
+
 from ._common import (
+    check_out_file,
+    default_out,
     emit,
     fmt,
     load_average,
     machine_info,
     markdown_table,
+    positive_float,
     run_workers,
     timed,
     write_atomic,
 )
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "simulate.md"
+DEFAULT_OUT = default_out("simulate")
+DESCRIPTION = (
+    "Single-trajectory benchmark: one closed-loop run of an axis with design-rule gains "
+    "(jax.jit(simulate)) in float32 and float64, with and without the XLA CPU options of "
+    "jaxhydro.configure_cpu, and jax.grad of the RMS error; compile and run times as a "
+    "markdown table. --quick runs a short smoke-test subset."
+)
 
 
 def _measure(spec: dict) -> dict:
@@ -95,13 +107,17 @@ def worker(specs: list[dict]) -> int:
 
 
 def _parse(argv):
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_simulate", description=__doc__)
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.bench_simulate",
+        description=DESCRIPTION,
+        formatter_class=HelpFormatter,
+    )
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="markdown table to write")
     ap.add_argument("--quick", action="store_true", help="short smoke-test subset")
     ap.add_argument("--dtypes", default=None, help="default float32,float64")
-    ap.add_argument("--duration", type=float, default=None, help="horizon [s] (default 20)")
-    ap.add_argument("--repeats", type=int, default=None, help="timed runs (10; grads 3)")
-    ap.add_argument("--axis", default="bucket")
+    ap.add_argument("--duration", type=float, default=None, help="horizon [s]; default 20")
+    ap.add_argument("--repeats", type=int, default=None, help="timed runs; default 10, grads 3")
+    ap.add_argument("--axis", default="bucket", choices=("boom", "stick", "bucket"))
     ap.add_argument(
         "--no-grad", action="store_true", help="skip the jax.grad rows (implied by --quick)"
     )
@@ -109,19 +125,37 @@ def _parse(argv):
     ap.add_argument(
         "--xla",
         default=None,
-        help="'on', 'off' or 'both' (default both; --quick: on)",
+        choices=("on", "off", "both"),
+        help="XLA CPU options; default both (--quick: on)",
     )
-    ap.add_argument("--timeout", type=float, default=3600.0)
+    ap.add_argument("--timeout", type=float, default=3600.0, help="per worker process [s]")
     ap.add_argument("--worker", type=str, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.worker is not None:
+        return args
     args.dtypes = (args.dtypes or ("float32" if args.quick else "float32,float64")).split(",")
+    for d in args.dtypes:
+        if d not in ("float32", "float64"):
+            ap.error(f"--dtypes: unknown dtype {d!r}; choose float32 or float64")
+    positive_float(ap, "--duration", args.duration)
+    positive_float(ap, "--timeout", args.timeout)
+    if args.repeats is not None and args.repeats < 1:
+        ap.error(f"--repeats: must be >= 1, got {args.repeats}")
     args.duration = args.duration or (0.2 if args.quick else 20.0)
     args.repeats = args.repeats or (2 if args.quick else 10)
     args.xla = args.xla or ("on" if args.quick else "both")
     # Compiling the gradient takes 15-30 s: too slow for a smoke test.
     args.no_grad = args.no_grad or (args.quick and not args.grad)
-    if args.xla not in ("on", "off", "both"):
-        ap.error(f"--xla: choose on, off or both, not {args.xla!r}")
+    steps = int(round(args.duration / 0.002))
+    try:
+        # One trajectory saved, and (for the gradient) one carry stored per step.
+        check_memory(
+            sweep_memory_bytes(1, steps, 8, trajectories=2),
+            f"--duration {args.duration:g} s ({steps} control steps)",
+        )
+    except ValueError as err:
+        ap.error(str(err))
+    check_out_file(ap, args.out)
     return args
 
 
@@ -132,8 +166,6 @@ def main(argv=None) -> int:
         import json
 
         return worker(json.loads(args.worker))
-    from tqdm.auto import tqdm
-
     info = machine_info()
     load_before = load_average()
     settings = {"on": [True], "off": [False], "both": [False, True]}[args.xla]
@@ -156,7 +188,10 @@ def main(argv=None) -> int:
                 )
         groups.append(group)
     results = []
-    with tqdm(total=sum(len(g) for g in groups), desc="bench_simulate", unit="config") as bar:
+    # Each configuration compiles in its own worker: no separate compiling phase here. A
+    # tqdm bar on a terminal, periodic plain lines in a log.
+    total = sum(len(g) for g in groups)
+    with Progress(total, "bench_simulate", "config", compiling=False, interval=30.0) as bar:
         for group in groups:
             results += run_workers("benchmarks.bench_simulate", group, args.timeout)
             bar.update(len(group))

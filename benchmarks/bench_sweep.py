@@ -1,4 +1,4 @@
-"""Sweep throughput benchmark (issue 3, part 5): ``python -m benchmarks.bench_sweep``.
+"""Sweep throughput benchmark: ``python -m benchmarks.bench_sweep``.
 
 Measures, in one run on one machine, the robustness sweep (:func:`jaxhydro.run_sweep` over
 :func:`jaxhydro.sample_scenarios` of the bucket axis at the default uncertainty, 20 s
@@ -15,7 +15,8 @@ horizon = 10,000 control periods) for N = 1, 64, 1024, 4096 samples in float32 a
   and XLA options as the sweep;
 - float32 against float64 on the summary statistics.
 
-Writes a markdown table to ``--out`` (default ``benchmarks/results/sweep.md``) and prints it.
+Writes a markdown table to ``--out`` (default ``runs/bench/sweep.md``; the tracked table
+``benchmarks/results/sweep.md`` is updated only when ``--out`` names it) and prints it.
 ``--quick`` runs a small subset (a smoke test, not a measurement). The XLA CPU options of
 :func:`jaxhydro.configure_cpu` (whole-loop kernels, one host device per core) are on unless
 ``--no-xla-options``; a user's own ``XLA_FLAGS`` are kept.
@@ -34,20 +35,26 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxhydro._cli import HelpFormatter, Progress, check_memory, sweep_memory_bytes
+
 from ._common import (
+    check_out_file,
+    default_out,
     emit,
     fmt,
+    int_list,
     load_average,
     machine_info,
     markdown_table,
     peak_rss_mb,
+    positive_float,
     rss_mb,
     run_workers,
     timed,
     write_atomic,
 )
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "sweep.md"
+DEFAULT_OUT = default_out("sweep")
 SUMMARY_METRICS = ("rms_position_error_m", "rms_force_error_N", "saturation_fraction")
 SUMMARY_STATS = ("mean", "p50", "p95")
 CONTROL_PERIOD = 0.002
@@ -302,22 +309,38 @@ def worker(specs: list[dict]) -> int:
     return 0
 
 
+DESCRIPTION = (
+    "Sweep throughput benchmark: jaxhydro.run_sweep of the bucket axis at the default "
+    "uncertainty against a scipy LSODA loop and a hand-written RK4 scan, for several sample "
+    "counts and float32/float64; writes a markdown table and prints it. Each configuration "
+    "runs in a fresh worker process; --quick runs a small smoke-test subset."
+)
+
+
 def _parse(argv):
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_sweep", description=__doc__)
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.bench_sweep",
+        description=DESCRIPTION,
+        formatter_class=HelpFormatter,
+    )
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="markdown table to write")
     ap.add_argument("--quick", action="store_true", help="small smoke-test subset")
-    ap.add_argument("--sizes", type=str, default=None, help="N values (default 1,64,1024,4096)")
+    ap.add_argument(
+        "--sizes", type=str, default=None, help="comma-separated N values; default 1,64,1024,4096"
+    )
     ap.add_argument("--dtypes", type=str, default=None, help="default float32,float64")
-    ap.add_argument("--duration", type=float, default=None, help="horizon [s] (default 20)")
-    ap.add_argument("--repeats", type=int, default=None, help="timed runs per config (3)")
-    ap.add_argument("--axis", default="bucket")
+    ap.add_argument("--duration", type=float, default=None, help="horizon [s]; default 20")
+    ap.add_argument("--repeats", type=int, default=None, help="timed runs per config; default 3")
+    ap.add_argument("--axis", default="bucket", choices=("boom", "stick", "bucket"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--devices", default="auto", help="host devices: 'auto' (one per core) or N")
     ap.add_argument(
         "--no-xla-options", action="store_true", help="without jaxhydro.configure_cpu options"
     )
-    ap.add_argument("--scipy-samples", type=int, default=None, help="scipy samples (3)")
-    ap.add_argument("--scipy-duration", type=float, default=None, help="scipy horizon (1 s)")
+    ap.add_argument("--scipy-samples", type=int, default=None, help="scipy samples; default 3")
+    ap.add_argument(
+        "--scipy-duration", type=float, default=None, help="scipy horizon [s]; default 1"
+    )
     ap.add_argument("--no-rk4", action="store_true", help="skip the hand-written RK4 baseline")
     ap.add_argument(
         "--no-variants",
@@ -327,19 +350,43 @@ def _parse(argv):
     ap.add_argument("--timeout", type=float, default=3600.0, help="per worker process [s]")
     ap.add_argument("--worker", type=str, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.worker is not None:
+        return args
     quick = args.quick
-    args.sizes = [int(x) for x in (args.sizes or ("4" if quick else "1,64,1024,4096")).split(",")]
+    args.sizes = int_list(ap, "--sizes", args.sizes or ("4" if quick else "1,64,1024,4096"))
     args.dtypes = (args.dtypes or ("float32" if quick else "float32,float64")).split(",")
     for d in args.dtypes:
         if d not in ("float32", "float64"):
-            ap.error(f"--dtypes: unknown dtype {d!r}")
+            ap.error(f"--dtypes: unknown dtype {d!r}; choose float32 or float64")
+    positive_float(ap, "--duration", args.duration)
+    positive_float(ap, "--scipy-duration", args.scipy_duration)
+    positive_float(ap, "--timeout", args.timeout)
+    for name in ("repeats", "scipy_samples"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            ap.error(f"--{name.replace('_', '-')}: must be >= 1, got {value}")
     args.duration = args.duration or (0.2 if quick else 20.0)
     args.repeats = args.repeats or (1 if quick else 3)
     args.scipy_samples = args.scipy_samples or (1 if quick else 3)
     args.scipy_duration = args.scipy_duration or (0.05 if quick else 1.0)
     args.variants = not (args.no_variants or quick)
     if args.devices != "auto":
-        args.devices = int(args.devices)
+        try:
+            args.devices = int(args.devices)
+        except ValueError:
+            ap.error(f"--devices: 'auto' or an integer >= 1, got {args.devices!r}")
+        if args.devices < 1:
+            ap.error(f"--devices: must be >= 1, got {args.devices}")
+    steps = int(round(args.duration / CONTROL_PERIOD))
+    try:
+        check_memory(
+            sweep_memory_bytes(max(args.sizes), steps, 8, trajectories=0)
+            + args.scipy_samples * int(round(args.scipy_duration / CONTROL_PERIOD)) * 64,
+            f"--sizes {max(args.sizes)} x --duration {args.duration:g} s ({steps} control steps)",
+        )
+    except ValueError as err:
+        ap.error(str(err))
+    check_out_file(ap, args.out)
     return args
 
 
@@ -612,16 +659,15 @@ def main(argv=None) -> int:
         import json
 
         return worker(json.loads(args.worker))
-    from tqdm.auto import tqdm
-
     info = machine_info()
     load_before = load_average()
     groups = _specs(args)
     results = []
-    with tqdm(total=sum(len(g) for g in groups), desc="bench_sweep", unit="config") as bar:
+    # Each configuration compiles in its own worker: no separate compiling phase here. A
+    # tqdm bar on a terminal, periodic plain lines in a log.
+    total = sum(len(g) for g in groups)
+    with Progress(total, "bench_sweep", "config", compiling=False, interval=30.0) as bar:
         for group in groups:
-            desc = ", ".join(f"{s['engine']} {s['dtype']} N={s['n']}" for s in group)
-            bar.set_postfix_str(desc[:60])
             results += run_workers("benchmarks.bench_sweep", group, args.timeout)
             bar.update(len(group))
     text = _report(args, argv, info, results, load_before, load_average())

@@ -11,10 +11,15 @@ sliding-mode force controller (eq. 20), the position loop (eq. 21) and the frict
 - ``p0_tank``, ``p0_supply``, ``p0_cap_high``, ``p0_rod_high``: different initial chamber
   pressures (paper conclusion: "no degradation in control performance").
 
-Outputs under ``--out``: PNG figures, ``metrics.json``, ``metrics.md`` and, with
-``--save-trajectories``, ``trajectories.npz``. Usage::
+Outputs, as one set owned by this run (staged, then moved into place; a directory holding
+another run's outputs needs ``--overwrite``), under ``--out`` (default
+``runs/paper_simulation/<axis>/``): PNG figures, ``metrics.json``, ``metrics.md`` and, with
+``--save-trajectories``, ``trajectories.npz`` and ``trajectory_<run>.csv`` (one per run,
+:meth:`jaxhydro.Trajectory.to_csv`: ``t [s],position [m],...``). The terminal summary gives
+each run's RMS position error in micrometres beside its ratio to the nominal run's. Usage::
 
     python -m experiments.paper_simulation --axis bucket [--gains gains.json] [--out DIR]
+        [--overwrite]
 """
 
 from __future__ import annotations
@@ -35,10 +40,10 @@ jax.config.update("jax_enable_x64", True)  # float64: the position errors are mi
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
 
 import jaxhydro as jh  # noqa: E402
-from jaxhydro._io import atomic_write_bytes  # noqa: E402
+from jaxhydro._cli import HelpFormatter, Progress, check_memory, sweep_memory_bytes  # noqa: E402
+from jaxhydro._io import OutputDir, atomic_write_bytes  # noqa: E402
 
 from . import _plotting as plotting  # noqa: E402
 
@@ -135,22 +140,31 @@ def build_runs(plant: jh.PlantParams, duration: float) -> list[Run]:
 
 
 def simulate_runs(runs: list[Run], gains: jh.Gains, model: jh.NominalModel, *, progress=True):
-    """Simulate every run; ``simulate`` is compiled once per distinct SimulationOptions."""
+    """Simulate every run; ``simulate`` is compiled once per distinct SimulationOptions.
+
+    All compilations happen first (a "compiling" phase of the progress report), so that the
+    progress rate and ETA count only the simulations.
+    """
     compiled = {}
     results = {}
     gains, model = _f64(gains), _f64(model)
-    bar = tqdm(runs, desc="paper simulation", unit="run", disable=not progress)
-    for run in bar:
-        bar.set_postfix_str(run.name)
+    bar = Progress(len(runs), "paper simulation", "run", enabled=progress)
+    args = {run.name: (_f64(run.plant), _f64(tuple(run.initial_pressures))) for run in runs}
+    for run in runs:
         if run.options not in compiled:
-            compiled[run.options] = jax.jit(
-                functools.partial(jh.simulate, options=run.options, save_trajectory=True)
+            plant, p0 = args[run.name]
+            compiled[run.options] = (
+                jax.jit(functools.partial(jh.simulate, options=run.options, save_trajectory=True))
+                .lower(plant, gains, model, initial_pressures=p0)
+                .compile()
             )
-        result = compiled[run.options](
-            _f64(run.plant), gains, model, initial_pressures=_f64(tuple(run.initial_pressures))
-        )
-        results[run.name] = jax.block_until_ready(result)
-    bar.close()
+    bar.compiled()
+    with bar:
+        for run in runs:
+            plant, p0 = args[run.name]
+            result = compiled[run.options](plant, gains, model, initial_pressures=p0)
+            results[run.name] = jax.block_until_ready(result)
+            bar.update()
     return results, len(compiled)
 
 
@@ -234,6 +248,44 @@ def _fmt(x, scale=1.0, spec=".4g"):
     return "n/a" if x is None else format(x / scale, spec)
 
 
+def ratio_lines(summary: dict) -> list[str]:
+    """The ratios and checks, each with the absolute values it is computed from and what it
+    means (shared by ``metrics.md`` and the terminal summary)."""
+    runs, c = summary["runs"], summary["checks"]
+    nominal = runs["nominal"]["rms_position_error_m"]
+    um = 1e-6
+    lines = [
+        f"nominal run: RMS position error {_fmt(nominal, um)} um (after t = "
+        f"{summary['metric_start_s']:g} s); within the {c['nominal_rms_limit_m'] * 1e3:g} mm "
+        f"limit: {'yes' if c['nominal_rms_within_limit'] else 'no'}",
+    ]
+    for scale in CGAIN_SCALES:
+        r = runs[f"cgain_{scale:g}"]
+        lines.append(
+            f"true C_gain = {scale:g} x the controller's C_gain_hat: RMS position error "
+            f"{_fmt(r['rms_position_error_m'], um)} um = {_fmt(r['rms_ratio_vs_nominal'])} x "
+            f"the nominal run's {_fmt(nominal, um)} um (ratio = this run's RMS error / the "
+            "nominal run's)"
+        )
+    worst = max(
+        (runs[f"cgain_{s:g}"]["rms_ratio_vs_nominal"] or math.inf for s in CGAIN_SCALES),
+        default=math.inf,
+    )
+    lines.append(
+        f"C_gain +-40 % target: both ratios < {c['cgain_rms_ratio_target']:g} (the paper's "
+        f"robustness claim): {'met' if c['cgain_within_target'] else 'not met'} (largest "
+        f"ratio {_fmt(worst if math.isfinite(worst) else None)})"
+    )
+    off = runs["no_friction_compensation"]
+    lines.append(
+        f"friction compensation off: RMS position error {_fmt(off['rms_position_error_m'], um)} "
+        f"um = {_fmt(off['rms_ratio_vs_nominal'])} x the nominal run's; expected error while "
+        f"moving F_c / k_p = {_fmt(c['friction_off_expected_error_m'], um)} um"
+    )
+    lines.append(f"all runs ok: {'yes' if c['all_runs_ok'] else 'no'}")
+    return lines
+
+
 def metrics_markdown(summary: dict) -> str:
     """The metrics as a markdown report (one table row per run)."""
     s = summary
@@ -257,16 +309,8 @@ def metrics_markdown(summary: dict) -> str:
             f"| {_fmt(r['saturation_fraction'], spec='.3f')} "
             f"| {_fmt(r['control_total_variation_V'])} | {_fmt(r['rms_ratio_vs_nominal'])} |"
         )
-    c = s["checks"]
     lines += ["", "## Ratios and checks", ""]
-    lines += [f"- {k}: {_fmt(v)}" for k, v in s["ratios"].items()]
-    lines += [
-        f"- nominal RMS <= {c['nominal_rms_limit_m'] * 1e3:g} mm: {c['nominal_rms_within_limit']}",
-        f"- C_gain ratios < {c['cgain_rms_ratio_target']:g}: {c['cgain_within_target']}",
-        f"- friction off: expected error F_c / k_p = "
-        f"{c['friction_off_expected_error_m'] * 1e3:.4g} mm",
-        f"- all runs ok: {c['all_runs_ok']}",
-    ]
+    lines += [f"- {line}" for line in ratio_lines(s)]
     sc = s["sliding_condition_eq19"]
     lines += [
         "",
@@ -403,31 +447,41 @@ def make_figures(out: Path, results: dict, plant: jh.PlantParams, axis: str) -> 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m experiments.paper_simulation",
-        description="Reproduce the paper's Section V simulation study for one axis.",
+        description="Reproduce the paper's Section V simulation study for one axis: nominal "
+        "run, true C_gain 0.6x and 1.4x, friction compensation off, four initial chamber "
+        "pressures; figures and metrics in the output directory.",
+        formatter_class=HelpFormatter,
     )
-    p.add_argument("--axis", choices=jh.AXES, default="bucket", help="axis (default: bucket)")
+    p.add_argument("--axis", choices=jh.AXES, default="bucket", help="axis")
     p.add_argument(
         "--gains",
         type=Path,
         default=None,
         metavar="FILE",
-        help="gains.json, a flat {name: value} dict (default: design-rule gains)",
+        help="gains JSON, a flat {name: value} object; default: design-rule gains",
     )
     p.add_argument(
         "--out",
         type=Path,
         default=None,
         metavar="DIR",
-        help="output folder (default: results/paper_simulation/<axis>)",
+        help="output directory, owned by this run; default: runs/paper_simulation/<axis>",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace the outputs of a previous run in --out"
     )
     p.add_argument(
         "--duration",
         type=float,
         default=20.0,
-        help="simulated time [s], > 1 (default: 20, one reference period)",
+        help="simulated time [s], > 1 (20 s = one reference period)",
     )
-    p.add_argument("--save-trajectories", action="store_true", help="also write trajectories.npz")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument(
+        "--save-trajectories",
+        action="store_true",
+        help="also write trajectories.npz and one trajectory_<run>.csv per run",
+    )
+    p.add_argument("--no-progress", action="store_true", help="hide the progress report")
     return p
 
 
@@ -443,48 +497,79 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     # Fast XLA CPU options (whole scan as one kernel, a device per core) before JAX starts.
     jh.configure_cpu(devices="auto", warn_if_started=False)
+    # Every user error is refused here, before any simulation (exit status 2, one line).
     if not (math.isfinite(args.duration) and args.duration > METRIC_START_S):
         parser.error(
-            f"--duration must be a finite number > {METRIC_START_S:g} s "
+            f"--duration: must be a finite number > {METRIC_START_S:g} s "
             f"(metrics skip the first {METRIC_START_S:g} s), got {args.duration!r}"
         )
-    out = args.out if args.out is not None else Path("results/paper_simulation") / args.axis
+    out = args.out if args.out is not None else Path("runs/paper_simulation") / args.axis
     plant = jh.load_axis(args.axis)
     model = jh.NominalModel.from_plant(plant)
-    # Gains are designed for the full 20 s period whatever --duration is, so short runs use
-    # the same controller as the full experiment.
-    design = None
-    if args.gains is None:
-        report = jh.design_report(plant, model)
-        gains = report.pop("gains")
-        design = {k: float(v) for k, v in report.items()}
-        gains_source = "design rules (jaxhydro.design_gains)"
-    else:
-        gains = _load_gains(parser, args.gains)
-        gains_source = f"file {args.gains}"
-    gains = _f64(gains)
-
-    runs = build_runs(plant, args.duration)
-    results, n_compiled = simulate_runs(runs, gains, model, progress=not args.no_progress)
-    summary = summarise(
-        runs, results, gains, _f64(model), plant, design, gains_source, args.axis, args.duration
+    gains = None if args.gains is None else _load_gains(parser, args.gains)
+    try:
+        runs = build_runs(plant, args.duration)
+    except ValueError as err:
+        parser.error(f"--duration: {err}")
+    num_steps = runs[0].options.num_steps
+    try:
+        check_memory(
+            sweep_memory_bytes(len(runs), num_steps, trajectories=len(runs)),
+            f"--duration {args.duration:g} s ({num_steps} control steps x {len(runs)} runs "
+            "with trajectories)",
+        )
+    except ValueError as err:
+        parser.error(str(err))
+    command = "python -m experiments.paper_simulation " + " ".join(
+        sys.argv[1:] if argv is None else argv
     )
-    summary["distinct_compilations"] = n_compiled
+    try:
+        outdir = OutputDir(out, command, overwrite=args.overwrite)
+    except ValueError as err:
+        parser.error(str(err))
 
-    out.mkdir(parents=True, exist_ok=True)
-    make_figures(out, results, plant, args.axis)
-    text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
-    atomic_write_bytes(out / "metrics.json", text.encode())
-    atomic_write_bytes(out / "metrics.md", metrics_markdown(summary).encode())
-    if args.save_trajectories:
-        write_trajectories(out / "trajectories.npz", results)
+    with outdir:
+        # Gains are designed for the full 20 s period whatever --duration is, so short runs
+        # use the same controller as the full experiment.
+        design = None
+        if gains is None:
+            report = jh.design_report(plant, model)
+            gains = report.pop("gains")
+            design = {k: float(v) for k, v in report.items()}
+            gains_source = "design rules (jaxhydro.design_gains)"
+        else:
+            gains_source = f"file {args.gains}"
+        gains = _f64(gains)
 
-    nominal = summary["runs"]["nominal"]
-    r = summary["ratios"]
-    print(f"wrote {out}")
-    print(f"nominal RMS position error: {_fmt(nominal['rms_position_error_m'], 1e-6)} um")
-    for k, v in r.items():
-        print(f"{k}: {_fmt(v)}")
+        results, n_compiled = simulate_runs(runs, gains, model, progress=not args.no_progress)
+        summary = summarise(
+            runs, results, gains, _f64(model), plant, design, gains_source, args.axis, args.duration
+        )
+        summary["distinct_compilations"] = n_compiled
+
+        make_figures(outdir.staging, results, plant, args.axis)
+        text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
+        atomic_write_bytes(outdir.file("metrics.json"), text.encode())
+        atomic_write_bytes(outdir.file("metrics.md"), metrics_markdown(summary).encode())
+        if args.save_trajectories:
+            write_trajectories(outdir.file("trajectories.npz"), results)
+            for name, res in results.items():  # and one CSV per run, header with units
+                res.trajectory.to_csv(outdir.file(f"trajectory_{name}.csv"))
+        outdir.commit()
+
+    print(f"wrote {out} (metrics.md, metrics.json, {len(FIGURES)} figures)")
+    print(
+        f"{args.axis}: RMS position error [um] after t = {METRIC_START_S:g} s of each run, and "
+        "its ratio to the nominal run's (1 = as good as nominal):"
+    )
+    for name, entry in summary["runs"].items():
+        print(
+            f"  {name:<26} {_fmt(entry['rms_position_error_m'], 1e-6):>10} um   "
+            f"ratio {_fmt(entry['rms_ratio_vs_nominal'])}   {entry['status']}"
+        )
+    for line in ratio_lines(summary)[1:]:
+        if not line.startswith("true C_gain"):
+            print(line)
     failed = [n for n, e in summary["runs"].items() if e["status_code"] != jh.STATUS_OK]
     if failed:
         print(f"runs with a non-ok status: {', '.join(failed)}", file=sys.stderr)

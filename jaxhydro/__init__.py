@@ -104,6 +104,8 @@ from ._params import hydraulic_natural_frequency as hydraulic_natural_frequency
 from ._params import load_axis as load_axis
 from ._params import plant_from_dict as plant_from_dict
 from ._params import read_axis_file as read_axis_file
+from ._plotting import plot_sweep as plot_sweep
+from ._plotting import plot_trajectory as plot_trajectory
 from ._references import AbstractReference as AbstractReference
 from ._references import PointToPointReference as PointToPointReference
 from ._references import RecordedReference as RecordedReference
@@ -133,6 +135,7 @@ from ._uncertainty import UNCERTAIN_QUANTITIES as UNCERTAIN_QUANTITIES
 from ._uncertainty import Scenarios as Scenarios
 from ._uncertainty import Uncertain as Uncertain
 from ._uncertainty import UncertaintyModel as UncertaintyModel
+from ._uncertainty import check_uncertainty_bounds as check_uncertainty_bounds
 from ._uncertainty import default_uncertainty as default_uncertainty
 from ._uncertainty import load_uncertainty as load_uncertainty
 from ._uncertainty import nominal_scenario as nominal_scenario

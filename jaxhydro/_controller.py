@@ -7,6 +7,7 @@ position and chamber pressures; the true plant is in :class:`~jaxhydro.PlantPara
 from __future__ import annotations
 
 import numbers
+from collections.abc import Mapping
 from pathlib import Path
 
 import equinox as eqx
@@ -37,12 +38,14 @@ GAIN_NAMES = ("K", "phi", "k_p", "k_v", "L1", "L2", "M", "gamma")
 
 def gains_from_dict(values: dict) -> Gains:
     """Build :class:`Gains` from ``{name: value}``; ``ValueError`` names a bad field."""
+    if not isinstance(values, Mapping):
+        raise ValueError(f"gains: expected an object {{name: value}}, got {type(values).__name__}")
     missing = [k for k in GAIN_NAMES if k not in values]
     unknown = [k for k in values if k not in GAIN_NAMES]
     if missing:
         raise ValueError(f"gains: missing field(s) {', '.join(missing)}")
     if unknown:
-        raise ValueError(f"gains: unknown field(s) {', '.join(unknown)}")
+        raise ValueError(f"gains: unknown field(s) {', '.join(map(str, unknown))}")
     out = {}
     for k in GAIN_NAMES:
         v = values[k]
@@ -50,7 +53,10 @@ def gains_from_dict(values: dict) -> Gains:
         # silently accept them).
         if isinstance(v, (bool, np.bool_, str)) or not isinstance(v, numbers.Real):
             raise ValueError(f"gains: field {k!r} is not a number: {v!r}")
-        out[k] = float(v)
+        try:
+            out[k] = float(v)
+        except OverflowError:  # an integer beyond the float range
+            raise ValueError(f"gains: field {k!r} must be finite, got {v!r}") from None
         if not (jnp.isfinite(out[k]) and out[k] > 0) and k != "L1":
             raise ValueError(f"gains: field {k!r} must be finite and > 0, got {values[k]!r}")
         if not jnp.isfinite(out[k]):

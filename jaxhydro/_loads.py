@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import abc
 import math
+import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,6 @@ from typing import Any
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-import tomllib
 from jaxtyping import Array, ArrayLike, Float
 
 from ._references import _all_concrete, _float_array, read_samples_csv
@@ -219,7 +219,10 @@ def _soil_table(entry: Any, where: str) -> SoilParams:
         v = spec["value"]
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ValueError(f"{where}.{name}.value: must be a number, got {v!r}")
-        values[name] = float(v)
+        try:
+            values[name] = float(v)
+        except OverflowError:  # an integer beyond the float range
+            raise ValueError(f"{where}.{name}.value: must be finite, got {v!r}") from None
     check_soil_values(values, where)
     return SoilParams(**values)
 
@@ -268,12 +271,20 @@ def load_soil(path_or_name: str | Path, name: str | None = None) -> SoilParams:
     if isinstance(path_or_name, str) and path_or_name in shipped and name is None:
         return _soil_table(shipped[path_or_name], f"soil.toml: soil.{path_or_name}")
     path = Path(path_or_name)
-    if not path.is_file():
+    try:
+        is_file = path.is_file()
+    except OSError:  # e.g. a name too long for the filesystem
+        is_file = False
+    if not is_file:
         raise ValueError(
             f"soil: {str(path_or_name)!r} is neither a shipped soil ({', '.join(shipped)}) nor "
             "a file"
         )
-    soils = _read_soils(path.read_text(), str(path))
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: cannot read soil file: {err}") from None
+    soils = _read_soils(text, str(path))
     if name is None:
         if len(soils) != 1:
             raise ValueError(f"{path}: holds soils {', '.join(soils)}; pick one with name=")

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+import tomllib
 import warnings
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -16,7 +18,6 @@ from typing import Any
 import equinox as eqx
 import jax
 import numpy as np
-import tomllib
 from jaxtyping import ArrayLike
 
 AXES = ("boom", "stick", "bucket")
@@ -162,12 +163,12 @@ def check_plant_values(values: dict[str, Any], where: str = "plant parameters") 
         raise ValueError(f"{where}: missing field(s) {', '.join(missing)}")
     unknown = [k for k in values if k not in PLANT_FIELDS]
     if unknown:
-        raise ValueError(f"{where}: unknown field(s) {', '.join(unknown)}")
+        raise ValueError(f"{where}: unknown field(s) {', '.join(map(str, unknown))}")
     arr = {}
     for k in PLANT_FIELDS:
         try:
             a = np.asarray(values[k], dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ValueError(f"{where}: field {k!r} is not a number: {values[k]!r}") from None
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{where}: field {k!r} is not finite: {values[k]!r}")
@@ -198,7 +199,11 @@ def plant_from_dict(values: dict[str, Any], where: str = "plant parameters") -> 
     rejected with a ``ValueError`` naming the field). A value outside the documented physical
     range of its field (:data:`PLAUSIBLE`) gives a :class:`PlausibilityWarning`.
     """
+    if not isinstance(values, Mapping):
+        raise ValueError(f"{where}: expected a table of fields, got {type(values).__name__}")
     for k, v in values.items():
+        if not isinstance(k, str):
+            raise ValueError(f"{where}: field names must be strings, got {k!r}")
         if isinstance(v, (bool, np.bool_, str)) or not isinstance(v, numbers.Real):
             raise ValueError(f"{where}: field {k!r} must be a number, got {v!r}")
     check_plant_values(values, where)

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import functools
 import math
+import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -42,7 +43,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import tomllib
 from jaxtyping import PRNGKeyArray
 
 from ._loads import AbstractLoad, NoLoad, SoilContactLoad, SoilParams, load_soil, soil_names
@@ -512,10 +512,16 @@ def load_task_distribution(path_or_name: str | Path, name: str | None = None) ->
         raise ValueError(
             f"task distribution: {str(path_or_name)!r} is neither a kind {KINDS} nor a file"
         ) from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: cannot read task distribution file: {err}") from None
     dist = _pick(_read_tables(text, str(path)), name, str(path))
     if dist.kind == "digging" and dist.soil not in soil_names():
         soil = Path(dist.soil)
-        if not soil.is_absolute() and (path.parent / soil).is_file():
+        try:
+            beside = not soil.is_absolute() and (path.parent / soil).is_file()
+        except OSError:  # e.g. a name too long for the filesystem
+            beside = False
+        if beside:
             dist = dist.replace(soil=str(path.parent / soil))  # relative to the task file
         try:
             load_soil(dist.soil)

@@ -36,7 +36,9 @@ C_gain ratio spans 0.3-1.68.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
+import tomllib
 import zlib
 from importlib import resources
 from pathlib import Path
@@ -46,10 +48,16 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import tomllib
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._params import AXES, PLANT_FIELDS, UNCERTAIN_FIELDS, PlantParams
+from ._params import (
+    AXES,
+    PLANT_FIELDS,
+    UNCERTAIN_FIELDS,
+    UNITS,
+    PlantParams,
+    check_plant_values,
+)
 from ._plant import null_pressures
 
 DISTRIBUTIONS = ("uniform", "log_uniform", "normal")
@@ -225,7 +233,8 @@ def uncertainty_from_dict(table: dict[str, Any], where: str = "uncertainty") -> 
         unknown = [k for k in entry if k not in _SPEC_KEYS]
         if unknown:
             raise ValueError(
-                f"{where}.{name}: unknown field(s) {', '.join(unknown)}; allowed {_SPEC_KEYS}"
+                f"{where}.{name}: unknown field(s) {', '.join(map(str, unknown))}; allowed "
+                f"{_SPEC_KEYS}"
             )
         for k in ("lo", "hi"):
             if k not in entry:
@@ -236,7 +245,10 @@ def uncertainty_from_dict(table: dict[str, Any], where: str = "uncertainty") -> 
                 v = kwargs[k]
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
                     raise ValueError(f"{where}.{name}.{k}: must be a number, got {v!r}")
-                kwargs[k] = float(v)
+                try:
+                    kwargs[k] = float(v)
+                except OverflowError:  # an integer beyond the float range
+                    raise ValueError(f"{where}.{name}.{k}: must be finite, got {v!r}") from None
         for k in ("distribution", "mode", "bounds", "note"):
             if k in kwargs and not isinstance(kwargs[k], str):
                 raise ValueError(f"{where}.{name}.{k}: must be a string, got {kwargs[k]!r}")
@@ -270,6 +282,10 @@ def load_uncertainty(path: str | Path) -> UncertaintyModel:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ValueError(f"{path}: no such uncertainty file") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a directory, expected an uncertainty TOML file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: cannot read uncertainty file: {err}") from None
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"{path}: not valid TOML: {err}") from None
     return _from_toml(data, str(path))
@@ -441,7 +457,106 @@ def nominal_scenario(nominal: PlantParams, n: int = 1) -> Scenarios:
     return sample_scenarios(jax.random.key(0), nominal, n, UncertaintyModel(()))
 
 
+_MAX_CORNER_QUANTITIES = 14  # 2^14 corners checked at once; beyond that, pairs of bounds
+
+
+def _bound_value(spec: Uncertain, draw: float, base: dict[str, float]) -> float:
+    return base[spec.quantity] * draw if spec.mode == "relative" else draw
+
+
+def _plant_values(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    values = dict(base, **changes)
+    # As in the sampler: the relief bound is raised to the (sampled) supply pressure.
+    values["relief_pressure"] = np.maximum(values["relief_pressure"], values["supply_pressure"])
+    return values
+
+
+def check_uncertainty_bounds(
+    nominal: PlantParams, uncertainty: UncertaintyModel, where: str = "uncertainty"
+) -> None:
+    """Refuse an uncertainty box that can sample an invalid plant, before any simulation.
+
+    Builds the plants at the bounds of every range (each bound alone, the others nominal;
+    then every corner of the box, so that pairs such as ``tank_pressure`` against
+    ``supply_pressure`` are checked together) and validates them as :class:`PlantParams`
+    does. Every distribution draws inside ``[lo, hi]``, so a box whose corners are valid
+    only samples valid plants for the per-field constraints and the pairwise orderings
+    (``tank_pressure < supply_pressure``). Initial pressures given in ``"absolute"`` mode
+    must lie in [0, the largest relief pressure of the box] [Pa].
+
+    Raises ``ValueError`` naming ``where``, the quantity and the bound (``lo``/``hi``), and
+    the plant value it gives, e.g. ``uncertainty.mass.lo: lo = 0 gives mass = 0 [kg]: ...``.
+    """
+    base = {k: float(np.asarray(getattr(nominal, k))) for k in PLANT_FIELDS}
+    check_plant_values(base, "nominal plant")
+    specs = [q for q in uncertainty.quantities if q.quantity not in INITIAL_PRESSURES]
+    for q in specs:
+        for bound in ("lo", "hi"):
+            draw = getattr(q, bound)
+            value = _bound_value(q, draw, base)
+            try:
+                check_plant_values(_plant_values(base, {q.quantity: value}), "plant")
+            except ValueError as err:
+                raise ValueError(
+                    f"{where}.{q.quantity}.{bound}: {bound} = {draw:g} ({q.mode}) gives "
+                    f"{q.quantity} = {value:g} [{UNITS[q.quantity]}], an invalid plant "
+                    f"({str(err).removeprefix('plant: ')})"
+                ) from None
+    if len(specs) >= 2:
+        if len(specs) <= _MAX_CORNER_QUANTITIES:
+            groups = [specs]
+        else:
+            groups = [list(pair) for pair in itertools.combinations(specs, 2)]
+        for group in groups:
+            corners = np.array(list(itertools.product((0, 1), repeat=len(group))), bool)
+            changes = {
+                q.quantity: np.where(
+                    corners[:, i], _bound_value(q, q.hi, base), _bound_value(q, q.lo, base)
+                )
+                for i, q in enumerate(group)
+            }
+            try:
+                check_plant_values(_plant_values(base, changes), "plant")
+            except ValueError:
+                pass
+            else:
+                continue
+            for row in corners:  # find one failing corner to name it
+                pick = {q.quantity: ("hi" if row[i] else "lo") for i, q in enumerate(group)}
+                one = {
+                    q.quantity: _bound_value(q, getattr(q, pick[q.quantity]), base) for q in group
+                }
+                try:
+                    check_plant_values(_plant_values(base, one), "plant")
+                except ValueError as err:
+                    corner = ", ".join(
+                        f"{where}.{name}.{b} ({name} = {one[name]:g})" for name, b in pick.items()
+                    )
+                    raise ValueError(
+                        f"{where}: the corner {corner} of the box gives an invalid plant "
+                        f"({str(err).removeprefix('plant: ')})"
+                    ) from None
+    relief_max = max(
+        (_bound_value(q, q.hi, base) for q in specs if q.quantity == "relief_pressure"),
+        default=base["relief_pressure"],
+    )
+    supply_max = max(
+        (_bound_value(q, q.hi, base) for q in specs if q.quantity == "supply_pressure"),
+        default=base["supply_pressure"],
+    )
+    p_max = max(relief_max, supply_max)
+    for name in INITIAL_PRESSURES:
+        if name in uncertainty.names and uncertainty[name].mode == "absolute":
+            q = uncertainty[name]
+            if q.hi > p_max:
+                raise ValueError(
+                    f"{where}.{name}.hi: hi = {q.hi:g} Pa exceeds the largest relief pressure "
+                    f"of the box ({p_max:g} Pa)"
+                )
+
+
 __all__ = [
+    "check_uncertainty_bounds",
     "Uncertain",
     "UncertaintyModel",
     "Scenarios",

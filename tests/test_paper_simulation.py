@@ -246,3 +246,33 @@ def test_bad_duration_is_a_clear_error(tmp_path, capsys, duration):
         ps.main(["--duration", duration, "--out", str(tmp_path)])
     assert err.value.code == 2
     assert "--duration" in capsys.readouterr().err
+
+
+def test_ratios_are_explained_with_absolute_values(experiment):
+    _, _, summary, _ = experiment
+    lines = ps.ratio_lines(summary)
+    nominal_um = summary["runs"]["nominal"]["rms_position_error_m"] * 1e6
+    cgain = next(line for line in lines if line.startswith("true C_gain = 0.6"))
+    r = summary["runs"]["cgain_0.6"]
+    assert f"{r['rms_position_error_m'] * 1e6:.4g} um" in cgain
+    assert f"{r['rms_ratio_vs_nominal']:.4g} x the nominal run's {nominal_um:.4g} um" in cgain
+    assert "ratio = this run's RMS error / the nominal run's" in cgain
+    target = next(line for line in lines if line.startswith("C_gain +-40 % target"))
+    assert ("not met" in target) != summary["checks"]["cgain_within_target"]
+
+
+def test_default_output_directory_and_help():
+    args = ps._parser().parse_args([])
+    assert args.out is None and not args.overwrite  # default runs/paper_simulation/<axis>
+    text = ps._parser().format_help()
+    assert "runs/paper_simulation/<axis>" in text and "(default:" in text
+
+
+def test_trajectory_csv_per_run(experiment):
+    _, out, _, traj = experiment
+    for name in RUNS:
+        path = out / f"trajectory_{name}.csv"
+        header = path.read_text().split("\n", 1)[0].split(",")
+        assert header[:2] == ["t [s]", "position [m]"]
+        data = np.loadtxt(path, delimiter=",", skiprows=1)
+        np.testing.assert_array_equal(data[:, 1], _run(traj, name)["position"])

@@ -9,11 +9,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import tomllib
 from importlib import resources
 
 import numpy as np
 import pytest
-import tomllib
 
 import jaxhydro as jh
 

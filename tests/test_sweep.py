@@ -243,7 +243,20 @@ def test_robustness_cli_smoke(tmp_path, capsys):
     argv = ["--axis", "bucket", "--samples", "6", "--duration", "1.2", "--seed", "3"]
     argv += ["--gains", str(gains_file), "--out", str(out), "--worst", "2", "--no-progress"]
     assert robustness.main(argv) == 0
+    printed = capsys.readouterr().out
     summary = json.loads((out / "summary.json").read_text())
+    # Terminal summary: absolute values with the CVaR90, and the ratio explained.
+    cvar_mm = summary["rms_position_error_m"]["cvar90"] * 1e3
+    assert f"CVaR90 (mean of the worst 10 %) {cvar_mm:.4g}" in printed
+    assert "RMS position error [mm]: nominal plant" in printed
+    assert "CVaR90 / nominal RMS position error =" in printed and "1 = no degradation" in printed
+    # report.md: the CVaR90 of the RMS position error in mm, and the plots.
+    report = (out / "report.md").read_text()
+    row = next(line for line in report.splitlines() if line.startswith("| RMS position error"))
+    assert row.split("|")[-2].strip() == f"{cvar_mm:.4g}"
+    assert all(f"]({name})" in report for name in robustness.FIGURES)
+    assert (out / ".jaxhydro-run.json").exists()
+    assert all((p.stat().st_mode & 0o777) == 0o644 for p in out.iterdir())
     assert summary["samples"] == 6
     assert summary["failed"]["count"] + summary["succeeded"] == 6
     for name in ("rms_position_error_m", "rms_force_error_N", "saturation_fraction"):
@@ -271,9 +284,21 @@ def test_robustness_cli_smoke(tmp_path, capsys):
     assert summary["nominal"]["status"] == "ok"
     csv = (out / "samples.csv").read_text().splitlines()
     assert len(csv) == 7 and csv[0].startswith("index,status,reason,")
+    # Absolute SI values beside the factors the plots show.
+    header = csv[0].split(",")
+    first = dict(zip(header, csv[1].split(","), strict=True))
+    mass, factor = float(first["mass [kg]"]), float(first["mass / nominal [1]"])
+    assert mass == pytest.approx(factor * float(NOMINAL.mass), rel=1e-12)
+    assert mass == data["param_mass"][0]
+    assert "initial_pressure_cap / (P_S - P_T) [1]" in header
     for name in robustness.FIGURES:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporaries
+    # A second run into the same directory needs --overwrite (checked before any work).
+    with pytest.raises(SystemExit) as err:
+        robustness.main(argv)
+    assert err.value.code == 2 and "--overwrite" in capsys.readouterr().err
+    assert json.loads((out / "summary.json").read_text()) == summary  # untouched
     # Bad configuration: argparse error naming the field.
     bad = tmp_path / "bad.toml"
     bad.write_text("[uncertainty.mass]\nlo = 2.0\nhi = 1.0\n")

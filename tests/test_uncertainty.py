@@ -208,3 +208,65 @@ def test_api_errors():
     zero_mass = jh.UncertaintyModel((jh.Uncertain("mass", lo=0.0, hi=0.0),))
     with pytest.raises(ValueError, match="'mass' must be > 0"):
         jh.sample_scenarios(jax.random.key(0), NOMINAL, 2, zero_mass)
+
+
+# --- check_uncertainty_bounds: a box whose bounds give invalid plants is refused up front ---
+
+from jaxhydro._uncertainty import check_uncertainty_bounds  # noqa: E402
+
+
+@pytest.mark.parametrize(
+    ("table", "field"),
+    [
+        ({"mass": {"lo": 0.0, "hi": 0.0}}, "uncertainty.mass.lo"),
+        ({"stribeck_ratio": {"lo": 0.5, "hi": 0.9}}, "uncertainty.stribeck_ratio.lo"),
+        (
+            {"tank_pressure": {"mode": "absolute", "lo": 100e6, "hi": 200e6}},
+            "uncertainty.tank_pressure.lo",
+        ),
+        ({"supply_pressure": {"lo": 0.0, "hi": 0.0}}, "uncertainty.supply_pressure.lo"),
+        # lo valid, hi not: the message names the bound that fails
+        (
+            {"tank_pressure": {"mode": "absolute", "lo": 0.0, "hi": 100e6}},
+            "uncertainty.tank_pressure.hi",
+        ),
+        ({"stribeck_velocity": {"lo": 0.0, "hi": 2.0}}, "uncertainty.stribeck_velocity.lo"),
+    ],
+)
+def test_invalid_bounds_are_refused_naming_the_field(table, field):
+    box = jh.uncertainty_from_dict(table)
+    with pytest.raises(ValueError, match="invalid plant") as err:
+        check_uncertainty_bounds(NOMINAL, box)
+    assert str(err.value).startswith(field + ":")
+
+
+def test_corner_of_the_box_is_checked_jointly():
+    # Each bound alone is a valid plant (tank up to 8 MPa with the nominal supply; supply down
+    # to 0.4 x nominal with the nominal tank), but the corner (tank hi, supply lo) is not.
+    ps = float(NOMINAL.supply_pressure)
+    box = jh.uncertainty_from_dict(
+        {
+            "tank_pressure": {"mode": "absolute", "lo": 0.0, "hi": 0.5 * ps},
+            "supply_pressure": {"lo": 0.4, "hi": 1.0},
+        }
+    )
+    with pytest.raises(ValueError, match="corner") as err:
+        check_uncertainty_bounds(NOMINAL, box)
+    msg = str(err.value)
+    assert "uncertainty.tank_pressure.hi" in msg and "uncertainty.supply_pressure.lo" in msg
+
+
+def test_valid_boxes_pass_and_sample():
+    check_uncertainty_bounds(NOMINAL, jh.default_uncertainty())  # the shipped box
+    box = jh.uncertainty_from_dict({"stribeck_ratio": {"lo": 1.0, "hi": 3.0}})
+    check_uncertainty_bounds(NOMINAL, box)
+    scen = jh.sample_scenarios(jax.random.key(0), NOMINAL, 8, box)
+    assert np.all(np.asarray(scen.plant.stribeck_ratio) >= 1.0)
+
+
+def test_absolute_initial_pressure_above_relief_is_refused():
+    box = jh.uncertainty_from_dict(
+        {"initial_pressure_cap": {"mode": "absolute", "lo": 0.0, "hi": 1e9}}
+    )
+    with pytest.raises(ValueError, match=r"uncertainty\.initial_pressure_cap\.hi"):
+        check_uncertainty_bounds(NOMINAL, box)
