@@ -149,7 +149,9 @@ def test_metric_names_must_be_unique():
 
 def test_task_and_reference_are_exclusive():
     with pytest.raises(ValueError, match="task"):
-        jh.simulate(PLANT, GAINS, options=SHORT, task=object(), reference=HoldReference(0.1, 0.0, 1.0))
+        jh.simulate(
+            PLANT, GAINS, options=SHORT, task=object(), reference=HoldReference(0.1, 0.0, 1.0)
+        )
 
 
 # -- controllers -----------------------------------------------------------------------

@@ -118,7 +118,9 @@ def test_error_polynomial_matches_linearisation_and_is_hurwitz(axis):
     a = _error_matrix(gains, model)
     coeffs = np.asarray(jh.blocks.observer_error_polynomial(gains, model))
     np.testing.assert_allclose(coeffs, np.poly(a), rtol=1e-10)
-    np.testing.assert_allclose(np.asarray(jh.blocks.observer_error_matrix(gains, model)), a, rtol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(jh.blocks.observer_error_matrix(gains, model)), a, rtol=1e-12
+    )
     assert np.all(np.roots(coeffs).real < 0)
     # Sliding-surface dynamics s^2 + (w/m + L1) s + L2: the design puts a double pole there.
     m, w = float(model.mass), float(model.viscous_friction)

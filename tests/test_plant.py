@@ -57,7 +57,9 @@ def test_regularised_sqrt_limits():
     np.testing.assert_allclose(slope0, ptr**-0.5, rtol=1e-14)  # laminar, finite at zero
     xs = jnp.linspace(-1e6, 1e6, 101)
     np.testing.assert_allclose(
-        np.asarray(jh.blocks.regularised_sqrt(xs, ptr)), [rsqrt(float(x), ptr) for x in xs], rtol=1e-13
+        np.asarray(jh.blocks.regularised_sqrt(xs, ptr)),
+        [rsqrt(float(x), ptr) for x in xs],
+        rtol=1e-13,
     )
 
 
