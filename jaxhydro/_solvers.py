@@ -34,7 +34,18 @@ class RK4(diffrax.AbstractERK):
         return 4
 
 
+class ETDRK4:
+    """Exponential RK4 (Cox-Matthews) with the laminar orifice modes as its linear part.
+
+    Not a general-purpose diffrax solver: a name for ``SimulationOptions.solver`` that makes
+    :func:`jaxhydro.integrate_period` split the plant's vector field as ``L x + N(x)``, with
+    ``L`` the diagonal pressure stiffness (:func:`jaxhydro._integrate.pressure_stiffness`),
+    and integrate the stiff part exactly. Fixed steps only (``integrator="steps"``).
+    """
+
+
 SOLVERS = {
+    "etdrk4": ETDRK4,
     "rk4": RK4,
     "tsit5": diffrax.Tsit5,
     "dopri5": diffrax.Dopri5,

@@ -16,7 +16,8 @@ function or module of the paper's equations:
   :func:`observer_error_matrix`, :func:`observer_error_polynomial`,
   :func:`observer_spectral_radius`;
 - integration of one control period: :func:`integrate_period`, :class:`PeriodArgs`,
-  :class:`RK4`, :data:`SOLVERS`; the loop's carry :class:`LoopState`;
+  :class:`RK4`, :class:`ETDRK4`, :data:`SOLVERS`, :func:`pressure_stiffness`; the loop's carry
+  :class:`LoopState`;
 - sensor noise: :func:`pressure_noise`; sweep internals: :func:`auto_chunk_size`,
   :func:`nominal_model`, :func:`sweep_dtype`.
 """
@@ -34,6 +35,7 @@ from ._friction import friction_force as friction_force
 from ._friction import total_friction as total_friction
 from ._integrate import PeriodArgs as PeriodArgs
 from ._integrate import integrate_period as integrate_period
+from ._integrate import pressure_stiffness as pressure_stiffness
 from ._metrics import MetricsAccumulator as MetricsAccumulator
 from ._observer import ObserverState as ObserverState
 from ._observer import observer_error_matrix as observer_error_matrix
@@ -50,6 +52,7 @@ from ._plant import initial_plant_state as initial_plant_state
 from ._plant import null_pressures as null_pressures
 from ._plant import plant_vector_field as plant_vector_field
 from ._sensors import pressure_noise as pressure_noise
+from ._solvers import ETDRK4 as ETDRK4
 from ._solvers import RK4 as RK4
 from ._solvers import SOLVERS as SOLVERS
 from ._sweep import auto_chunk_size as auto_chunk_size

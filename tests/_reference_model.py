@@ -10,8 +10,15 @@ jaxhydro's model code: only the parameter values are shared. State ``[y, v, p1, 
     p2'   = beta/V2 (-Q2 + A2 v + C_ip (p1 - p2))
     tau s' = u - s
 
-End stops and the pressure bounds are not modelled: callers check that the reference stays
-away from them (``assert_inside``), so the jaxhydro gates never act on the compared runs.
+``rhs`` leaves out the end stops and the pressure bounds: its callers check that the
+reference stays away from them (``assert_inside``). ``rhs_bounded`` adds them as the notes
+ask for a real simulator, written from the notes and the PlantParams docstrings:
+
+    end stops: F_stop = -k_s d - clip(c_s v, -k_s |d|, k_s |d|),  d = min(y, 0) + max(y - L, 0)
+    pressure bounds: p_i' = 0 where p_i <= 0 and p_i' < 0, or p_i >= p_relief and p_i' > 0
+
+and ``held_run`` integrates it with scipy over a sequence of held (zero-order-hold) commands,
+one solve per control period, for the integration-accuracy tests and benchmarks.
 """
 
 from __future__ import annotations
@@ -41,6 +48,9 @@ FIELDS = (
     "leakage",
     "spool_time_constant",
     "transition_pressure",
+    "end_stop_stiffness",
+    "end_stop_damping",
+    "max_voltage",
 )
 
 
@@ -104,3 +114,65 @@ def assert_inside(ys: np.ndarray, q: dict, margin: float = 1e-3) -> None:
     assert np.all(y > margin) and np.all(y < q["stroke"] - margin), "piston hit an end stop"
     for p in (p1, p2):
         assert np.all(p > 1e4) and np.all(p < q["relief_pressure"]), "pressure bound reached"
+
+
+def stop_force(y: float, v: float, q: dict) -> float:
+    """End-stop contact force [N]: spring k d, damper c v bounded by the spring force."""
+    if 0.0 <= y <= q["stroke"]:
+        return 0.0
+    d = y if y < 0.0 else y - q["stroke"]
+    spring = q["end_stop_stiffness"] * d
+    damper = min(max(q["end_stop_damping"] * v, -abs(spring)), abs(spring))
+    return -spring - damper
+
+
+def rhs_bounded(t: float, x: np.ndarray, q: dict, voltage) -> np.ndarray:
+    """``rhs`` with the end stops and the pressure bounds [0, relief] (see module docstring)."""
+    out = rhs(t, x, q, voltage)
+    out[1] += stop_force(x[0], x[1], q) / q["mass"]
+    for i in (2, 3):
+        if (x[i] <= 0.0 and out[i] < 0.0) or (x[i] >= q["relief_pressure"] and out[i] > 0.0):
+            out[i] = 0.0
+    return out
+
+
+def held_run(
+    q: dict,
+    x0,
+    commands,
+    period: float,
+    method: str = "DOP853",
+    rtol: float = 1e-11,
+) -> np.ndarray:
+    """States [y, v, p1, p2] at the end of each period of held ``commands`` [V].
+
+    ``x0``: [y, v, p1, p2] (the spool starts at 0 V when q["spool_time_constant"] > 0; the
+    commands are saturated at +-max_voltage first). Absolute tolerances scale with the
+    stroke (position), 1 m/s (velocity) and the supply pressure (pressures), times ``rtol``.
+    Returns an array of shape (len(commands), 4).
+    """
+    from scipy.integrate import solve_ivp
+
+    lag = q["spool_time_constant"] > 0
+    x = np.append(np.asarray(x0, float), 0.0) if lag else np.asarray(x0, float)
+    scale = np.array([q["stroke"], 1.0, q["supply_pressure"], q["supply_pressure"], 10.0])
+    atol = rtol * scale[: len(x)]
+    out = np.empty((len(commands), 4))
+    umax = q["max_voltage"]
+    for k, u in enumerate(commands):
+        u = min(max(float(u), -umax), umax)
+        sol = solve_ivp(
+            rhs_bounded,
+            (k * period, (k + 1) * period),
+            x,
+            method=method,
+            rtol=rtol,
+            atol=atol,
+            args=(q, lambda t, u=u: u),
+        )
+        assert sol.status == 0, sol.message
+        x = sol.y[:, -1]
+        # the same projection onto [0, relief] that a sampled simulator applies per period
+        x[2:4] = np.clip(x[2:4], 0.0, q["relief_pressure"])
+        out[k] = x[:4]
+    return out

@@ -7,7 +7,7 @@ only that every configuration ran and the table has its rows.
 
 import re
 
-from benchmarks import bench_simulate, bench_sweep
+from benchmarks import bench_integrators, bench_simulate, bench_sweep
 
 
 def _table_rows(text: str) -> list[list[str]]:
@@ -44,3 +44,20 @@ def test_bench_simulate_quick_writes_table(tmp_path):
     assert len(rows) == 1
     assert rows[0][1] == "float32" and float(rows[0][4]) > 0
     assert "xla_cpu_small_while_loop_byte_threshold" in text
+
+
+def test_bench_integrators_quick_writes_table(tmp_path):
+    out = tmp_path / "integrators.md"
+    assert bench_integrators.main(["--quick", "--out", str(out)]) == 0
+    open_loop, closed_loop = out.read_text().split("Closed loop:")
+    rows = _table_rows(open_loop)
+    cases = [r for r in rows if r[0] in bench_integrators.QUICK_CASES]
+    assert {r[1] for r in cases} == set(bench_integrators.QUICK_METHODS)
+    assert all(r[7] == "0" for r in cases)  # no solver failure
+    worst = {r[0]: r for r in rows if r[0] in bench_integrators.QUICK_METHODS}
+    assert "## Choice" in closed_loop
+    assert worst[bench_integrators.REFERENCE][4] == "yes"  # the reference mode is within tolerance
+    closed = {r[0]: r for r in _table_rows(closed_loop) if r[0] != "method"}
+    assert set(closed) == {"rk4 x 2", "rk4 x 8"}
+    assert all(float(r[3]) > 0 for r in closed.values())  # throughput measured
+    assert closed["rk4 x 2"][4] == "1.00"
