@@ -1,4 +1,4 @@
-"""Integrator accuracy against cost (issue 8): ``python -m benchmarks.bench_integrators``.
+"""Integrator accuracy against cost: ``python -m benchmarks.bench_integrators``.
 
 Open loop, held (zero-order-hold) valve commands of T = 2 ms, against an independent
 reference (``tests/_reference_model.py``: NumPy equations of model-notes.md with the end
@@ -324,7 +324,7 @@ def _fmt(x: float) -> str:
 
 
 def build_report(args, rows, worst, n_plants, cl, axes) -> str:
-    lines = ["# Integrator accuracy and cost (issue 8)", ""]
+    lines = ["# Integrator accuracy and cost", ""]
     lines.append(f"Command: `python -m benchmarks.bench_integrators {' '.join(args.argv)}`")
     lines.append("")
     lines.append(

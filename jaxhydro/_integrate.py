@@ -16,12 +16,12 @@ spool's start position held (zero-order hold). Integrators (``SimulationOptions.
   with an error estimate on the state scaled by (stroke, 1 m/s, P_S), for every case of
   ``benchmarks/bench_integrators.py`` (gates, end stops, valve steps) without failure.
 
-Stiffness (issue 8). Near a vanishing orifice drop (a chamber at the tank or the supply
+Stiffness. Near a vanishing orifice drop (a chamber at the tank or the supply
 pressure: resting against an end stop, a start at 0 Pa) the laminar orifice mode
 ``lambda = beta k_v |u| / (V sqrt(p_tr))`` (:func:`pressure_stiffness`) reaches 4.0e3 1/s
 for the nominal boom and 6.7e3 1/s at the box corner (k_v x1.4, beta x1.2): with RK4 (real
 stability limit h lambda = 2.785) that needs h <= 0.42 ms, 5 substeps of a 2 ms period; the
-pre-issue-8 default of 2 was unstable there and settled to spurious states. End-stop contact
+earlier default of 2 was unstable there and settled to spurious states. End-stop contact
 (k = 1e8 N/m on a 150 kg bucket: 0.8e3 rad/s) and the pressure gates are resolved by accuracy,
 not stability. The default (``SimulationOptions``: RK4, 8 substeps, h = 0.25 ms) is the
 cheapest setting measured within 0.1 % of stroke and of P_S on every case and corner
@@ -311,13 +311,26 @@ def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options):
     if options.integrator == "steps":
         tableau = _explicit_tableau(solver)
         if tableau is not None:
-            for i in range(options.substeps):
-                state = _explicit_rk_step(tableau, i * h, h, state, args)
+
+            def substep(elapsed, state):
+                state = _explicit_rk_step(tableau, elapsed, h, state, args)
                 # Project onto [0, relief] after every step, not only per period: a step that
                 # crosses a pressure gate overshoots it, and the overshoot (a negative
                 # pressure the gate then holds) would persist to the period's end. Measured
                 # on the boom valve steps at the stiff corner, RK4 x 8: 7.2e-4 -> 5.6e-5 of P_S.
-                state = clip_pressures(state, args.plant)
+                return clip_pressures(state, args.plant)
+
+            if options.unroll_substeps:
+                for i in range(options.substeps):
+                    state = substep(i * h, state)
+            else:
+                # One substep in a fori_loop: the same arithmetic with a traced offset. The
+                # program is substeps times smaller: on the bucket with 6 substeps, jit of one
+                # trajectory compiled in 1.4 s instead of 73 s and jit(grad) in 12 s instead of
+                # 139 s (loaded 2-core CPU); a vmapped sweep runs ~1.5x slower than unrolled.
+                state = jax.lax.fori_loop(
+                    0, options.substeps, lambda i, s: substep(i * h, s), state
+                )
             return state, jnp.asarray(False)
         solver_state = solver.init(_TERM, t0, t0 + h, state, args)
         for i in range(options.substeps):

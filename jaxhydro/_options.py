@@ -16,12 +16,16 @@ class SimulationOptions(eqx.Module):
     - ``control_period``: controller sampling time T [s] (paper: 2 ms).
     - ``duration``: simulated horizon [s].
     - ``substeps``: fixed integration steps per control period. Default 6 (h = T/6 =
-      0.33 ms with RK4; issue 8): the fewest that keep RK4 stable on the laminar orifice
+      0.33 ms with RK4): the fewest that keep RK4 stable on the laminar orifice
       mode everywhere in the default uncertainty box (h lambda <= 2.23 < 2.785 at the boom's
       k_v x1.4, beta x1.2 corner) and within 0.1 % of stroke and of P_S of an independent
       reference through valve steps, end-stop impacts and resting, and 0 Pa starts
-      (``benchmarks/results/integrators.md``). The pre-issue-8 default of 2 was unstable on
+      (``benchmarks/results/integrators.md``). The earlier default of 2 was unstable on
       that mode (h lambda 4-6.7) and cost a third as much.
+    - ``unroll_substeps``: unroll the substeps of the ``"steps"`` integrator in the program
+      (fastest batched sweeps) or run them in a ``fori_loop`` (a program ``substeps`` times
+      smaller: much faster to compile, especially under ``jax.grad``; use it for gradients
+      and single trajectories).
     - ``solver``: ``"rk4"`` (default), another diffrax explicit RK name, or ``"etdrk4"``
       (exponential RK4, stable on the orifice modes at any step; ``integrator="steps"``).
     - ``integrator``: ``"steps"`` (default), ``"diffeqsolve"``, ``"adaptive"`` or
@@ -33,7 +37,7 @@ class SimulationOptions(eqx.Module):
     - ``metric_start``: metrics ignore samples before this time [s] (initial transient).
     - ``rtol``, ``atol``: tolerances of the ``"adaptive"`` integrator.
     - ``reference_solver``, ``reference_rtol``, ``reference_atol``: the reference-accuracy
-      mode ``integrator="reference"`` (issue 8): ``"tsit5"`` (default), ``"dopri8"`` or
+      mode ``integrator="reference"``: ``"tsit5"`` (default), ``"dopri8"`` or
       ``"kvaerno5"``, with tolerances relative to the stroke, 1 m/s and P_S (default 1e-10:
       at 1e-8 Tsit5 accepted a step across the relief gate, 1.3e-3 of P_S off).
 
@@ -56,6 +60,7 @@ class SimulationOptions(eqx.Module):
     control_period: float = eqx.field(static=True, default=0.002)
     duration: float = eqx.field(static=True, default=20.0)
     substeps: int = eqx.field(static=True, default=6)
+    unroll_substeps: bool = eqx.field(static=True, default=True)
     solver: str = eqx.field(static=True, default="rk4")
     integrator: str = eqx.field(static=True, default="steps")
     friction_compensation: bool = eqx.field(static=True, default=True)

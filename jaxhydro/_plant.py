@@ -33,7 +33,7 @@ def end_stop_force(position, velocity, plant: PlantParams):
     ``-c v`` jumps by ``c v`` there, e.g. 13 kN for the boom at 0.13 m/s) and keeps the stop
     from pulling the piston back while it separates. A jump in the force limits every
     fixed-step integrator to first order at each impact; with it continuous, RK steps keep
-    their accuracy (issue 8). The damper ramps in over the first ``c |v| / k`` of
+    their accuracy. The damper ramps in over the first ``c |v| / k`` of
     penetration (0.1 mm at 0.1 m/s with the shipped k = 1e8 N/m, c = 1e5 N s/m), the role of
     the penetration ramp of the damping in multibody contact models.
     """

@@ -260,3 +260,16 @@ def test_friction_compensation_reduces_error(paper_runs):
     off = float(paper_runs[False].metrics.rms_position_error_m)
     assert int(paper_runs[False].status) == jh.STATUS_OK
     assert off > 2.0 * on, (on, off)
+
+
+def test_substeps_in_a_loop_equal_the_unrolled_substeps():
+    plant = jh.load_axis("boom")
+    gains = jh.design_gains(plant)
+    looped = jh.SimulationOptions(duration=0.5, metric_start=0.2, unroll_substeps=False)
+    unrolled = jh.SimulationOptions(duration=0.5, metric_start=0.2)
+    a = jax.jit(lambda g: jh.simulate(plant, g, options=looped))(gains)
+    b = jax.jit(lambda g: jh.simulate(plant, g, options=unrolled))(gains)
+    for name in ("position", "p_cap", "p_rod", "u"):
+        np.testing.assert_allclose(
+            getattr(a.trajectory, name), getattr(b.trajectory, name), rtol=1e-9, atol=1e-9
+        )

@@ -18,7 +18,9 @@ import pytest
 
 import jaxhydro as jh
 
-OPTIONS = jh.SimulationOptions(duration=1.5, metric_start=0.0)
+# 2 substeps: the gradients are checked against finite differences of the same discrete map,
+# whatever its substep count (accuracy of the integrator is tests/test_integration_accuracy.py).
+OPTIONS = jh.SimulationOptions(duration=1.5, metric_start=0.0, substeps=2)
 FD_STEP = 1e-4  # relative to each gain's magnitude: truncation ~1e-8, rounding ~1e-8
 
 
