@@ -30,10 +30,14 @@ The saturation fraction is piecewise constant in the gains (zero gradient); it s
 candidates (CMA-ES, validation) while the force term, which grows whenever the valve
 saturates (F can not follow F_d), carries the gradient.
 
-**Failed samples.** A sample whose status is not ok or whose metrics are not finite is
-masked: it takes no part in the mean or the CVaR, it is counted, and its cost is replaced
-*before* any arithmetic (the "double where" trick) so that no NaN reaches a gradient, in forward
-or reverse mode. :func:`check_failures` raises :class:`TooManyFailuresError` when the failed share
+**Failed samples.** A sample whose status is not ok (any bit: non-finite state, solver
+failure, and the simulation's validity bits -- left the stroke, implausible observer estimate,
+pressure pinned at a bound, RMS error beyond a fraction of the stroke) or whose metrics are not
+finite is masked: its metrics are replaced *before* any arithmetic (the "double where" trick) so
+that no NaN reaches a gradient, in forward or reverse mode; it is counted; and it takes part in
+the mean and the CVaR with the constant ``failure_cost`` (no derivative), so that invalid never
+scores better than valid (``failure_cost = 0``: left out instead).
+:func:`check_failures` raises :class:`TooManyFailuresError` when the failed share
 exceeds ``LossConfig.max_failure_fraction``.
 """
 
@@ -59,7 +63,15 @@ class LossConfig(eqx.Module):
     - ``saturation_weight``: w_sat [-] on the saturated share of steps.
     - ``cvar_alpha``: tail level alpha in [0, 1) (0.9: the worst 10 %).
     - ``cvar_weight``: lambda >= 0 (0: the mean only).
-    - ``max_failure_fraction``: the largest tolerated share of failed samples in a batch.
+    - ``max_failure_fraction``: the largest tolerated share of failed samples in a batch
+      (0.1: at the design-rule gains 17 of the bucket's 2048 default training plants, 0.8 %,
+      are invalid over 4 s -- RMS error beyond 5 % of the stroke or an implausible observer
+      estimate -- so a 64-plant batch holds 2 of them in 9 % of the steps).
+    - ``failure_cost``: the cost an invalid sample counts with in the mean and the CVaR
+      (a constant: no derivative; 0 excludes invalid samples from the loss instead). Excluding
+      them would reward gains that push a bad plant over the validity limits (its cost would
+      drop from the largest of the batch to nothing); 1000 is the position cost of a 31.6 mm
+      RMS error, above every valid sample of the default box at the design-rule gains.
     """
 
     position_scale_m: float = eqx.field(static=True, default=1.0e-3)
@@ -70,7 +82,8 @@ class LossConfig(eqx.Module):
     saturation_weight: float = eqx.field(static=True, default=1.0)
     cvar_alpha: float = eqx.field(static=True, default=0.9)
     cvar_weight: float = eqx.field(static=True, default=1.0)
-    max_failure_fraction: float = eqx.field(static=True, default=0.02)
+    max_failure_fraction: float = eqx.field(static=True, default=0.1)
+    failure_cost: float = eqx.field(static=True, default=1000.0)
 
     def __check_init__(self):
         for name in ("position_scale_m", "force_scale_N", "chattering_scale_V_per_s"):
@@ -83,6 +96,10 @@ class LossConfig(eqx.Module):
                 raise ValueError(f"LossConfig.{name}: must be finite and >= 0, got {v!r}")
         if not 0 <= self.cvar_alpha < 1:
             raise ValueError(f"LossConfig.cvar_alpha: must lie in [0, 1), got {self.cvar_alpha!r}")
+        if not (np.isfinite(self.failure_cost) and self.failure_cost >= 0):
+            raise ValueError(
+                f"LossConfig.failure_cost: must be finite and >= 0, got {self.failure_cost!r}"
+            )
         if not 0 <= self.max_failure_fraction <= 1:
             raise ValueError(
                 "LossConfig.max_failure_fraction: must lie in [0, 1], "
@@ -155,12 +172,18 @@ def sample_costs(
     saturation = config.saturation_weight * safe(metrics.saturation_fraction)
     total = position + force + chattering + saturation
 
-    def mask(x):
-        # Second where: failed samples contribute exactly 0 (and a zero derivative).
-        return jnp.where(valid, x, jnp.zeros_like(x))
+    def mask(x, fill=0.0):
+        # Second where: failed samples contribute a constant (0, or the failure cost for the
+        # total) with a zero derivative.
+        return jnp.where(valid, x, jnp.full_like(x, fill))
 
     return SampleCosts(
-        mask(total), mask(position), mask(force), mask(chattering), mask(saturation), valid
+        mask(total, config.failure_cost),
+        mask(position),
+        mask(force),
+        mask(chattering),
+        mask(saturation),
+        valid,
     )
 
 
@@ -200,8 +223,11 @@ def aggregate(costs: SampleCosts, config: LossConfig = LossConfig()) -> tuple[Ar
     def mean(x):
         return jnp.sum(w * x) / n_valid
 
-    tail = cvar(costs.total, config.cvar_alpha, valid)
-    mu = mean(costs.total)
+    # With a failure cost, invalid samples count (at that constant cost) in the mean and CVaR.
+    counted = valid if config.failure_cost == 0 else jnp.ones_like(valid)
+    wc = counted.astype(costs.total.dtype)
+    tail = cvar(costs.total, config.cvar_alpha, counted)
+    mu = jnp.sum(wc * costs.total) / jnp.maximum(jnp.sum(wc), 1.0)
     loss = mu + config.cvar_weight * tail
     info = LossInfo(
         loss=loss,
@@ -239,8 +265,9 @@ def check_failures(info: LossInfo, config: LossConfig = LossConfig(), where: str
     failed, samples = float(info.failed), float(info.samples)
     if samples > 0 and failed / samples > config.max_failure_fraction:
         raise TooManyFailuresError(
-            f"{where}: {int(failed)} of {int(samples)} simulations failed (non-finite state or "
-            f"solver failure), more than max_failure_fraction = {config.max_failure_fraction:g}; "
+            f"{where}: {int(failed)} of {int(samples)} simulations failed (invalid: non-finite, "
+            "solver failure or outside the validity limits), more than "
+            f"max_failure_fraction = {config.max_failure_fraction:g}; "
             "the gains have left the region where the closed loop is well defined. Lower the "
             "learning rate, tighten the gain bounds, or raise max_failure_fraction."
         )

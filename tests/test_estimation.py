@@ -8,6 +8,7 @@ so the suite compiles the fit once. The 20 s / 50-seed numbers are measured by
 
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import equinox as eqx
@@ -15,7 +16,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import tomllib
 
 import jaxhydro as jh
 from jaxhydro._estimation import (

@@ -87,8 +87,10 @@ def test_failed_samples_are_masked_without_nan_in_gradients():
     rms = jnp.asarray([1e-3, jnp.nan, 2e-3, 3e-3, jnp.inf])
     status = jnp.asarray([0, 1, 0, 2, 0], jnp.int32)  # sample 3 finite but flagged
 
+    config = jh.LossConfig(failure_cost=0.0)  # failed samples left out of mean and CVaR
+
     def loss(rms):
-        return jh.robust_loss(_metrics(rms), status, scored_time=1.0)
+        return jh.robust_loss(_metrics(rms), status, config, scored_time=1.0)
 
     value, info = loss(rms)
     # Only samples 0 and 2 count: costs 1 and 4 -> mean 2.5, CVaR (k clamped to 1) 4.
@@ -122,3 +124,33 @@ def test_check_failures_threshold_and_message():
 def test_loss_config_names_bad_field(field, value):
     with pytest.raises(ValueError, match=f"LossConfig.{field}"):
         jh.LossConfig(**{field: value})
+
+
+def test_failed_samples_count_at_the_failure_cost_with_zero_gradient():
+    # Every validity bit of the simulation marks a sample invalid, not only non-finite runs.
+    bits = [
+        jh.STATUS_LEFT_STROKE,
+        jh.STATUS_OBSERVER_IMPLAUSIBLE,
+        jh.STATUS_PRESSURE_PINNED,
+        jh.STATUS_LARGE_ERROR,
+    ]
+    rms = jnp.asarray([1e-3, 2e-3, 5e-2, 5e-2, 5e-2, 5e-2])
+    status = jnp.asarray([0, 0, *bits], jnp.int32)
+    config = jh.LossConfig(failure_cost=100.0, cvar_alpha=0.5)
+
+    def loss(r):
+        return jh.robust_loss(_metrics(r), status, config, scored_time=1.0)
+
+    value, info = loss(rms)
+    costs = np.array([1.0, 4.0, 100.0, 100.0, 100.0, 100.0])
+    # mean of all six, CVaR50 = mean of the worst three (all failures).
+    np.testing.assert_allclose(float(value), costs.mean() + 100.0, rtol=1e-12)
+    assert float(info.failed) == 4.0
+    grad = np.asarray(jax.grad(lambda r: loss(r)[0])(rms))
+    np.testing.assert_allclose(grad[2:], 0.0)
+    np.testing.assert_allclose(grad[0], 2 * 1e-3 / 1e-6 / 6, rtol=1e-12)
+    # A failure never scores better than a valid sample with a large error.
+    worse, _ = jh.robust_loss(
+        _metrics(rms), status.at[1].set(jh.STATUS_LARGE_ERROR), config, scored_time=1.0
+    )
+    assert float(worse) > float(value)

@@ -28,6 +28,8 @@ TINY = {
     "report_sliding_samples": 1,
     "cmaes_popsize": 4,
     "cmaes_batch": 2,
+    "check_worst_case_starts": 2,
+    "check_worst_case_steps": 2,
 }
 
 
@@ -81,13 +83,73 @@ def test_forward_value_and_grad_matches_analytic_gradient():
     np.testing.assert_allclose(float(aux["aux"]), 2 * float(value))
 
 
+class _DirectionalGains(eqx.Module):
+    """A gains pytree other than jh.Gains: direction-dependent gains and a nested module."""
+
+    k_p_extend: float
+    k_p_retract: float
+    M_extend: float
+    inner: dict
+
+
+def test_parametrisation_of_any_gains_pytree():
+    design = _DirectionalGains(2.0, 3.0, 5.0, {"gamma": 1e-3, "L1": 7.0})
+    param = tuning.GainParametrisation(design)
+    assert param.names == ("k_p_extend", "k_p_retract", "M_extend", "inner.L1", "inner.gamma")
+    # gamma (and names ending in .gamma) fixed by default; M_extend gets M's bound by prefix.
+    assert "inner.gamma" not in param.trainable and "inner.L1" in param.trainable
+    assert param.bounds["M_extend"] == (1.0, 10.0)
+    assert param.bounds["k_p_extend"] == tuning.DEFAULT_BOUNDS
+    theta = param.init(jnp.float64)
+    gains = param.gains(theta)
+    assert isinstance(gains, _DirectionalGains)
+    np.testing.assert_allclose(float(gains.inner["L1"]), 7.0)
+    trainable, fixed = param.partition(theta)
+    low = param.project(jax.tree.map(lambda x: x - 5.0, trainable))
+    assert float(low.M_extend) == 0.0 and float(low.k_p_retract) == pytest.approx(np.log(0.1))
+    values = param.gains_dict(eqx.combine(low, fixed))
+    assert values["k_p_retract"] == pytest.approx(0.3) and values["inner.gamma"] == 1e-3
+    back = param.theta_from_dict(values)
+    np.testing.assert_allclose(float(back.k_p_retract), np.log(0.1))
+    # Trainable by names, by a filter pytree, by a callable; bounds by name prefix.
+    by_name = tuning.GainParametrisation(design, trainable=["k_p_extend"], bounds={"k_p": (0.5, 2)})
+    assert by_name.trainable == ("k_p_extend",) and by_name.bounds["k_p_retract"] == (0.5, 2.0)
+    flags = _DirectionalGains(True, False, False, {"gamma": False, "L1": True})
+    assert tuning.GainParametrisation(design, trainable=flags).trainable == (
+        "k_p_extend",
+        "inner.L1",
+    )
+    assert tuning.GainParametrisation(
+        design, trainable=lambda n: n.startswith("k_p")
+    ).trainable == ("k_p_extend", "k_p_retract")
+    with pytest.raises(ValueError, match="unknown gain"):
+        tuning.GainParametrisation(design, trainable=["K"])
+    with pytest.raises(ValueError, match="gains.k_p_extend"):
+        tuning.GainParametrisation(_DirectionalGains(-1.0, 3.0, 5.0, {"gamma": 1e-3, "L1": 7.0}))
+    with pytest.raises(ValueError, match="missing"):
+        param.gains_from_dict({"k_p_extend": 1.0})
+
+
+def test_outlier_clipping_caps_each_plant_at_a_multiple_of_the_median():
+    from tuning._objective import clip_outliers
+
+    g = {"a": jnp.asarray([[1.0, 0.0], [0.0, 2.0], [300.0, 400.0], [3.0, 0.0], [jnp.nan, 1.0]])}
+    valid = jnp.asarray([True, True, True, True, False])
+    out = np.asarray(clip_outliers(g, valid, 10.0)["a"])
+    # Valid norms 1, 2, 500, 3: median 2.5, so the 500 row is scaled to norm 25.
+    np.testing.assert_allclose(out[:2], [[1.0, 0.0], [0.0, 2.0]])
+    np.testing.assert_allclose(out[2], [15.0, 20.0])
+    np.testing.assert_allclose(out[3], [3.0, 0.0])
+    np.testing.assert_allclose(np.asarray(clip_outliers(g, valid, 0.0)["a"])[2], [300, 400])
+
+
 # -- gradients through the whole loss -------------------------------------------------------
 
 
 def _smooth_setup():
     # Plants that neither chatter nor saturate (narrow box, no noise or spool lag, null initial
     # pressures), as the finite-difference comparison needs a smooth loss.
-    table = dict(TINY, dtype="float64", samples_train=5)
+    table = dict(TINY, samples_train=5)  # the default precision (float64)
     table["uncertainty"] = {
         "valve_flow_gain": {"lo": 0.85, "hi": 1.15},
         "mass": {"lo": 0.8, "hi": 1.25},
@@ -100,6 +162,7 @@ def _smooth_setup():
 
 def test_gradient_matches_finite_differences_through_the_whole_loss():
     setup = _smooth_setup()
+    assert setup.config.dtype == tuning.TuningConfig().dtype == "float64"
     obj = setup.objective
     # Four smooth plants and one that fails (NaN mass): masked, counted, no NaN leak.
     pool = setup.pool
@@ -143,7 +206,11 @@ def _main(config_path, out, *extra):
 
 def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path):
     full, split = tmp_path / "full", tmp_path / "split"
-    assert _main(tiny_config, full) == 0
+    rc = _main(tiny_config, full)
+    validation = json.loads((full / "validation.json").read_text())
+    # Exit code 3 exactly when the tuned gains are worse than the design gains somewhere.
+    assert rc == (0 if validation["improved"] else tuning.EXIT_NOT_IMPROVED)
+    assert validation["worst_case"]["searched"] and "## Verdict" in (full / "report.md").read_text()
     for name in (
         "gains.json",
         "validation.json",
@@ -172,7 +239,7 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path):
     # Interrupted after 3 steps, then resumed: the same result as the uninterrupted run.
     assert _main(tiny_config, split, "--stop-after", "3") == 0
     assert not (split / "gains.json").exists()
-    assert _main(tiny_config, split, "--resume") == 0
+    assert _main(tiny_config, split, "--resume") == rc
     assert json.loads((split / "gains.json").read_text()) == gains
     resumed = json.loads((split / "validation.json").read_text())
     assert resumed["after"] == validation["after"]
@@ -189,7 +256,8 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path):
 
 def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path):
     full, split = tmp_path / "cma", tmp_path / "cma_split"
-    assert _main(tiny_config, full, "--method", "cmaes") == 0
+    rc = _main(tiny_config, full, "--method", "cmaes")
+    assert rc in (0, tuning.EXIT_NOT_IMPROVED)
     history = json.loads((full / "history.json").read_text())
     assert history["train"][-1]["trajectories"] == TINY["steps"] * TINY["batch"]
     gains = json.loads((full / "gains.json").read_text())
@@ -197,7 +265,7 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     for k in tuning.DEFAULT_TRAINABLE:
         assert 0.1 <= gains[k] / design[k] <= 10.0
     assert _main(tiny_config, split, "--method", "cmaes", "--stop-after", "1") == 0
-    assert _main(tiny_config, split, "--method", "cmaes", "--resume") == 0
+    assert _main(tiny_config, split, "--method", "cmaes", "--resume") == rc
     assert json.loads((split / "gains.json").read_text()) == gains
 
 
@@ -221,3 +289,74 @@ def test_config_errors_name_the_field(tmp_path):
     bad.write_text("[tuning]\nsteps = 'many'\n")
     with pytest.raises(ValueError, match="bad.toml: tuning.steps"):
         tuning.load_config(bad)
+
+
+def _summary(cvar, mx, failed=0):
+    return {
+        "rms_position_error_m": {"cvar90": cvar, "max": mx, "p95": cvar, "mean": cvar / 2},
+        "failed": {"count": failed, "reasons": {}},
+    }
+
+
+def test_verdict_names_every_way_the_tuned_gains_are_worse():
+    limits = {"saturation_ok": True, "chattering_ok": False}
+    worst = {
+        "searched": True,
+        "before": {"worst_rms_position_error_m": 2e-3, "invalid_found": 0},
+        "after": {"worst_rms_position_error_m": 1e-3, "invalid_found": 0},
+    }
+    good = tuning.verdict(_summary(4e-3, 8e-3), _summary(1e-3, 2e-3), limits, worst)
+    assert good["improved"] and not good["reasons"]
+    assert good["improvements"]["rms_position_cvar90"] == pytest.approx(4.0)
+    assert good["warnings"] == ["p95 control total variation above its limit"]
+    worse_wc = {**worst, "after": {"worst_rms_position_error_m": 3e-3, "invalid_found": 2}}
+    bad = tuning.verdict(_summary(4e-3, 8e-3), _summary(5e-3, 9e-3, failed=1), limits, worse_wc)
+    assert not bad["improved"]
+    text = " | ".join(bad["reasons"])
+    for phrase in (
+        "CVaR90",
+        "max RMS",
+        "invalid validation runs",
+        "worst-case search error",
+        "more invalid plants",
+    ):
+        assert phrase in text, phrase
+    cycle = tuning.verdict(_summary(4e-3, 8e-3), _summary(1e-3, 6e-3), limits, worst)
+    assert not cycle["improved"] and "limit cycle" in cycle["reasons"][0]
+
+
+def test_cli_exits_3_and_says_so_when_the_tuned_gains_are_worse(
+    tiny_config, tmp_path, capsys, monkeypatch
+):
+    import tuning._report as report
+
+    def worse(*args):
+        return {
+            "improved": False,
+            "reasons": ["validation CVaR90 got worse"],
+            "warnings": [],
+            "improvements": {},
+        }
+
+    monkeypatch.setattr(report, "verdict", worse)
+    assert _main(tiny_config, tmp_path / "worse") == tuning.EXIT_NOT_IMPROVED == 3
+    validation = json.loads((tmp_path / "worse" / "validation.json").read_text())
+    assert validation["improved"] is False and validation["reasons"]
+    err = capsys.readouterr().err
+    assert "WORSE than the design-rule gains" in err and "exit code 3" in err
+    assert "NOT improved" in (tmp_path / "worse" / "report.md").read_text()
+
+
+def test_cli_error_paths_exit_2_with_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "tuning.optimize", "--config", str(tmp_path / "missing.toml")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 2
+    last = proc.stderr.strip().splitlines()[-1]
+    assert "missing.toml: no such config file" in last

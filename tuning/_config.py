@@ -21,10 +21,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 import jaxhydro as jh
 
@@ -42,34 +41,60 @@ class TuningConfig:
     in a few minutes on a 2-core CPU (see ``tuning/README.md`` for the measurements).
     """
 
-    axis: str = "bucket"
+    axis: str = "bucket"  # a shipped axis, or the path of an axis TOML (--axis-file)
     method: str = "adam"  # "adam" (gradient descent) or "cmaes" (gradient-free baseline)
-    steps: int = 100  # optimiser steps; CMA-ES gets the same number of simulated trajectories
-    batch: int = 64  # training plants per step (minibatch)
+    steps: int = 60  # optimiser steps; CMA-ES gets the same number of simulated trajectories
+    batch: int = 32  # training plants per step (minibatch)
     samples_train: int = 2048  # training pool the minibatches are drawn from
     samples_val: int = 4096  # held-out validation plants (another seed)
     seed: int = 0  # training pool and minibatches; validation uses seed + val_seed_offset
     val_seed_offset: int = 1_000_003
-    dtype: str = "float32"
-    # Training horizon: the initial transient (chamber pressures anywhere in [P_T, P_S], the
-    # observer converging) is where robustness is lost, and it is inside the first seconds.
-    train_duration_s: float = 4.0
+    # float64: the float32 gradient of the robust loss has cosine -0.01 to the float64 one on
+    # the bucket's default box (512 plants x 4 s, design gains; runs/diag/grad_precision.py),
+    # float64 forward and reverse modes agree to 1e-8. A float64 gradient costs 2.3x float32.
+    dtype: str = "float64"
+    # Training horizon: the whole 20 s task. A 4 s (or 6 s) window sees only the extending
+    # half of the sinusoid: measured on the bucket, Adam's 4 s training loss kept falling while
+    # the validation CVaR90 rose 0.54 -> 1.43 mm, the tail plants' error growing after 12 s,
+    # in the retracting half the window never contained (tuning/README.md).
+    train_duration_s: float = 20.0
     train_metric_start_s: float = 1.0
     # Validation runs the full task: the paper's 20 s sinusoid.
     val_duration_s: float = 20.0
     val_metric_start_s: float = 1.0
-    val_every: int = 25  # validate every this many steps (and at the start and the end)
+    val_every: int = 10  # validate every this many steps (and at the start and the end)
     checkpoint_every: int = 10
     # Pool monitor (run_adam): robust loss of the whole training pool every monitor_every
     # steps; a step that raises it above reject_factor x the best is undone (lr halved), and
     # the result is the point with the best pool loss.
-    monitor_every: int = 5
+    monitor_every: int = 0  # 0: no pool monitor (the default optimiser does not need it)
+    monitor_samples: int = 0  # plants of the pool the monitor evaluates (0: the whole pool)
     reject_factor: float = 2.0
     # Optimiser (Adam on the log-gains).
     learning_rate: float = 0.05  # peak, in log-gain units per step (5 % relative change)
     warmup_steps: int = 5
     final_lr_fraction: float = 0.1  # cosine decay to this fraction of the peak
     clip_norm: float = 1.0  # global-norm gradient clipping before Adam
+    # Per-plant gradient outliers: each plant's gradient is scaled to at most this many times
+    # the batch's median per-plant gradient norm (0: off); see tuning/_objective.py.
+    outlier_factor: float = 5.0
+    # Trust region: the largest change of any log-gain in one step (0: no cap).
+    max_step: float = 0.0
+    # Stability barrier on the design rules' margins (0: off); see StabilityBarrier.
+    barrier_weight: float = 10.0
+    barrier_onset: float = 0.7
+    # Adversarial training: every adversarial_every steps (0: never), a worst-case search
+    # (jaxhydro.worst_case) from adversarial_starts random plants of the pool, for
+    # adversarial_steps ascent steps, adds its adversarial_keep worst plants to the pool.
+    adversarial_every: int = 0
+    adversarial_starts: int = 8
+    adversarial_steps: int = 10
+    adversarial_keep: int = 4
+    # Tuned gains worse than the design gains (validation CVaR90, validation max, worst-case
+    # search) make the CLI exit with code 3; the worst-case check searches from this many
+    # starts (0: no worst-case check).
+    check_worst_case_starts: int = 8
+    check_worst_case_steps: int = 10
     gradient_mode: str = "reverse"  # "reverse" (checkpointed scan) or "forward" (jvp per gain)
     trainable: tuple[str, ...] = DEFAULT_TRAINABLE
     bounds: tuple[tuple[str, float, float], ...] = ()  # (gain, lower, upper) ratio overrides
@@ -88,8 +113,13 @@ class TuningConfig:
         def bad(name, why):
             raise ValueError(f"tuning.{name}: {why}")
 
-        if self.axis not in jh.AXES:
-            bad("axis", f"unknown axis {self.axis!r}; choose from {jh.AXES}")
+        if self.axis not in jh.AXES and not Path(self.axis).is_file():
+            bad("axis", f"unknown axis {self.axis!r}; choose from {jh.AXES} or give a file")
+        if self.axis not in jh.AXES:  # an axis file: jh.load_axis(path) validates it
+            try:
+                jh.load_axis(Path(self.axis))
+            except ValueError as err:
+                bad("axis", str(err))
         if self.method not in METHODS:
             bad("method", f"unknown {self.method!r}; choose from {METHODS}")
         if self.dtype not in DTYPES:
@@ -103,7 +133,6 @@ class TuningConfig:
             "samples_val",
             "val_every",
             "checkpoint_every",
-            "monitor_every",
             "cmaes_popsize",
             "cmaes_batch",
         ):
@@ -114,7 +143,20 @@ class TuningConfig:
             bad("cmaes_popsize", "must be >= 2")
         if self.batch > self.samples_train:
             bad("batch", f"({self.batch}) exceeds samples_train ({self.samples_train})")
-        for name in ("seed", "val_seed_offset", "warmup_steps", "report_sliding_samples"):
+        for name in (
+            "seed",
+            "val_seed_offset",
+            "warmup_steps",
+            "report_sliding_samples",
+            "monitor_every",
+            "monitor_samples",
+            "adversarial_every",
+            "adversarial_starts",
+            "adversarial_steps",
+            "adversarial_keep",
+            "check_worst_case_starts",
+            "check_worst_case_steps",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 bad(name, f"must be an integer >= 0, got {v!r}")
@@ -134,7 +176,15 @@ class TuningConfig:
                 bad(name, f"must be a finite number > 0, got {v!r}")
         if not self.reject_factor >= 1:
             bad("reject_factor", f"must be >= 1, got {self.reject_factor!r}")
-        for name in ("final_lr_fraction", "saturation_limit_increase"):
+        for name in ("outlier_factor", "max_step", "barrier_weight"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                bad(name, f"must be a finite number >= 0, got {v!r}")
+        if self.adversarial_every and self.adversarial_keep > self.adversarial_starts:
+            bad("adversarial_keep", "must not exceed adversarial_starts")
+        if self.monitor_samples > self.samples_train:
+            bad("monitor_samples", f"exceeds samples_train ({self.samples_train})")
+        for name in ("final_lr_fraction", "saturation_limit_increase", "barrier_onset"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v <= 1):
                 bad(name, f"must lie in [0, 1], got {v!r}")
@@ -165,7 +215,9 @@ class TuningConfig:
     def gain_bounds(self) -> dict[str, tuple[float, float]]:
         out = {}
         for name, lo, hi in self.bounds:
-            if name not in jh.GAIN_NAMES:
+            if name not in jh.GAIN_NAMES and not any(
+                g.startswith(name + "_") for g in jh.GAIN_NAMES
+            ):
                 raise ValueError(
                     f"tuning.bounds: unknown gain {name!r}; choose from {', '.join(jh.GAIN_NAMES)}"
                 )
@@ -174,12 +226,17 @@ class TuningConfig:
 
     def uncertainty_model(self) -> jh.UncertaintyModel:
         if not self.uncertainty:
-            return jh.default_uncertainty(self.axis)
+            # The default box is relative, the same for every axis (also for an axis file).
+            return jh.default_uncertainty(self.axis if self.axis in jh.AXES else "bucket")
         return jh.uncertainty_from_dict(_thaw(self.uncertainty), "tuning.uncertainty")
 
     def train_options(self) -> jh.SimulationOptions:
+        # Substeps in a loop: the gradient program is ~10x faster to compile than with the
+        # six RK4 substeps unrolled (same arithmetic; SimulationOptions.unroll_substeps).
         return jh.SimulationOptions(
-            duration=float(self.train_duration_s), metric_start=float(self.train_metric_start_s)
+            duration=float(self.train_duration_s),
+            metric_start=float(self.train_metric_start_s),
+            unroll_substeps=False,
         )
 
     def val_options(self) -> jh.SimulationOptions:
@@ -271,6 +328,10 @@ def load_config(path: str | Path, base: TuningConfig | None = None) -> TuningCon
         raise ValueError(f"{path}: no such config file") from None
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"{path}: not valid TOML: {err}") from None
+    if "tuning" not in data and "uncertainty" in data:
+        # A plain uncertainty file (jaxhydro.load_uncertainty's format): the tuning box.
+        jh.load_uncertainty(path)  # ValueError naming the file, quantity and field
+        data = {"tuning": {"uncertainty": data["uncertainty"]}}
     unknown = [k for k in data if k != "tuning"]
     if unknown:
         raise ValueError(f"{path}: unknown top-level table(s) {', '.join(unknown)}")

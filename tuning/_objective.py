@@ -3,27 +3,38 @@
 :class:`Objective` bundles what is fixed during a tuning run (gain parametrisation, the
 controller's nominal model, simulation options, loss configuration) and evaluates
 
-    theta -> gains = design exp(theta) -> vmap(simulate) over the batch -> robust loss
+    theta -> gains = design exp(theta) -> vmap(simulate_one) over the batch -> robust loss
+                                                                              (+ barrier)
+
+Every per-sample simulation of the tuner goes through :func:`simulate_one` (training
+minibatches, CMA-ES candidates, the pool monitor, the worst-case search): the one place to
+extend when scenarios carry more than a plant (a task: reference, load).
 
 Gradients with respect to the trainable log-gains come in two modes:
 
-- ``"forward"``: forward-mode AD, one ``jax.jvp`` per trainable gain, batched with
-  ``vmap`` over the basis vectors (what ``jax.jacfwd`` does), so the simulation's primal is
-  computed once and the 7 tangents ride along the same scan. Memory is independent of the
-  number of control steps (nothing is stored for a backward pass), and a failed sample's
-  NaN can not leak into the gradient: its tangent is dropped by ``jnp.where`` (the loss's
-  double-where masking), not multiplied by zero.
-- ``"reverse"`` (default): reverse mode through the scan, whose body is checkpointed (the
-  simulator's scan stores each step's carry and recomputes the body backwards), with
-  per-sample gradients so that failed samples are dropped exactly (:meth:`_reverse_masked`).
-  Memory grows with the horizon by one carry per step (about as much as the pre-drawn sensor
-  noise the forward pass already holds).
+- ``"reverse"`` (default): reverse mode through the scan, whose body is checkpointed, with
+  per-sample gradients so that failed samples are dropped exactly and per-plant gradient
+  outliers can be clipped (:meth:`Objective._reverse_masked`).
+- ``"forward"``: forward-mode AD, one ``jax.jvp`` per trainable gain, batched with ``vmap``
+  over the basis vectors (what ``jax.jacfwd`` does). Memory is independent of the number of
+  control steps; a failed sample's tangent is dropped by ``jnp.where``.
 
-Measured with the CLI's XLA options (``benchmarks/bench_gradient.py``, bucket, 64 plants,
-4 s): reverse 2.5x (float64) / 3.2x (float32) the forward pass, forward mode 5.1x / 8.3x.
+**Per-plant gradient outliers** (``outlier_factor``). Measured on the bucket's default box
+(512 plants x 4 s, float64, design gains): the 5 largest of 512 per-plant cost gradients carry
+89 % of the squared norm; they belong to plants that chatter or sit on a limit cycle, whose cost
+is rough in the gains (its exact derivative says nothing about the cost a step away). With
+``outlier_factor = c > 0`` each valid plant's gradient is scaled down to at most ``c`` times the
+median per-plant gradient norm of the batch before the loss's weights combine them.
+
+**Stability barrier** (:class:`StabilityBarrier`): a penalty on the margins the design rules
+know (the observer's convergence rate against the position loop's bandwidth, the force loop's
+discrete gain), zero inside a safe region, so that the optimiser is kept
+away from the stability edge instead of stepping over it and being pulled back.
 """
 
 from __future__ import annotations
+
+import math
 
 import equinox as eqx
 import jax
@@ -37,6 +48,90 @@ from ._gains import GainParametrisation
 GRADIENT_MODES = ("forward", "reverse")
 
 
+def simulate_one(plant, gains, model, options, initial_pressures, noise_key, task=None):
+    """One closed-loop run for the tuner (metrics only). THE per-sample simulation of tuning/.
+
+    Every training, candidate, monitor and worst-case evaluation goes through this function;
+    ``task`` (reference and load of one scenario, or ``None``: the paper's sinusoid) is passed
+    to :func:`jaxhydro.simulate` only when given.
+    """
+    kwargs = {} if task is None else {"task": task}
+    return jh.simulate(
+        plant,
+        gains,
+        model,
+        options=options,
+        initial_pressures=initial_pressures,
+        noise_key=noise_key,
+        save_trajectory=False,
+        **kwargs,
+    )
+
+
+def _scenario_axes(scenarios: jh.Scenarios):
+    """The batched per-sample arguments of :func:`simulate_one` (task only when present)."""
+    task = getattr(scenarios, "task", None)
+    base = (scenarios.plant, scenarios.initial_pressures, scenarios.noise_key)
+    return base if task is None else (*base, task)
+
+
+def simulate_batch(scenarios: jh.Scenarios, gains, model, options):
+    """``vmap`` of :func:`simulate_one` over a batch of scenarios (shared gains)."""
+
+    def one(plant, p0, key, task=None):
+        return simulate_one(plant, gains, model, options, p0, key, task)
+
+    return jax.vmap(one)(*_scenario_axes(scenarios))
+
+
+class StabilityBarrier(eqx.Module):
+    """Penalty on the stability margins of the design rules (:mod:`jaxhydro._design`).
+
+    With ``r`` the largest true-to-nominal C_gain ratio of the uncertainty set, ``T`` the
+    control period and ``m`` the nominal mass, ratios that reach 1 at an edge:
+
+    - observer vs position loop: ``q_O = edge_observer sqrt(k_p/m) / (L1 + w/m)``. The
+      observer's velocity estimate converges at a rate set by ``L1 + w/m`` (the sum of its
+      error poles; the design rules put the double pole at ``2 omega_p``, so the sum is
+      ``4 omega_p``). Measured on the bucket: unconstrained Adam runs lowered L1 and L2 (less
+      sensor noise in u) while raising k_p, and when ``(L1 + w/m)/omega_p`` fell below ~1 the
+      plants with twice the nominal mass went into a limit cycle (50-110 mm RMS) -- the cliff
+      the gradient of the valid plants did not see. ``edge_observer = 1.5``.
+    - force loop: ``q_F = (K/phi) T r / edge_force``; the loop chatters at the Nyquist
+      frequency when ``(K/phi) T r`` approaches 1-2 (notes); ``edge_force = 2`` (CMA-ES's best
+      bucket gains sit at 1.27, so an edge at 1 would exclude the better region).
+
+    The Routh bound of the over-cancelled damping is not used: CMA-ES's best bucket gains
+    exceed it 2x and are stable on every validation plant (the bound is linear and assumes
+    the largest C_gain with the stiffest chamber at once).
+
+    The barrier is ``weight * sum(relu(q - onset)^2) / (1 - onset)^2``: zero while every ratio
+    stays below ``onset`` of its edge, ``weight`` per ratio at the edge.
+    """
+
+    period: float = eqx.field(static=True)
+    c_gain_ratio_max: float = eqx.field(static=True)
+    mass: float = eqx.field(static=True)
+    viscous_friction: float = eqx.field(static=True)
+    weight: float = eqx.field(static=True, default=10.0)
+    onset: float = eqx.field(static=True, default=0.7)
+    edge_force: float = eqx.field(static=True, default=2.0)
+    edge_observer: float = eqx.field(static=True, default=1.5)
+
+    def ratios(self, gains) -> dict:
+        lam = gains.K / gains.phi
+        q_force = lam * self.period * self.c_gain_ratio_max / self.edge_force
+        omega_p = jnp.sqrt(gains.k_p / self.mass)
+        q_obs = self.edge_observer * omega_p / (gains.L1 + self.viscous_friction / self.mass)
+        return {"force_loop": q_force, "observer": q_obs}
+
+    def __call__(self, gains):
+        total = 0.0
+        for q in self.ratios(gains).values():
+            total = total + jax.nn.relu(q - self.onset) ** 2
+        return self.weight * total / (1.0 - self.onset) ** 2
+
+
 class Objective(eqx.Module):
     """Robust loss of the closed loop as a function of the log-gains ``theta``."""
 
@@ -44,39 +139,42 @@ class Objective(eqx.Module):
     model: jh.NominalModel
     options: jh.SimulationOptions = eqx.field(static=True)
     loss_config: jh.LossConfig = eqx.field(static=True)
+    outlier_factor: float = eqx.field(static=True, default=0.0)  # 0: no outlier clipping
+    barrier: StabilityBarrier | None = None
 
     @property
     def scored_time(self) -> float:
         return jh.scored_time(self.options)
 
-    def simulate(self, theta: jh.Gains, scenarios: jh.Scenarios, options=None):
-        """``vmap(simulate)`` of the batch with the gains of ``theta`` (metrics only)."""
+    def simulate(self, theta, scenarios: jh.Scenarios, options=None):
+        """``vmap(simulate_one)`` of the batch with the gains of ``theta`` (metrics only)."""
         gains = self.param.gains(theta)
-        return jh.simulate_scenarios(
-            scenarios, gains, self.model, options=self.options if options is None else options
+        return simulate_batch(
+            scenarios, gains, self.model, self.options if options is None else options
         )
 
-    def loss(self, theta: jh.Gains, scenarios: jh.Scenarios):
+    def penalty(self, theta):
+        """The stability barrier of ``theta``'s gains (0 without a barrier)."""
+        if self.barrier is None:
+            return jnp.zeros((), jnp.result_type(*jax.tree.leaves(theta)))
+        return self.barrier(self.param.gains(theta))
+
+    def loss(self, theta, scenarios: jh.Scenarios):
         """``(loss, info)`` of the batch (``theta`` complete: both halves)."""
         result = self.simulate(theta, scenarios)
-        return jh.robust_loss(
+        loss, info = jh.robust_loss(
             result.metrics, result.status, self.loss_config, scored_time=self.scored_time
         )
+        return loss + self.penalty(theta), info
 
-    def split_loss(self, trainable: jh.Gains, fixed: jh.Gains, scenarios: jh.Scenarios):
+    def split_loss(self, trainable, fixed, scenarios: jh.Scenarios):
         return self.loss(eqx.combine(trainable, fixed), scenarios)
 
-    def value_and_grad(
-        self,
-        trainable: jh.Gains,
-        fixed: jh.Gains,
-        scenarios: jh.Scenarios,
-        mode: str = "forward",
-    ):
+    def value_and_grad(self, trainable, fixed, scenarios: jh.Scenarios, mode: str = "reverse"):
         """``(loss, grad, info)``; ``grad`` is shaped like ``trainable``.
 
-        ``mode``: ``"forward"`` (jvp per trainable gain, O(1) memory in the horizon) or
-        ``"reverse"`` (module docstring).
+        ``mode``: ``"reverse"`` (per-sample, masked, outliers clipped) or ``"forward"`` (jvp
+        per trainable gain, O(1) memory in the horizon; no outlier clipping).
         """
         if mode == "forward":
             return forward_value_and_grad(lambda t: self.split_loss(t, fixed, scenarios), trainable)
@@ -91,37 +189,38 @@ class Objective(eqx.Module):
             return loss, grad, info
         return self._reverse_masked(trainable, fixed, scenarios)
 
+    def per_sample_grads(self, trainable, fixed, scenarios):
+        """``(costs, grads)``: per-sample costs and their gradients (leading axis N)."""
+        config, options, model = self.loss_config, self.options, self.model
+        scored = self.scored_time
+
+        def per_sample(train, plant, p0, key, task=None):
+            gains = self.param.gains(eqx.combine(train, fixed))
+            result = simulate_one(plant, gains, model, options, p0, key, task)
+            costs = jh.sample_costs(result.metrics, result.status, config, scored_time=scored)
+            return costs.total, costs
+
+        args = _scenario_axes(scenarios)
+        batched = jax.vmap(
+            jax.value_and_grad(per_sample, has_aux=True), in_axes=(None,) + (0,) * len(args)
+        )
+        (_, costs), grads = batched(trainable, *args)
+        return costs, grads
+
     def _reverse_masked(self, trainable, fixed, scenarios):
         """Reverse mode with per-sample gradients, so that failed samples drop out exactly.
 
         In a batch gradient a failed sample's zero cotangent meets its NaN partials inside the
         scan (``0 * nan = nan``) and poisons the shared gains' gradient. Here each sample's
         cost gradient is computed on its own (``vmap`` of ``value_and_grad``: the same work
-        as one batch gradient), and combined with the aggregation's weights
-        ``dL/dc_i`` (mean + CVaR) by ``jnp.where``, which selects rather than multiplies.
+        as one batch gradient), optionally clipped (``outlier_factor``), and combined with the
+        aggregation's weights ``dL/dc_i`` (mean + CVaR) by ``jnp.where``, which selects rather
+        than multiplies.
         """
-        config, options, model = self.loss_config, self.options, self.model
-        scored = self.scored_time
-
-        def per_sample(train, plant, p0, key):
-            gains = self.param.gains(eqx.combine(train, fixed))
-            result = jh.simulate(
-                plant,
-                gains,
-                model,
-                options=options,
-                initial_pressures=p0,
-                noise_key=key,
-                save_trajectory=False,
-            )
-            costs = jh.sample_costs(result.metrics, result.status, config, scored_time=scored)
-            return costs.total, costs
-
-        batched = jax.vmap(jax.value_and_grad(per_sample, has_aux=True), in_axes=(None, 0, 0, 0))
-        (_, costs), grads = batched(
-            trainable, scenarios.plant, scenarios.initial_pressures, scenarios.noise_key
-        )
+        config = self.loss_config
+        costs, grads = self.per_sample_grads(trainable, fixed, scenarios)
         loss, info = jh.aggregate(costs, config)
+        grads = clip_outliers(grads, costs.valid, self.outlier_factor)
 
         def total_loss(total):
             return jh.aggregate(eqx.tree_at(lambda c: c.total, costs, total), config)[0]
@@ -133,7 +232,41 @@ class Objective(eqx.Module):
             valid = costs.valid.reshape(w.shape)
             return jnp.sum(jnp.where(valid, w * g, jnp.zeros_like(g)), axis=0)
 
-        return loss, jax.tree.map(combine, grads), info
+        grad = jax.tree.map(combine, grads)
+        if self.barrier is not None:
+            value, g_barrier = jax.value_and_grad(lambda t: self.penalty(eqx.combine(t, fixed)))(
+                trainable
+            )
+            loss = loss + value
+            grad = jax.tree.map(jnp.add, grad, g_barrier)
+        return loss, grad, info
+
+
+def clip_outliers(grads, valid, factor: float):
+    """Scale each valid sample's gradient to at most ``factor`` x the median sample norm.
+
+    ``grads``: a pytree with leading axis N (per-sample gradients). ``factor <= 0``: unchanged.
+    Invalid samples are ignored in the median (their gradient is dropped later anyway).
+    """
+    if not factor or factor <= 0:
+        return grads
+    leaves = jax.tree.leaves(grads)
+    sq = sum(
+        jnp.reshape(jnp.where(jnp.isfinite(x), x, 0.0) ** 2, (x.shape[0], -1)).sum(1)
+        for x in leaves
+    )
+    norm = jnp.sqrt(sq)
+    finite_valid = valid & jnp.isfinite(norm)
+    # Median of the valid norms: invalid ones are replaced by +/- inf in equal numbers would
+    # bias it, so use nanmedian on a masked copy.
+    median = jnp.nanmedian(jnp.where(finite_valid, norm, jnp.nan))
+    limit = factor * jnp.where(jnp.isfinite(median) & (median > 0), median, jnp.inf)
+    scale = jnp.where(finite_valid & (norm > limit), limit / jnp.where(norm > 0, norm, 1.0), 1.0)
+
+    def apply(x):
+        return x * scale.reshape(scale.shape + (1,) * (x.ndim - 1)).astype(x.dtype)
+
+    return jax.tree.map(apply, grads)
 
 
 def forward_value_and_grad(fun, params):
@@ -156,6 +289,24 @@ def forward_value_and_grad(fun, params):
     return value, unravel(derivative), aux
 
 
+def make_barrier(nominal: jh.PlantParams, uncertainty: jh.UncertaintyModel, options, **kwargs):
+    """The :class:`StabilityBarrier` of an axis and uncertainty set (design-rule quantities)."""
+
+    def ratio(name):
+        if name in uncertainty.names and uncertainty[name].mode == "relative":
+            return uncertainty[name].hi
+        return 1.0
+
+    r_max = max(ratio("valve_flow_gain") * ratio("bulk_modulus"), 1.0)
+    return StabilityBarrier(
+        period=float(options.control_period),
+        c_gain_ratio_max=float(r_max),
+        mass=float(nominal.mass),
+        viscous_friction=float(nominal.viscous_friction),
+        **kwargs,
+    )
+
+
 def cast_floats(tree, dtype):
     """Cast every floating-point leaf of ``tree`` to ``dtype`` (Python floats included).
 
@@ -169,3 +320,6 @@ def cast_floats(tree, dtype):
         return x
 
     return jax.tree.map(cast, tree)
+
+
+_ = math  # (kept for type-free helpers above)

@@ -64,6 +64,113 @@ def limits_check(before: dict, after: dict, config) -> dict:
     }
 
 
+EXIT_NOT_IMPROVED = 3  # CLI exit code: the tuned gains are worse than the design gains
+
+
+def worst_case_check(setup: Setup, theta_before, theta_after) -> dict:
+    """Worst-case search (:func:`jaxhydro.worst_case`) for the design and the tuned gains.
+
+    The same random starts of the uncertainty box for both, ``check_worst_case_steps``
+    ascent steps of the RMS position error over the training horizon (every per-sample run
+    through :func:`tuning._objective.simulate_one`).
+    """
+    from jaxhydro._worst_case import worst_case
+
+    from ._objective import simulate_one
+
+    config = setup.config
+    if not config.check_worst_case_starts:
+        return {"searched": False}
+    out = {
+        "searched": True,
+        "starts": config.check_worst_case_starts,
+        "steps": config.check_worst_case_steps,
+        "horizon_s": config.train_duration_s,
+    }
+    for label, theta in (("before", theta_before), ("after", theta_after)):
+        res = worst_case(
+            setup.param.gains(theta),
+            setup.nominal,
+            setup.uncertainty,
+            setup.model,
+            options=setup.objective.options,
+            key=jax.random.key(config.seed + 77),
+            starts=config.check_worst_case_starts,
+            steps=config.check_worst_case_steps,
+            simulate_fn=simulate_one,
+            dtype=setup.dtype,
+        )
+        out[label] = {
+            "worst_rms_position_error_m": res.worst,
+            "invalid_found": res.invalid_found,
+            "evaluations": res.evaluations,
+            "worst_plant": res.parameters(0),
+        }
+    return out
+
+
+def verdict(before: dict, after: dict, limits: dict, worst: dict) -> dict:
+    """``{"improved": bool, "reasons": [...], "improvements": {...}}`` (never silently worse)."""
+    reasons = []
+    pb, pa = before["rms_position_error_m"], after["rms_position_error_m"]
+    if pb["cvar90"] is None or pa["cvar90"] is None:
+        reasons.append("no valid validation sample")
+    else:
+        if pa["cvar90"] > pb["cvar90"]:
+            reasons.append(
+                f"validation CVaR90 of the RMS position error got worse: "
+                f"{pb['cvar90'] * 1e3:.4g} -> {pa['cvar90'] * 1e3:.4g} mm"
+            )
+        if pa["max"] > pb["max"]:
+            reasons.append(
+                f"validation max RMS position error got worse: {pb['max'] * 1e3:.4g} -> "
+                f"{pa['max'] * 1e3:.4g} mm"
+            )
+        if pa["max"] > 5.0 * pa["cvar90"]:
+            reasons.append(
+                f"a validation plant looks like a limit cycle: max {pa['max'] * 1e3:.4g} mm > "
+                f"5 x CVaR90 ({pa['cvar90'] * 1e3:.4g} mm)"
+            )
+    if after["failed"]["count"] > before["failed"]["count"]:
+        reasons.append(
+            f"more invalid validation runs: {before['failed']['count']} -> "
+            f"{after['failed']['count']} ({after['failed']['reasons']})"
+        )
+    if worst.get("searched"):
+        wb, wa = worst["before"], worst["after"]
+        if wa["worst_rms_position_error_m"] > wb["worst_rms_position_error_m"]:
+            reasons.append(
+                "worst-case search error got worse: "
+                f"{wb['worst_rms_position_error_m'] * 1e3:.4g} -> "
+                f"{wa['worst_rms_position_error_m'] * 1e3:.4g} mm"
+            )
+        if wa["invalid_found"] > wb["invalid_found"]:
+            reasons.append(
+                f"the worst-case search found more invalid plants: {wb['invalid_found']} -> "
+                f"{wa['invalid_found']}"
+            )
+    improvements = {}
+    for stat in ("cvar90", "p95", "mean", "max"):
+        if pb.get(stat) and pa.get(stat):
+            improvements[f"rms_position_{stat}"] = pb[stat] / pa[stat]
+    if worst.get("searched") and worst["after"]["worst_rms_position_error_m"] > 0:
+        improvements["worst_case_search"] = (
+            worst["before"]["worst_rms_position_error_m"]
+            / worst["after"]["worst_rms_position_error_m"]
+        )
+    warnings = []
+    if not limits["saturation_ok"]:
+        warnings.append("mean saturated share above its limit")
+    if not limits["chattering_ok"]:
+        warnings.append("p95 control total variation above its limit")
+    return {
+        "improved": not reasons,
+        "reasons": reasons,
+        "warnings": warnings,
+        "improvements": improvements,
+    }
+
+
 def _report_scenarios(setup: Setup, result_before, result_after):
     """Nominal plant, worst validation plant before and after, then eq. 19 sample plants."""
     rms_b = np.where(result_before.ok, result_before.metrics.rms_position_error_m, -np.inf)
@@ -248,7 +355,15 @@ def write_outputs(
         }
         for name, box in boxes.items()
     }
+    worst = worst_case_check(setup, theta0, run.theta)
+    judged = verdict(run.before, run.after, limits, worst)
     validation = {
+        "improved": judged["improved"],
+        "reasons": judged["reasons"],
+        "warnings": judged["warnings"],
+        "improvements": judged["improvements"],
+        "worst_case": worst,
+        "trajectories": run.after.get("trajectories"),
         "axis": config.axis,
         "method": method,
         "samples": config.samples_val,
@@ -392,8 +507,66 @@ def _write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comm
         "",
         _loss_text(setup),
         "",
+        *_verdict_lines(validation),
     ]
     atomic_write_text(out_dir / "report.md", "\n".join(lines))
+
+
+def _verdict_lines(validation: dict) -> list[str]:
+    imp = validation["improvements"]
+    lines = ["## Verdict", ""]
+    if validation["improved"]:
+        lines.append(
+            "**Improved**: the tuned gains are not worse than the design-rule gains on the "
+            "validation CVaR90, the validation max, the invalid-run count or the worst-case search."
+        )
+    else:
+        lines.append("**NOT improved** (the CLI exits with code 3):")
+        lines += [f"- {r}" for r in validation["reasons"]]
+    lines.append("")
+    if imp:
+        lines.append(
+            "Ratios design / tuned (> 1: better): "
+            + ", ".join(f"{k.replace('_', ' ')} {v:.2f}x" for k, v in imp.items())
+            + "."
+        )
+    wc = validation.get("worst_case", {})
+    if wc.get("searched"):
+        lines.append(
+            f"Worst-case search ({wc['starts']} starts x {wc['steps']} ascent steps, "
+            f"{wc['horizon_s']:g} s): RMS error "
+            f"{wc['before']['worst_rms_position_error_m'] * 1e3:.4g} mm (design) vs "
+            f"{wc['after']['worst_rms_position_error_m'] * 1e3:.4g} mm (tuned); "
+            f"invalid plants found {wc['before']['invalid_found']} vs "
+            f"{wc['after']['invalid_found']}."
+        )
+    for w in validation["warnings"]:
+        lines.append(f"Warning: {w}.")
+    lim = validation["limits"]
+    lines += [
+        "",
+        "What this means on a machine:",
+        "",
+        f"- Chattering: the p95 total variation of the valve command goes "
+        f"{lim['control_tv_p95_before_V']:.4g} -> {lim['control_tv_p95_after_V']:.4g} V over the "
+        "task ("
+        + ("within" if lim["chattering_ok"] else "ABOVE")
+        + " the stated limit). Total variation is valve wear and audible chatter; a real valve "
+        "with its own bandwidth filters part of it, but a rise means more spool travel.",
+    ]
+    sl = validation["sliding_condition"].get("uncertainty set", {})
+    after = sl.get("after", {})
+    if after.get("trajectories"):
+        lines.append(
+            f"- Eq. 19: on the uncertainty set the tuned K satisfies the sliding condition on "
+            f"{after['satisfied_trajectories']} of {after['trajectories']} simulated trajectories "
+            f"(mean share of samples {after['satisfied_fraction_mean']:.2f}). Eq. 19 is a "
+            "sufficient condition for reaching the boundary layer from anywhere; where it fails "
+            "the force loop relies on the boundary layer's linear behaviour and the measured "
+            "tracking, not on the paper's guarantee: validate on the machine with the largest "
+            "expected C_gain before relying on the tuned gains."
+        )
+    return lines
 
 
 def _monitor_line(run: RunResult, config) -> str:

@@ -35,7 +35,7 @@ import jaxhydro as jh
 from ._config import TuningConfig
 from ._gains import GainParametrisation
 from ._io import ResumeError, load_checkpoint, save_checkpoint
-from ._objective import Objective, cast_floats
+from ._objective import Objective, cast_floats, make_barrier, simulate_one
 
 
 @dataclasses.dataclass
@@ -81,7 +81,23 @@ def make_setup(config: TuningConfig) -> Setup:
     )
     pool, val = cast_floats(pool, dtype), cast_floats(val, dtype)
     model = cast_floats(jh.NominalModel.from_plant(nominal), dtype)
-    objective = Objective(param, model, config.train_options(), config.loss_config())
+    barrier = None
+    if config.barrier_weight > 0:
+        barrier = make_barrier(
+            nominal,
+            uncertainty,
+            config.train_options(),
+            weight=config.barrier_weight,
+            onset=config.barrier_onset,
+        )
+    objective = Objective(
+        param,
+        model,
+        config.train_options(),
+        config.loss_config(),
+        outlier_factor=float(config.outlier_factor),
+        barrier=barrier,
+    )
     return Setup(
         config, nominal, param, objective, pool, val, config.val_options(), uncertainty, dtype
     )
@@ -152,10 +168,18 @@ def validation_record(step: int, trajectories: int, summary: dict) -> dict:
     }
 
 
-def minibatch(pool: jh.Scenarios, key, step, size: int) -> jh.Scenarios:
-    """Minibatch ``step``: ``size`` distinct pool samples, a function of (key, step) only."""
-    index = jax.random.choice(jax.random.fold_in(key, step), pool.size, (size,), replace=False)
-    return pool.take(index)
+def minibatch(pool: jh.Scenarios, key, step, size: int, extra=None) -> jh.Scenarios:
+    """Minibatch ``step``: ``size`` distinct pool samples, a function of (key, step) only.
+
+    ``extra`` (adversarial plants, fixed size ``a``): the batch is ``size - a`` pool samples
+    followed by ``extra``, so the budget per step stays ``size``.
+    """
+    n_extra = 0 if extra is None else extra.size
+    index = jax.random.choice(
+        jax.random.fold_in(key, step), pool.size, (size - n_extra,), replace=False
+    )
+    batch = pool.take(index)
+    return batch if extra is None else batch.concatenate(extra)
 
 
 # -- Adam ---------------------------------------------------------------------------------
@@ -192,16 +216,20 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
     key = jax.random.key(config.seed)
 
     @jax.jit
-    def update(trainable, fixed, opt_state, pool, step, lr_scale):
+    def update(trainable, fixed, opt_state, pool, step, lr_scale, extra=None):
         if counter is not None:
             counter.count += 1  # Python side effect: runs only while tracing
-        batch = minibatch(pool, key, step, config.batch)
+        batch = minibatch(pool, key, step, config.batch, extra)
         loss, grad, info = objective.value_and_grad(trainable, fixed, batch, config.gradient_mode)
         # optax computes decay ** count with an int32 count: allowed under the standard
         # promotion rules, refused under "strict" (which the test suite enables).
         with jax.numpy_dtype_promotion("standard"):
             updates, opt_state = optimizer.update(grad, opt_state, trainable)
         updates = jax.tree.map(lambda u: u * lr_scale.astype(u.dtype), updates)
+        if config.max_step > 0:  # trust region in log-gain space
+            updates = jax.tree.map(
+                lambda u: jnp.clip(u, -config.max_step, config.max_step), updates
+            )
         trainable = param.project(optax.apply_updates(trainable, updates))
         stats = {
             "loss": loss,
@@ -240,9 +268,20 @@ class RunResult:
     wall_s: float = 0.0
 
 
-def _validate_into(setup, theta, step, trajectories, history, bar=None):
+def _wall(t_start):
+    return time.perf_counter() - t_start
+
+
+def _validate_into(setup, theta, step, trajectories, history, bar=None, wall_s=0.0):
+    """Validate ``theta`` and append a record; ``wall_s``: the run's wall time so far, of
+    which the time spent in earlier validations is subtracted (``record["wall_s"]``: the
+    optimiser's own wall time)."""
+    t0 = time.perf_counter()
     summary, result = evaluate(setup, theta)
     record = validation_record(step, trajectories, summary)
+    spent = history.get("validation_wall_s", 0.0)
+    record["wall_s"] = max(float(wall_s) - spent, 0.0)
+    history["validation_wall_s"] = spent + (time.perf_counter() - t0)
     history["validation"].append(record)
     if bar is not None:
         bar.write(
@@ -277,6 +316,45 @@ def make_pool_loss(setup: Setup):
     return pool_loss
 
 
+def monitor_pool(setup: Setup) -> jh.Scenarios:
+    """The plants the pool monitor evaluates: the first ``monitor_samples`` of the pool."""
+    n = setup.config.monitor_samples
+    return setup.pool if n in (0, setup.pool.size) else setup.pool.take(slice(0, n))
+
+
+def adversarial_search(setup: Setup, theta, round_index: int):
+    """Worst plants of the box for ``theta``'s gains, searched from random pool plants.
+
+    Returns ``(scenarios, values, evaluations)``: the ``adversarial_keep`` worst (by the
+    per-sample cost, training horizon) and the trajectories spent.
+    """
+    from jaxhydro._worst_case import box_from_scenarios, worst_case
+
+    config = setup.config
+    key = jax.random.fold_in(jax.random.key(config.seed), 0x414456 + round_index)  # "ADV"
+    index = np.asarray(
+        jax.random.choice(key, setup.pool.size, (config.adversarial_starts,), replace=False)
+    )
+    starts = setup.pool.take(index)
+    result = worst_case(
+        setup.param.gains(theta),
+        setup.nominal,
+        setup.uncertainty,
+        setup.model,
+        options=setup.objective.options,
+        starts=config.adversarial_starts,
+        steps=config.adversarial_steps,
+        objective="cost",
+        loss_config=setup.objective.loss_config,
+        simulate_fn=simulate_one,
+        dtype=setup.dtype,
+        initial=(box_from_scenarios(starts, setup.uncertainty, setup.nominal), starts.noise_key),
+    )
+    keep = result.scenarios.take(slice(0, config.adversarial_keep))
+    keep = cast_floats(keep, setup.dtype)
+    return keep, result.value[: config.adversarial_keep], result.evaluations
+
+
 def run_adam(
     setup: Setup,
     out_dir: str | Path,
@@ -288,16 +366,24 @@ def run_adam(
 ) -> RunResult | None:
     """Gradient descent (Adam) on the log-gains. Returns ``None`` if stopped early.
 
-    **Pool monitor.** Minibatch gradients can not see a cliff coming: the loss stays smooth
-    while a gain drifts towards the edge of the region where a rare plant's loop is stable,
-    and once over the edge that plant's cost jumps by orders of magnitude and its gradient is
-    noise. So every ``monitor_every`` steps the robust loss of the whole training pool (its
-    empirical objective; training horizon, forward only) is evaluated. A step that raises it
-    above ``reject_factor`` times the best value so far is rejected: the parameters and
-    optimiser state go back to the best point and the learning rate is halved (and doubled
-    again, up to the schedule's, at each new best). The result is the point with the best
-    pool loss (early stopping on training data only; the held-out
-    validation plays no part in it).
+    The default optimiser is stable without undoing steps (``tuning/README.md``: float64
+    gradients, per-plant gradient outlier clipping, a per-step trust region). The result is the
+    last point, or, with the pool monitor on, the point with the best monitored pool loss.
+
+    **Pool monitor** (``monitor_every > 0``, off by default): every ``monitor_every`` steps the
+    robust loss of the training pool (or its first ``monitor_samples`` plants; training
+    horizon, forward only) is evaluated. A step that raises it above ``reject_factor`` times
+    the best value so far is rejected: parameters and optimiser state go back to the best point
+    and the learning rate is halved (doubled again, up to the schedule's, at each new best).
+    Its trajectories count in the budget.
+
+    **Adversarial training** (``adversarial_every > 0``): every ``adversarial_every`` steps a
+    worst-case search (:func:`jaxhydro.worst_case`, per-sample cost, from random pool plants)
+    refreshes a buffer of ``adversarial_keep`` plants that every following minibatch contains
+    (in place of as many pool plants). Its trajectories count in the budget.
+
+    ``history["train"][i]["trajectories"]`` counts every simulated training-horizon
+    trajectory so far: minibatches, monitor and adversarial searches.
     """
     config, param = setup.config, setup.param
     out_dir = Path(out_dir)
@@ -308,23 +394,31 @@ def run_adam(
     opt_state = optimizer.init(trainable)
     best = (trainable, opt_state)
     monitor = {"best_loss": None, "best_step": 0, "lr_scale": 1.0, "rejected": []}
+    counts = {"train": 0, "monitor": 0, "adversarial": 0}
+    adversarial = config.adversarial_every > 0
+    extra = setup.pool.take(slice(0, config.adversarial_keep)) if adversarial else None
     step = 0
-    history: dict[str, list] = {"train": [], "validation": [], "monitor": []}
+    history: dict[str, list] = {"train": [], "validation": [], "monitor": [], "adversarial": []}
     before = None
     if resume:
-        like = (trainable, opt_state, trainable, opt_state)
+        like = (trainable, opt_state, trainable, opt_state, _extra_arrays(extra))
         payload, arrays = load_checkpoint(out_dir, like)
         _check_resume(payload, config, out_dir)
         trainable, opt_state = arrays[0], arrays[1]
         best = (arrays[2], arrays[3])
+        extra = _extra_from_arrays(arrays[4], setup.pool.nominal)
         step, history, before = payload["step"], payload["history"], payload["before"]
-        monitor = payload["monitor"]
+        monitor, counts = payload["monitor"], payload["counts"]
     # counter.count: how often the update step was traced (compiled) in this process for this
     # setup, over every run that reused it; 1 means it compiled once.
     counter, update = cached(setup, "adam_update", lambda: _counted_update(setup, optimizer))
     pool_loss = cached(setup, "pool_loss", lambda: make_pool_loss(setup))
+    watched = monitor_pool(setup)
     bar = _progress(config.steps, f"adam {config.axis}", step, progress)
     before_result = None
+
+    def total():
+        return counts["train"] + counts["monitor"] + counts["adversarial"]
 
     def save():
         _save(
@@ -333,14 +427,15 @@ def run_adam(
             step,
             history,
             before,
-            (trainable, opt_state, *best),
+            (trainable, opt_state, *best, _extra_arrays(extra)),
             on_checkpoint,
-            extra={"monitor": monitor},
+            extra={"monitor": monitor, "counts": counts},
         )
 
     def check_pool():
         nonlocal trainable, opt_state, best
-        value, info = pool_loss(trainable, fixed, setup.pool)
+        value, info = pool_loss(trainable, fixed, watched)
+        counts["monitor"] += watched.size
         value = float(value)
         record = {"step": step, "pool_loss": value, "failed": float(info.failed)}
         finite = np.isfinite(value)
@@ -364,10 +459,23 @@ def run_adam(
             record["action"] = "kept"
         history["monitor"].append(record)
 
+    def refresh_adversarial():
+        nonlocal extra
+        rnd = len(history["adversarial"])
+        found, values, spent = adversarial_search(setup, eqx.combine(trainable, fixed), rnd)
+        extra = found
+        counts["adversarial"] += spent
+        history["adversarial"].append(
+            {"step": step, "costs": [float(v) for v in values], "trajectories": spent}
+        )
+
     try:
         if before is None:
             before, before_result = _validate_into(setup, theta0, 0, 0, history, bar)
-            check_pool()
+            if config.monitor_every:
+                check_pool()
+            if adversarial:
+                refresh_adversarial()
             save()
         done_here = 0
         while step < config.steps:
@@ -378,14 +486,21 @@ def run_adam(
                 setup.pool,
                 jnp.asarray(step),
                 jnp.asarray(monitor["lr_scale"], setup.dtype),
+                extra,
             )
             info = _info_dict(stats["info"])
             jh.check_failures(stats["info"], setup.objective.loss_config, f"training step {step}")
             step += 1
             done_here += 1
+            counts["train"] += config.batch
+            if config.monitor_every and (step % config.monitor_every == 0 or step == config.steps):
+                check_pool()
+            if adversarial and step % config.adversarial_every == 0 and step < config.steps:
+                refresh_adversarial()
             record = {
                 "step": step,
-                "trajectories": step * config.batch,
+                "trajectories": total(),
+                "train_trajectories": counts["train"],
                 "loss": float(stats["loss"]),
                 "grad_norm": float(stats["grad_norm"]),
                 "learning_rate": float(schedule(step - 1)) * monitor["lr_scale"],
@@ -398,19 +513,27 @@ def run_adam(
             history["train"].append(record)
             bar.update(1)
             bar.set_postfix(loss=f"{record['loss']:.4g}", failed=int(info["failed"]))
-            if step % config.monitor_every == 0 or step == config.steps:
-                check_pool()
             if step % config.val_every == 0 and step < config.steps:
                 _validate_into(
-                    setup, eqx.combine(trainable, fixed), step, step * config.batch, history, bar
+                    setup,
+                    eqx.combine(trainable, fixed),
+                    step,
+                    total(),
+                    history,
+                    bar,
+                    _wall(t_start),
                 )
             if step % config.checkpoint_every == 0 or step == config.steps:
                 save()
             if stop_after is not None and done_here >= stop_after and step < config.steps:
                 return None
-        theta = eqx.combine(best[0], fixed)
-        after, after_result = _validate_into(setup, theta, step, step * config.batch, history, bar)
-        after["selected_step"] = monitor["best_step"]
+        final = best[0] if config.monitor_every else trainable
+        theta = eqx.combine(final, fixed)
+        after, after_result = _validate_into(
+            setup, theta, step, total(), history, bar, _wall(t_start)
+        )
+        after["selected_step"] = monitor["best_step"] if config.monitor_every else step
+        after["trajectories"] = dict(counts, total=total())
     finally:
         bar.close()
     if before_result is None:  # resumed: the sweep of the design gains is cheap to redo
@@ -425,6 +548,21 @@ def run_adam(
         counter.count,
         time.perf_counter() - t_start,
     )
+
+
+def _extra_arrays(extra):
+    """The adversarial buffer as plain arrays (PRNG keys as their key data) for checkpoints."""
+    if extra is None:
+        return None
+    return (extra.plant, extra.initial_pressures, jax.random.key_data(extra.noise_key))
+
+
+def _extra_from_arrays(arrays, nominal):
+    if arrays is None:
+        return None
+    plant, p0, key_data = arrays
+    keys = jax.random.wrap_key_data(jnp.asarray(key_data))
+    return jh.Scenarios(plant, tuple(p0), keys, nominal)
 
 
 def _save(out_dir, config, step, history, before, arrays, on_checkpoint, extra=None):
@@ -518,12 +656,21 @@ def run_cmaes(
     pool_loss = cached(setup, "pool_loss", lambda: make_pool_loss(setup))
     # The same pool monitor as Adam's, at the same budget points: the result is the
     # distribution mean with the best pool loss (early stopping on training data).
-    monitor = payload["monitor"] if resume else {"best_loss": None, "best_step": 0, "best": None}
-    monitor_budget = config.monitor_every * config.batch
+    monitor = (
+        payload["monitor"]
+        if resume
+        else {"best_loss": None, "best_step": 0, "best": None, "trajectories": 0}
+    )
+    monitor_budget = max(config.monitor_every, 1) * config.batch
+    watched = monitor_pool(setup)
 
     def check_pool(vector):
+        if not config.monitor_every:
+            monitor.update(best_step=gen, best=np.asarray(vector).tolist())
+            return
         train, fixed = param.partition(param.theta_from_vector(vector, setup.dtype))
-        value = float(pool_loss(train, fixed, setup.pool)[0])
+        value = float(pool_loss(train, fixed, watched)[0])
+        monitor["trajectories"] += watched.size
         history.setdefault("monitor", []).append({"step": gen, "pool_loss": value})
         if monitor["best_loss"] is None or (np.isfinite(value) and value <= monitor["best_loss"]):
             monitor.update(best_loss=value, best_step=gen, best=np.asarray(vector).tolist())
@@ -535,7 +682,8 @@ def run_cmaes(
     try:
         if before is None:
             before, before_result = _validate_into(setup, theta0, 0, 0, history, bar)
-            check_pool(np.zeros(len(param.trainable)))
+            if config.monitor_every:
+                check_pool(np.zeros(len(param.trainable)))
             _save_cma(out_dir, config, gen, history, before, es, rng_state, monitor, on_checkpoint)
         done_here = 0
         while gen < generations:
@@ -546,20 +694,29 @@ def run_cmaes(
                 jnp.asarray(candidates, setup.dtype), setup.pool, jnp.asarray(gen)
             )
             losses, failed = np.asarray(losses, np.float64), np.asarray(failed)
-            fraction = failed.sum() / (config.cmaes_popsize * config.cmaes_batch)
+            # Invalid runs of exploratory candidates are scored (failure cost) and are part of
+            # a black-box search; the run stops only when the generation's best candidate
+            # fails more than the budget (the distribution has left the valid region).
+            best_i = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
+            fraction = failed[best_i] / config.cmaes_batch
             if fraction > setup.objective.loss_config.max_failure_fraction:
                 raise jh.TooManyFailuresError(
-                    f"CMA-ES generation {gen}: {int(failed.sum())} of "
-                    f"{config.cmaes_popsize * config.cmaes_batch} simulations failed, more than "
-                    f"max_failure_fraction = {setup.objective.loss_config.max_failure_fraction:g}"
+                    f"CMA-ES generation {gen}: the best candidate's {int(failed[best_i])} of "
+                    f"{config.cmaes_batch} simulations failed, more than max_failure_fraction = "
+                    f"{setup.objective.loss_config.max_failure_fraction:g}"
                 )
             with _numpy_rng(rng_state) as state:
                 es.tell(list(candidates), losses.tolist())
             rng_state = state[0]
             gen += 1
             done_here += 1
-            trajectories = gen * per_generation
             mean = np.asarray(es.mean)
+            previous = gen * per_generation - per_generation
+            if (gen * per_generation) // monitor_budget > previous // monitor_budget or (
+                gen == generations
+            ):
+                check_pool(mean)
+            trajectories = gen * per_generation + monitor["trajectories"]
             record = {
                 "step": gen,
                 "trajectories": trajectories,
@@ -574,10 +731,7 @@ def run_cmaes(
             history["train"].append(record)
             bar.update(1)
             bar.set_postfix(loss=f"{record['loss']:.4g}", sigma=f"{es.sigma:.3g}")
-            previous = trajectories - per_generation
-            if trajectories // monitor_budget > previous // monitor_budget or gen == generations:
-                check_pool(mean)
-            crossed = trajectories // val_budget > previous // val_budget
+            crossed = (gen * per_generation) // val_budget > previous // val_budget
             if crossed and gen < generations:
                 _validate_into(
                     setup,
@@ -586,6 +740,7 @@ def run_cmaes(
                     trajectories,
                     history,
                     bar,
+                    _wall(t_start),
                 )
             if gen % config.checkpoint_every == 0 or gen == generations:
                 _save_cma(
@@ -596,8 +751,15 @@ def run_cmaes(
         # The distribution mean (pycma's estimate of the optimum under noise) with the best
         # pool loss.
         theta = param.theta_from_vector(np.asarray(monitor["best"]), setup.dtype)
-        after, after_result = _validate_into(setup, theta, gen, gen * per_generation, history, bar)
+        spent = gen * per_generation + monitor["trajectories"]
+        after, after_result = _validate_into(setup, theta, gen, spent, history, bar, _wall(t_start))
         after["selected_step"] = monitor["best_step"]
+        after["trajectories"] = {
+            "train": gen * per_generation,
+            "monitor": monitor["trajectories"],
+            "adversarial": 0,
+            "total": spent,
+        }
     finally:
         bar.close()
     if before_result is None:

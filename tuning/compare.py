@@ -8,11 +8,14 @@
 
 Both runs minimise the same loss on minibatches of the same training pool and are validated
 on the same held-out plants; the budget is counted in simulated training trajectories. The
-comparison reports both final results side by side and the number of trajectories Adam needed
+comparison counts every simulated trajectory of both methods (training minibatches or
+candidates, pool-monitor and adversarial evaluations), reports both final results side by side
+and the number of trajectories Adam needed
 to first reach (at a validation) the validation loss CMA-ES ended with: the ratio of the
 CMA-ES budget to that number measures what the gradient is worth. With validations every
 ``val_every`` steps the Adam count is rounded up to a validation point, so the ratio is a
-lower bound. Writes ``comparison.md`` (default: in the Adam run's folder) and prints it.
+lower bound. Writes ``comparison.md``/``.json``/``.png`` (validation CVaR90 against trajectories
+and against wall time; default: in the Adam run's folder) and prints the table.
 """
 
 from __future__ import annotations
@@ -53,6 +56,10 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         "adam_trajectories": adam_final["trajectories"],
         "adam_trajectories_to_reach_cmaes_final": reached,
         "trajectory_ratio": (cma_budget / reached) if reached else None,
+        "adam_final_cvar90_m": adam_final["rms_position_cvar90_m"],
+        "cmaes_final_cvar90_m": cma_final["rms_position_cvar90_m"],
+        "adam_wall_s": adam_final.get("wall_s"),
+        "cmaes_wall_s": cma_final.get("wall_s"),
     }
     rows = [
         ("validation loss", "loss", "{:.4g}", 1.0),
@@ -74,7 +81,7 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         "",
         "| | design-rule gains | Adam | CMA-ES |",
         "|---|---|---|---|",
-        f"| training trajectories | 0 | {adam_final['trajectories']} | {cma_budget} |",
+        f"| simulated trajectories (all) | 0 | {adam_final['trajectories']} | {cma_budget} |",
     ]
     for label, key, fmt, scale in rows:
 
@@ -110,6 +117,40 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
     return "\n".join(lines), result
 
 
+def plot_comparison(runs: dict, path: Path, title: str | None = None) -> Path:
+    """Validation CVaR90 of the RMS position error against trajectories (all counted) and
+    against the optimiser's wall time (validations excluded), one line per run folder."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._io import atomic_write_bytes
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for label, folder in runs.items():
+        hist = json.loads((Path(folder) / "history.json").read_text())["validation"]
+        cvar = [r["rms_position_cvar90_m"] * 1e3 for r in hist]
+        axes[0].semilogy([r["trajectories"] for r in hist], cvar, "o-", label=label)
+        axes[1].semilogy([r.get("wall_s", 0.0) for r in hist], cvar, "o-", label=label)
+    axes[0].set_xlabel("simulated trajectories (training, monitor, adversarial)")
+    axes[1].set_xlabel("optimiser wall time [s] (validations excluded)")
+    for a in axes:
+        a.set_ylabel("validation CVaR90 RMS error [mm]")
+        a.grid(True, which="both", alpha=0.3)
+        a.legend()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m tuning.compare", description=__doc__.split("\n")[0])
     p.add_argument("--adam", type=Path, required=True, help="output folder of the Adam run")
@@ -122,6 +163,7 @@ def main(argv=None) -> int:
         p.error(str(err))
     out = args.out if args.out is not None else args.adam / "comparison.md"
     atomic_write_text(out, text)
+    plot_comparison({"Adam": args.adam, "CMA-ES": args.cmaes}, out.with_suffix(".png"))
     atomic_write_text(out.with_suffix(".json"), json.dumps(result, indent=2) + "\n")
     print(text)
     return 0

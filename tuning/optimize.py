@@ -23,6 +23,12 @@ Validates on held-out plants (another seed, the full 20 s task) at the start, ev
   ``trajectories.png``;
 - ``checkpoint.pkl`` every ``checkpoint_every`` steps (atomic); ``--resume`` continues from it
   to the result an uninterrupted run gives.
+
+Exit codes: 0 tuned gains not worse than the design gains; 2 an error (too many invalid
+simulations, a refused ``--resume``; one line on stderr); 3 the run finished but the tuned
+gains are worse than the design-rule gains on the validation CVaR90, the validation max, the
+invalid-run count or the worst-case search (``validation.json``: ``"improved": false`` and the
+reasons; the outputs are written all the same); argparse errors exit with 2 as well.
 """
 
 from __future__ import annotations
@@ -43,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m tuning.optimize", description=__doc__.split("\n\n")[0]
     )
     p.add_argument("--axis", choices=("boom", "stick", "bucket"), default=None)
+    p.add_argument(
+        "--axis-file", type=Path, help="axis TOML (e.g. from experiments.identify) as the nominal"
+    )
     p.add_argument("--steps", type=int, help="optimiser steps (CMA-ES: same trajectory budget)")
     p.add_argument("--batch", type=int, help="training plants per step")
     p.add_argument("--samples-val", type=int, help="held-out validation plants (default 4096)")
@@ -78,6 +87,10 @@ def config_from_args(args, parser) -> TuningConfig:
             value = getattr(args, attr)
             if value is not None:
                 changes[field] = value
+        if args.axis_file is not None:
+            if args.axis is not None:
+                raise ValueError("--axis and --axis-file are exclusive; give one")
+            changes["axis"] = str(args.axis_file)  # TuningConfig.axis takes a file path
         return config.replace(**changes)
     except ValueError as err:
         parser.error(str(err))
@@ -103,8 +116,9 @@ def main(argv=None) -> int:
     from ._report import write_outputs
     from ._run import make_setup, run_adam, run_cmaes
 
+    name = config.axis if config.axis in jh.AXES else Path(config.axis).stem
     default_out = Path("runs/tune") / (
-        config.axis if config.method == "adam" else f"{config.axis}-{config.method}"
+        name if config.method == "adam" else f"{name}-{config.method}"
     )
     out = args.out if args.out is not None else default_out
     out.mkdir(parents=True, exist_ok=True)
@@ -131,6 +145,8 @@ def main(argv=None) -> int:
         print(f"stopped after {args.stop_after} step(s); checkpoint in {out} (use --resume)")
         return 0
     validation = write_outputs(out, setup, run, method=config.method, command=command)
+    from ._report import EXIT_NOT_IMPROVED
+
     lim = validation["limits"]
     b = validation["before"]["rms_position_error_m"]["cvar90"]
     a = validation["after"]["rms_position_error_m"]["cvar90"]
@@ -140,6 +156,14 @@ def main(argv=None) -> int:
         f"saturation {'ok' if lim['saturation_ok'] else 'EXCEEDED'}, chattering "
         f"{'ok' if lim['chattering_ok'] else 'EXCEEDED'}; {run.wall_s:.0f} s; outputs in {out}"
     )
+    if not validation["improved"]:
+        print(
+            "WARNING: the tuned gains are WORSE than the design-rule gains: "
+            + "; ".join(validation["reasons"])
+            + f" (validation.json: improved = false; exit code {EXIT_NOT_IMPROVED})",
+            file=sys.stderr,
+        )
+        return EXIT_NOT_IMPROVED
     return 0
 
 

@@ -1,0 +1,267 @@
+"""The tuner's claims from one command: ``python -m benchmarks.bench_tuning``.
+
+    python -m benchmarks.bench_tuning [--axes boom,stick,bucket] [--seeds 0,1,2,3,4]
+        [--out FILE.md] [--dir DIR] [--no-cmaes] [--quick]
+
+Runs the default tuning (``python -m tuning.optimize --axis A --seed S``, every other option
+at its default) for each axis and seed, and the CMA-ES baseline at the same number of
+simulated trajectories, every trajectory counted for both (training minibatches or candidates,
+pool-monitor and adversarial evaluations); then ``tuning.compare`` per run pair. Writes a
+table (median and range across seeds) of: the validation CVaR90 and max of the RMS position
+error, design vs tuned, and their ratio; the worst-case search error; limit-cycle plants;
+pool-check rejections; trajectories Adam needed to reach CMA-ES's final validation loss and
+the ratio to CMA-ES's; CVaR90 of CMA-ES; wall times; and the verdict (exit code 3 = worse than
+design). Each run is a subprocess (fresh JAX, the CLI's XLA options), sequential.
+
+Output: ``DIR/tuning.md`` (default ``runs/bench/tuning/``) plus each run's folder under
+``DIR``; ``--out FILE`` writes the table there too (``benchmarks/results/tuning.md`` for the
+README); ``--table-only`` rebuilds the table from the run folders already in ``DIR``.
+``--quick``: one axis, one seed, a tiny configuration (seconds, for CI smoke tests;
+its numbers mean nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from ._common import REPO
+
+QUICK = {
+    "steps": 3,
+    "batch": 4,
+    "samples_train": 8,
+    "samples_val": 8,
+    "train_duration_s": 0.4,
+    "train_metric_start_s": 0.1,
+    "val_duration_s": 0.5,
+    "val_metric_start_s": 0.1,
+    "val_every": 2,
+    "report_sliding_samples": 1,
+    "cmaes_popsize": 4,
+    "cmaes_batch": 1,
+    "check_worst_case_starts": 2,
+    "check_worst_case_steps": 1,
+}
+
+
+def _run(args: list[str], timeout: float) -> tuple[int, float, str]:
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", *args],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            check=False,
+        )
+    except subprocess.TimeoutExpired:
+        return 124, time.perf_counter() - t0, f"timed out after {timeout:.0f} s"
+    tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] if proc.returncode else []
+    return proc.returncode, time.perf_counter() - t0, " ".join(tail)
+
+
+def run_one(axis: str, seed: int, folder: Path, config: Path | None, cmaes: bool, timeout: float):
+    """Adam (default) and optionally CMA-ES for one axis and seed; returns a result row."""
+    extra = ["--config", str(config)] if config is not None else []
+    base = ["tuning.optimize", "--axis", axis, "--seed", str(seed), "--no-progress", *extra]
+    row: dict = {"axis": axis, "seed": seed}
+    rc, wall, err = _run([*base, "--out", str(folder / "adam")], timeout)
+    row.update(adam_exit=rc, adam_wall_s=wall, adam_error=err)
+    if rc not in (0, 3):
+        return row
+    if cmaes:
+        rc, wall, err = _run([*base, "--method", "cmaes", "--out", str(folder / "cmaes")], timeout)
+        row.update(cmaes_exit=rc, cmaes_wall_s=wall, cmaes_error=err)
+        if rc in (0, 3):
+            _run(
+                [
+                    "tuning.compare",
+                    "--adam",
+                    str(folder / "adam"),
+                    "--cmaes",
+                    str(folder / "cmaes"),
+                    "--out",
+                    str(folder / "comparison.md"),
+                ],
+                timeout,
+            )
+    return collect(row, folder)
+
+
+def collect(row: dict, folder: Path) -> dict:
+    """Read one axis/seed folder's outputs (Adam, and CMA-ES and the comparison if present)."""
+    if not (folder / "adam" / "validation.json").exists():
+        return row
+    val = json.loads((folder / "adam" / "validation.json").read_text())
+    row.setdefault("adam_exit", 0 if val["improved"] else 3)
+    cma_val = folder / "cmaes" / "validation.json"
+    if cma_val.exists():
+        row.setdefault("cmaes_exit", 0 if json.loads(cma_val.read_text())["improved"] else 3)
+    hist = json.loads((folder / "adam" / "history.json").read_text())
+    b, a = val["before"]["rms_position_error_m"], val["after"]["rms_position_error_m"]
+    checks = hist.get("monitor", [])
+    rejected = sum(1 for m in checks if str(m.get("action", "")).startswith("rejected"))
+    wc = val.get("worst_case", {})
+    row.update(
+        improved=val["improved"],
+        reasons=val["reasons"],
+        cvar_before_mm=b["cvar90"] * 1e3,
+        cvar_after_mm=a["cvar90"] * 1e3,
+        cvar_ratio=b["cvar90"] / a["cvar90"],
+        max_before_mm=b["max"] * 1e3,
+        max_after_mm=a["max"] * 1e3,
+        limit_cycle=bool(a["max"] > 5 * a["cvar90"]),
+        failed_before=val["before"]["failed"]["count"],
+        failed_after=val["after"]["failed"]["count"],
+        monitor_checks=len(checks),
+        monitor_rejected=rejected,
+        trajectories=val["after"].get("trajectories", {}).get("total"),
+    )
+    if wc.get("searched"):
+        row.update(
+            worst_before_mm=wc["before"]["worst_rms_position_error_m"] * 1e3,
+            worst_after_mm=wc["after"]["worst_rms_position_error_m"] * 1e3,
+        )
+    if (folder / "comparison.json").exists():
+        cmp = json.loads((folder / "comparison.json").read_text())
+        row.update(
+            cmaes_cvar_mm=cmp["cmaes_final_cvar90_m"] * 1e3,
+            cmaes_trajectories=cmp["cmaes_trajectories"],
+            adam_to_reach=cmp["adam_trajectories_to_reach_cmaes_final"],
+            trajectory_ratio=cmp["trajectory_ratio"],
+            adam_opt_wall_s=cmp["adam_wall_s"],
+            cmaes_opt_wall_s=cmp["cmaes_wall_s"],
+        )
+    return row
+
+
+def _stat(rows, key, fmt="{:.3g}"):
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    if not vals:
+        return "n/a"
+    med = statistics.median(vals)
+    if len(vals) == 1:
+        return fmt.format(med)
+    return f"{fmt.format(med)} ({fmt.format(min(vals))}-{fmt.format(max(vals))})"
+
+
+def table(rows: list[dict], seeds: list[int], command: str, load: str) -> str:
+    lines = [
+        "# Tuning benchmark: default tuning per axis and seed",
+        "",
+        f"Command: `{command}`. Seeds {', '.join(map(str, seeds))}; median (min-max) across "
+        f"seeds. Machine: {os.cpu_count()} CPU cores, load average at the start {load}. "
+        "Validation: 4096 held-out plants, 20 s task. Trajectories: every simulated "
+        "training-horizon run (minibatches or candidates, monitor, adversarial).",
+        "",
+        "| axis | CVaR90 design [mm] | CVaR90 tuned [mm] | ratio | max design [mm] | "
+        "max tuned [mm] | worst-case design [mm] | worst-case tuned [mm] | limit cycles | "
+        "pool rejections | CMA-ES CVaR90 [mm] | Adam trajectories to CMA-ES final | "
+        "CMA-ES trajectories | ratio | wall Adam [s] | wall CMA-ES [s] | not improved |",
+        "|" + "---|" * 17,
+    ]
+    for axis in dict.fromkeys(r["axis"] for r in rows):
+        rs = [r for r in rows if r["axis"] == axis]
+        rej = sum(r.get("monitor_rejected", 0) for r in rs)
+        chk = sum(r.get("monitor_checks", 0) for r in rs)
+        lines.append(
+            f"| {axis} | {_stat(rs, 'cvar_before_mm')} | {_stat(rs, 'cvar_after_mm')} | "
+            f"{_stat(rs, 'cvar_ratio', '{:.2f}')} | {_stat(rs, 'max_before_mm')} | "
+            f"{_stat(rs, 'max_after_mm')} | {_stat(rs, 'worst_before_mm')} | "
+            f"{_stat(rs, 'worst_after_mm')} | "
+            f"{sum(bool(r.get('limit_cycle')) for r in rs)} of {len(rs)} | "
+            f"{rej} of {chk} | {_stat(rs, 'cmaes_cvar_mm')} | "
+            f"{_stat(rs, 'adam_to_reach', '{:.0f}')} | "
+            f"{_stat(rs, 'cmaes_trajectories', '{:.0f}')} | "
+            f"{_stat(rs, 'trajectory_ratio', '{:.1f}')} | {_stat(rs, 'adam_wall_s', '{:.0f}')} | "
+            f"{_stat(rs, 'cmaes_wall_s', '{:.0f}')} | "
+            f"{sum(1 for r in rs if r.get('improved') is False)} of {len(rs)} |"
+        )
+    lines += ["", "Per run:", ""]
+    for r in rows:
+        reached = r.get("adam_to_reach")
+        lines.append(
+            f"- {r['axis']} seed {r['seed']}: exit {r.get('adam_exit')}"
+            + (f" ({r['adam_error']})" if r.get("adam_error") else "")
+            + (
+                f", CVaR90 {r['cvar_before_mm']:.3g} -> {r['cvar_after_mm']:.3g} mm "
+                f"({r['cvar_ratio']:.2f}x), max {r['max_before_mm']:.3g} -> "
+                f"{r['max_after_mm']:.3g} mm"
+                if "cvar_ratio" in r
+                else ""
+            )
+            + (f", CMA-ES {r['cmaes_cvar_mm']:.3g} mm" if r.get("cmaes_cvar_mm") else "")
+            + (f", Adam reached CMA-ES's final loss after {reached}" if reached else "")
+            + (f"; reasons: {'; '.join(r['reasons'])}" if r.get("reasons") else "")
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.bench_tuning", description=__doc__)
+    p.add_argument("--axes", default="boom,stick,bucket")
+    p.add_argument("--seeds", default="0,1,2,3,4")
+    p.add_argument("--dir", type=Path, default=Path("runs/bench/tuning"))
+    p.add_argument("--out", type=Path, help="also write the table here")
+    p.add_argument("--no-cmaes", action="store_true", help="skip the CMA-ES baseline")
+    p.add_argument("--quick", action="store_true", help="tiny smoke configuration")
+    p.add_argument("--timeout", type=float, default=3600.0, help="per run [s]")
+    p.add_argument(
+        "--table-only",
+        action="store_true",
+        help="rebuild the table from the run folders already in --dir (no runs)",
+    )
+    args = p.parse_args(argv)
+    axes = [a for a in args.axes.split(",") if a]
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s]
+    except ValueError:
+        p.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
+    bad = [a for a in axes if a not in ("boom", "stick", "bucket")]
+    if bad or not axes or not seeds:
+        p.error(f"--axes: unknown or empty {bad or args.axes!r}")
+    config = None
+    args.dir.mkdir(parents=True, exist_ok=True)
+    if args.quick:
+        axes, seeds = axes[:1], seeds[:1]
+        config = args.dir / "quick.toml"
+        config.write_text(
+            "[tuning]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in QUICK.items())
+        )
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    rows = []
+    for axis in axes:
+        for seed in seeds:
+            folder = args.dir / f"{axis}-{seed}"
+            if args.table_only:
+                if not (folder / "adam" / "validation.json").exists():
+                    continue
+                row = collect({"axis": axis, "seed": seed}, folder)
+            else:
+                row = run_one(axis, seed, folder, config, not args.no_cmaes, args.timeout)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    command = "python -m benchmarks.bench_tuning" + (
+        " " + " ".join(argv) if argv else (" " + " ".join(sys.argv[1:]) if argv is None else "")
+    )
+    text = table(rows, seeds, command.strip(), load)
+    (args.dir / "tuning.md").write_text(text)
+    (args.dir / "tuning.json").write_text(json.dumps(rows, indent=2) + "\n")
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    print(text)
+    failed = [r for r in rows if r.get("adam_exit") not in (0, 3)]
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

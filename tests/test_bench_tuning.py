@@ -1,0 +1,19 @@
+"""Smoke test of python -m benchmarks.bench_tuning --quick (numbers not checked)."""
+
+import json
+
+from benchmarks import bench_tuning
+
+
+def test_bench_tuning_quick_writes_its_table(tmp_path):
+    out = tmp_path / "tuning.md"
+    rc = bench_tuning.main(["--quick", "--dir", str(tmp_path / "runs"), "--out", str(out)])
+    assert rc == 0
+    text = out.read_text()
+    assert text == (tmp_path / "runs" / "tuning.md").read_text()
+    rows = [r for r in text.splitlines() if r.startswith("| bucket |")]
+    assert len(rows) == 1 and rows[0].count("|") == 18
+    (row,) = json.loads((tmp_path / "runs" / "tuning.json").read_text())
+    assert row["adam_exit"] in (0, 3) and row["cmaes_exit"] in (0, 3)
+    assert row["trajectories"] > 0 and row["cmaes_trajectories"] > 0
+    assert (tmp_path / "runs" / "bucket-0" / "comparison.png").exists()
