@@ -62,6 +62,14 @@ from ._uncertainty import Scenarios
 # Memory bound of one chunk's per-sample arrays (noise drawn up front, scan inputs).
 DEFAULT_CHUNK_BYTES = 256 * 2**20
 MAX_CHUNK_SIZE = 4096
+# Measured chunk size of best throughput per float itemsize (benchmarks/results/chunks.md,
+# ``python -m benchmarks.bench_chunks``: N = 4096, 2-core Xeon, one device): 2048 samples for
+# both float32 (4.8 M sample-steps/s, 4096: 3.7) and float64 (2.2, 4096: 1.3); beyond it a
+# chunk's state (~40 values per sample per step) leaves the core's cache.
+BEST_CHUNK_SIZE = {4: 2048, 8: 2048}
+# Per-sample memory of a chunk: the scan's carry and the vmapped temporaries of one step
+# (noise is drawn in the loop; nothing grows with the horizon when no trajectory is saved).
+_PER_SAMPLE_BYTES = 64 * 1024
 SUMMARY_METRICS = ("rms_position_error_m", "rms_force_error_N", "saturation_fraction")
 STATISTICS = ("mean", "p50", "p95", "p99", "max", "cvar90")
 _BATCH_AXIS = "batch"
@@ -246,15 +254,17 @@ def auto_chunk_size(
     devices: int = 1,
     budget_bytes: int = DEFAULT_CHUNK_BYTES,
 ) -> int:
-    """Samples per device per compiled call, keeping each device within ``budget_bytes``.
+    """Samples per device per compiled call: the measured best chunk size for the dtype
+    (:data:`BEST_CHUNK_SIZE`), within ``budget_bytes`` of memory per device.
 
-    ``simulate`` draws each sample's pressure noise up front (``num_steps x 2``) and the scan
-    carries a few such arrays, so per-sample memory grows with the horizon. The result is a
-    power of two (stable compiled shapes across N), at most :data:`MAX_CHUNK_SIZE`, and no
+    Sensor noise is drawn inside the loop, so a chunk's memory does not grow with the horizon
+    (``options`` is kept for the signature and a future trajectory-saving mode). The result is
+    a power of two (stable compiled shapes across N), at most :data:`MAX_CHUNK_SIZE`, and no
     larger than needed to hold N samples on ``devices`` devices.
     """
-    per_sample = 4 * options.num_steps * 2 * itemsize + 16_384
-    size = max(1, min(MAX_CHUNK_SIZE, budget_bytes // per_sample))
+    del options
+    best = BEST_CHUNK_SIZE.get(int(itemsize), min(BEST_CHUNK_SIZE.values()))
+    size = max(1, min(MAX_CHUNK_SIZE, best, budget_bytes // _PER_SAMPLE_BYTES))
     size = 2 ** int(np.floor(np.log2(size)))
     return max(1, min(size, -(-n // devices)))
 

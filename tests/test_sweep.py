@@ -162,7 +162,11 @@ def test_summary_statistics_exact():
 def test_chunk_size_rules():
     opts = jh.SimulationOptions()  # 10,000 steps
     c = jh.blocks.auto_chunk_size(100_000, opts, itemsize=8)
-    assert c & (c - 1) == 0 and 4 * 10_000 * 2 * 8 * c <= jh._sweep.DEFAULT_CHUNK_BYTES
+    assert c & (c - 1) == 0 and c == jh._sweep.BEST_CHUNK_SIZE[8]
+    assert jh.blocks.auto_chunk_size(100_000, opts, itemsize=4) == jh._sweep.BEST_CHUNK_SIZE[4]
+    # A small memory budget wins over the measured best.
+    small = jh.blocks.auto_chunk_size(100_000, opts, budget_bytes=64 * 1024 * 100)
+    assert small == 64
     assert jh.blocks.auto_chunk_size(5, opts) == 5
     assert jh.blocks.auto_chunk_size(5, opts, devices=2) == 3  # per device
     assert jh.blocks.auto_chunk_size(100_000, opts, devices=3) == c
