@@ -360,3 +360,24 @@ def test_cli_error_paths_exit_2_with_one_line(tmp_path):
     assert proc.returncode == 2
     last = proc.stderr.strip().splitlines()[-1]
     assert "missing.toml: no such config file" in last
+
+
+def test_tuning_over_sampled_digging_tasks_holds_out_tasks():
+    from tuning import TuningConfig, make_setup
+
+    config = TuningConfig(
+        axis="bucket", task="digging", samples_train=8, samples_val=4, steps=1, batch=4
+    )
+    setup = make_setup(config)
+    for scen, n in ((setup.pool, 8), (setup.val, 4)):
+        assert scen.task is not None
+        assert np.shape(scen.task.reference.waypoints)[0] == n
+    # Held out: the validation tasks are other draws than the training tasks.
+    assert not np.allclose(
+        np.asarray(setup.pool.task.reference.waypoints[:4]),
+        np.asarray(setup.val.task.reference.waypoints),
+    )
+    with pytest.raises(ValueError, match="tuning.task"):
+        TuningConfig(task="swimming")
+    with pytest.raises(ValueError, match="adversarial_every"):
+        TuningConfig(task="digging", adversarial_every=5)

@@ -42,6 +42,11 @@ class TuningConfig:
     """
 
     axis: str = "bucket"  # a shipped axis, or the path of an axis TOML (--axis-file)
+    # Task of every training and validation scenario: "paper" (the Section V sinusoid, no
+    # load), a kind of jaxhydro's task distributions ("point_to_point", "digging": sampled
+    # per plant, jaxhydro/data/tasks_default.toml) or the path of a task-distribution TOML.
+    # Validation tasks are held out too (drawn from the validation seed).
+    task: str = "paper"
     method: str = "adam"  # "adam" (gradient descent) or "cmaes" (gradient-free baseline)
     steps: int = 60  # optimiser steps; CMA-ES gets the same number of simulated trajectories
     batch: int = 32  # training plants per step (minibatch)
@@ -58,6 +63,11 @@ class TuningConfig:
     # the validation CVaR90 rose 0.54 -> 1.43 mm, the tail plants' error growing after 12 s,
     # in the retracting half the window never contained (tuning/README.md).
     train_duration_s: float = 20.0
+    # RK4 substeps of the training simulations. Validation always uses the library's accurate
+    # default (6, stable on the stiffest orifice mode of the box); training at 2 costs a third
+    # and moves the closed-loop RMS error of sampled plants by up to ~3 % (README "Model"),
+    # which the validation at the default integrator then judges.
+    train_substeps: int = 2
     train_metric_start_s: float = 1.0
     # Validation runs the full task: the paper's 20 s sinusoid.
     val_duration_s: float = 20.0
@@ -122,6 +132,14 @@ class TuningConfig:
                 bad("axis", str(err))
         if self.method not in METHODS:
             bad("method", f"unknown {self.method!r}; choose from {METHODS}")
+        if not isinstance(self.task, str):
+            bad("task", f"must be a task kind or a file, got {self.task!r}")
+        try:
+            self.task_distribution()
+        except ValueError as err:
+            bad("task", str(err))
+        if self.task != "paper" and self.adversarial_every:
+            bad("adversarial_every", "adversarial plants carry no task: use 0 with a task")
         if self.dtype not in DTYPES:
             bad("dtype", f"unknown {self.dtype!r}; choose from {DTYPES}")
         if self.gradient_mode not in ("forward", "reverse"):
@@ -162,6 +180,10 @@ class TuningConfig:
                 bad(name, f"must be an integer >= 0, got {v!r}")
         if self.val_seed_offset == 0:
             bad("val_seed_offset", "must be nonzero (validation needs another seed)")
+        if isinstance(self.train_substeps, bool) or not (
+            isinstance(self.train_substeps, int) and self.train_substeps >= 1
+        ):
+            bad("train_substeps", f"must be an integer >= 1, got {self.train_substeps!r}")
         for name in (
             "train_duration_s",
             "val_duration_s",
@@ -230,12 +252,28 @@ class TuningConfig:
             return jh.default_uncertainty(self.axis if self.axis in jh.AXES else "bucket")
         return jh.uncertainty_from_dict(_thaw(self.uncertainty), "tuning.uncertainty")
 
+    def task_distribution(self):
+        """The task distribution of the scenarios, or ``None`` for the paper's task."""
+        if self.task == "paper":
+            return None
+        if self.task in ("point_to_point", "digging"):
+            axis = self.axis if self.axis in jh.AXES else "bucket"
+            return jh.default_task_distribution(
+                self.task, axis=axis if self.task == "digging" else None
+            )
+        if not Path(self.task).is_file():
+            raise ValueError(
+                f"unknown task {self.task!r}; choose paper, point_to_point, digging or a file"
+            )
+        return jh.load_task_distribution(self.task)
+
     def train_options(self) -> jh.SimulationOptions:
         # Substeps in a loop: the gradient program is ~10x faster to compile than with the
-        # six RK4 substeps unrolled (same arithmetic; SimulationOptions.unroll_substeps).
+        # RK4 substeps unrolled (same arithmetic; SimulationOptions.unroll_substeps).
         return jh.SimulationOptions(
             duration=float(self.train_duration_s),
             metric_start=float(self.train_metric_start_s),
+            substeps=int(self.train_substeps),
             unroll_substeps=False,
         )
 

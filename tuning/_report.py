@@ -189,7 +189,10 @@ def _report_scenarios(setup: Setup, result_before, result_after):
         jnp.concatenate([a, b]) for a, b in zip(nominal[1], picked.initial_pressures, strict=False)
     )
     keys = jnp.concatenate([jax.random.split(jax.random.key(0), 1), picked.noise_key])
-    scen = jh.Scenarios(plant, p0, keys, setup.val.nominal)
+    task = None
+    if picked.task is not None:  # the nominal plant runs the first picked plant's task
+        task = jax.tree.map(lambda t: jnp.concatenate([t[:1], t]), picked.task)
+    scen = jh.Scenarios(plant, p0, keys, setup.val.nominal, task)
     labels = ["nominal", f"worst before (#{worst_b})", f"worst after (#{worst_a})"]
     return scen, labels, index
 

@@ -70,15 +70,18 @@ def make_setup(config: TuningConfig) -> Setup:
     uncertainty = config.uncertainty_model()
     param = GainParametrisation(jh.design_gains(nominal), config.trainable, config.gain_bounds())
     # Sample in float64 (when enabled) and cast, so float32 runs see the same plants.
-    pool = jh.sample_scenarios(
-        jax.random.key(config.seed), nominal, config.samples_train, uncertainty
-    )
-    val = jh.sample_scenarios(
-        jax.random.key(config.seed + config.val_seed_offset),
-        nominal,
-        config.samples_val,
-        uncertainty,
-    )
+    tasks = config.task_distribution()
+    horizon = max(config.train_duration_s, config.val_duration_s)
+
+    def draw(seed, n):
+        key = jax.random.key(seed)
+        task = None
+        if tasks is not None:  # each scenario its own task; held out with the seed
+            task = jh.sample_tasks(jax.random.fold_in(key, 0x7A5C), nominal, n, tasks, horizon)
+        return jh.sample_scenarios(key, nominal, n, uncertainty, task=task)
+
+    pool = draw(config.seed, config.samples_train)
+    val = draw(config.seed + config.val_seed_offset, config.samples_val)
     pool, val = cast_floats(pool, dtype), cast_floats(val, dtype)
     model = cast_floats(jh.NominalModel.from_plant(nominal), dtype)
     barrier = None

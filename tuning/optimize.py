@@ -62,6 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     p.add_argument("--method", choices=METHODS, default=None)
     p.add_argument("--dtype", choices=DTYPES, default=None)
+    p.add_argument(
+        "--task",
+        default=None,
+        help="task of the scenarios: paper (default), point_to_point, digging or a task TOML",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     # Stops after N steps of this invocation, as an interruption would (tests of --resume).
     p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
@@ -83,6 +88,7 @@ def config_from_args(args, parser) -> TuningConfig:
             ("seed", "seed"),
             ("method", "method"),
             ("dtype", "dtype"),
+            ("task", "task"),
         ):
             value = getattr(args, attr)
             if value is not None:
@@ -117,6 +123,8 @@ def main(argv=None) -> int:
     from ._run import make_setup, run_adam, run_cmaes
 
     name = config.axis if config.axis in jh.AXES else Path(config.axis).stem
+    if config.task != "paper":
+        name = f"{name}-{Path(config.task).stem}"
     default_out = Path("runs/tune") / (
         name if config.method == "adam" else f"{name}-{config.method}"
     )
