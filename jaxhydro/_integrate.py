@@ -320,7 +320,7 @@ def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options):
                 # on the boom valve steps at the stiff corner, RK4 x 8: 7.2e-4 -> 5.6e-5 of P_S.
                 return clip_pressures(state, args.plant)
 
-            if options.unroll_substeps:
+            if options.unroll_substeps:  # None (auto) outside run_sweep: the loop
                 for i in range(options.substeps):
                     state = substep(i * h, state)
             else:

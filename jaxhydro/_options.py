@@ -23,9 +23,9 @@ class SimulationOptions(eqx.Module):
       (``benchmarks/results/integrators.md``). The earlier default of 2 was unstable on
       that mode (h lambda 4-6.7) and cost a third as much.
     - ``unroll_substeps``: unroll the substeps of the ``"steps"`` integrator in the program
-      (fastest batched sweeps) or run them in a ``fori_loop`` (a program ``substeps`` times
-      smaller: much faster to compile, especially under ``jax.grad``; use it for gradients
-      and single trajectories).
+      (``True``: fastest batched sweeps) or run them in a ``fori_loop`` (``False``: a program
+      ``substeps`` times smaller, ~10x faster to compile, especially under ``jax.grad``).
+      ``None`` (default): unrolled in :func:`~jaxhydro.run_sweep`, a loop everywhere else.
     - ``solver``: ``"rk4"`` (default), another diffrax explicit RK name, or ``"etdrk4"``
       (exponential RK4, stable on the orifice modes at any step; ``integrator="steps"``).
     - ``integrator``: ``"steps"`` (default), ``"diffeqsolve"``, ``"adaptive"`` or
@@ -60,7 +60,7 @@ class SimulationOptions(eqx.Module):
     control_period: float = eqx.field(static=True, default=0.002)
     duration: float = eqx.field(static=True, default=20.0)
     substeps: int = eqx.field(static=True, default=6)
-    unroll_substeps: bool = eqx.field(static=True, default=True)
+    unroll_substeps: bool | None = eqx.field(static=True, default=None)
     solver: str = eqx.field(static=True, default="rk4")
     integrator: str = eqx.field(static=True, default="steps")
     friction_compensation: bool = eqx.field(static=True, default=True)

@@ -40,6 +40,7 @@ all hosts (write files from ``jax.process_index() == 0`` only)::
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any
 
@@ -321,6 +322,8 @@ def run_sweep(
     per-sample metrics and status as NumPy arrays; nothing is averaged here.
     """
     n = scenarios.size
+    if options.unroll_substeps is None:  # batched forward runs: unrolled substeps are fastest
+        options = dataclasses.replace(options, unroll_substeps=True)
     dtype = sweep_dtype(scenarios)
     model = nominal_model(scenarios, model)
     gains = _cast(gains, dtype)

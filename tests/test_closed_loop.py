@@ -266,7 +266,7 @@ def test_substeps_in_a_loop_equal_the_unrolled_substeps():
     plant = jh.load_axis("boom")
     gains = jh.design_gains(plant)
     looped = jh.SimulationOptions(duration=0.5, metric_start=0.2, unroll_substeps=False)
-    unrolled = jh.SimulationOptions(duration=0.5, metric_start=0.2)
+    unrolled = jh.SimulationOptions(duration=0.5, metric_start=0.2, unroll_substeps=True)
     a = jax.jit(lambda g: jh.simulate(plant, g, options=looped))(gains)
     b = jax.jit(lambda g: jh.simulate(plant, g, options=unrolled))(gains)
     for name in ("position", "p_cap", "p_rod", "u"):
