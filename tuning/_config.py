@@ -63,11 +63,11 @@ class TuningConfig:
     # the validation CVaR90 rose 0.54 -> 1.43 mm, the tail plants' error growing after 12 s,
     # in the retracting half the window never contained (tuning/README.md).
     train_duration_s: float = 20.0
-    # RK4 substeps of the training simulations. Validation always uses the library's accurate
-    # default (6, stable on the stiffest orifice mode of the box); training at 2 costs a third
-    # and moves the closed-loop RMS error of sampled plants by up to ~3 % (README "Model"),
-    # which the validation at the default integrator then judges.
-    train_substeps: int = 2
+    # RK4 substeps of the training simulations: the library's accurate default (6, stable on
+    # the stiffest orifice mode of the box), as in validation. 2 costs a third and moves the
+    # closed-loop RMS error of sampled plants by up to ~3 %; the validation at the default
+    # integrator would then judge the result.
+    train_substeps: int = 6
     train_metric_start_s: float = 1.0
     # Validation runs the full task: the paper's 20 s sinusoid.
     val_duration_s: float = 20.0
