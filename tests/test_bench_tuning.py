@@ -7,7 +7,8 @@ from benchmarks import bench_tuning
 
 def test_bench_tuning_quick_writes_its_table(tmp_path):
     out = tmp_path / "tuning.md"
-    rc = bench_tuning.main(["--quick", "--dir", str(tmp_path / "runs"), "--out", str(out)])
+    args = ["--quick", "--axes", "bucket", "--dir", str(tmp_path / "runs"), "--out", str(out)]
+    rc = bench_tuning.main(args)
     assert rc == 0
     text = out.read_text()
     assert text == (tmp_path / "runs" / "tuning.md").read_text()
