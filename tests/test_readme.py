@@ -35,10 +35,10 @@ def test_readme_commands_match_ci():
 
 
 def test_readme_extension_example_runs(capsys):
-    blocks = _python_blocks()
-    assert len(blocks) >= 2, "README has no extension example"
+    blocks = [b for b in _python_blocks() if "(jh.AbstractReference)" in b]
+    assert len(blocks) == 1, "README has no extension example"
     namespace: dict = {}
-    exec(compile(blocks[1], "README.md", "exec"), namespace)
+    exec(compile(blocks[0], "README.md", "exec"), namespace)
     out = capsys.readouterr().out
     assert "sliding mode ok" in out and "proportional ok" in out, out
     runs = namespace["runs"]
