@@ -146,6 +146,15 @@ def test_outlier_clipping_caps_each_plant_at_a_multiple_of_the_median():
 # -- gradients through the whole loss -------------------------------------------------------
 
 
+def _without_wall_time(x):
+    """A history without its wall-clock entries (time is measured, not computed)."""
+    if isinstance(x, dict):
+        return {k: _without_wall_time(v) for k, v in x.items() if not k.endswith("wall_s")}
+    if isinstance(x, list):
+        return [_without_wall_time(v) for v in x]
+    return x
+
+
 def _smooth_setup():
     # Plants that neither chatter nor saturate (narrow box, no noise or spool lag, null initial
     # pressures), as the finite-difference comparison needs a smooth loss.
@@ -250,7 +259,7 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path):
     resumed = json.loads((split / "validation.json").read_text())
     assert resumed["after"] == validation["after"]
     again = json.loads((split / "history.json").read_text())
-    assert again == history
+    assert _without_wall_time(again) == _without_wall_time(history)
     # The update step compiled once for all three invocations (same config, one process).
     setup = tuning.make_setup(tuning.load_config(tiny_config))
     counter, update = tuning._run.cached(setup, "adam_update", lambda: None)
