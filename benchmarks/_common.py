@@ -210,3 +210,20 @@ def fmt(x, spec: str = ".3g") -> str:
     if isinstance(x, float) and x != x:
         return "-"
     return format(x, spec)
+
+
+def write_report(
+    out: Path, title: str, command: str, body: list[str], errors: list[str] | None = None
+) -> int:
+    """Write and print a benchmark's markdown report; returns the exit code (1 on errors).
+
+    ``body``: the paragraphs and tables between the command line and the machine line.
+    """
+    lines = [f"# {title}", "", f"Command: `{command}`", "", *body, ""]
+    lines.append(f"Machine: {machine_info()}; load average {load_average()}.")
+    if errors:
+        lines += ["", "Errors: " + "; ".join(errors)]
+    text = "\n".join(lines) + "\n"
+    write_atomic(out, text)
+    print(text)
+    return 0 if not errors else 1

@@ -18,7 +18,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ._common import REPO, load_average, machine_info, markdown_table, write_atomic
+from ._common import REPO, markdown_table, write_report
 from .bench_throughput import _env
 
 DEFAULT_OUT = Path("runs/bench/chunks.md")
@@ -93,26 +93,17 @@ def main(argv=None) -> int:
                 best[dtype] = (chunk, rate)
     header = ["dtype", "chunk size", "state working set [KiB] (~40 values/sample)"]
     header += ["M sample-steps/s"]
-    lines = [
-        "# Sweep throughput against the chunk size",
-        "",
-        f"Command: `python -m benchmarks.bench_chunks {' '.join(argv or sys.argv[1:])}`",
-        "",
+    body = [
         f"N = {args.n} bucket samples, default box, {args.steps} control steps, one device, "
         f"XLA small-while-loop option, median of {args.repeats} calls after compile.",
         "",
         markdown_table(header, rows),
         "",
         "Best: " + ", ".join(f"{d} chunk {c} ({r:.3g})" for d, (c, r) in best.items()) + ".",
-        "",
-        f"Machine: {machine_info()}; load average {load_average()}.",
     ]
-    if errors:
-        lines += ["", "Errors: " + "; ".join(errors)]
-    text = "\n".join(lines) + "\n"
-    write_atomic(args.out, text)
-    print(text)
-    return 0 if not errors else 1
+    command = f"python -m benchmarks.bench_chunks {' '.join(argv or sys.argv[1:])}"
+    title = "Sweep throughput against the chunk size"
+    return write_report(args.out, title, command, body, errors)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ._common import REPO, load_average, machine_info, markdown_table, write_atomic
+from ._common import REPO, markdown_table, write_report
 
 DEFAULT_OUT = Path("runs/bench/gpu.md")
 DEFAULT_SIZES = "4096,16384,65536,262144"
@@ -117,24 +117,14 @@ def main(argv=None) -> int:
             errors.append(f"{dtype}: " + " | ".join(proc.stderr.strip().splitlines()[-3:]))
     header = ["platform", "device", "dtype", "N", "compile [s]", "wall [s]"]
     header += ["M sample-steps/s", "peak memory [MB]", "ok fraction"]
-    lines = [
-        "# Sweep throughput against N on one device",
-        "",
-        f"Command: `python -m benchmarks.bench_gpu {' '.join(argv or sys.argv[1:])}`",
-        "",
+    body = [
         f"run_sweep, bucket, default uncertainty box, {args.steps} control steps, one chunk of N "
         f"per call, median of {args.repeats} calls after compile.",
         "",
         markdown_table(header, rows),
-        "",
-        f"Machine: {machine_info()}; load average {load_average()}.",
     ]
-    if errors:
-        lines += ["", "Errors: " + "; ".join(errors)]
-    text = "\n".join(lines) + "\n"
-    write_atomic(args.out, text)
-    print(text)
-    return 0 if not errors else 1
+    command = f"python -m benchmarks.bench_gpu {' '.join(argv or sys.argv[1:])}"
+    return write_report(args.out, "Sweep throughput against N on one device", command, body, errors)
 
 
 if __name__ == "__main__":

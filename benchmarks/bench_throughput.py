@@ -32,7 +32,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ._common import REPO, load_average, machine_info, markdown_table, write_atomic
+from ._common import REPO, load_average, markdown_table, write_report
 
 DEFAULT_OUT = Path("runs/bench/throughput.md")
 DEFAULT_YARDSTICK = REPO.parent / "shared" / "bench" / "yardstick"
@@ -207,28 +207,20 @@ def main(argv=None) -> int:
                     f"{statistics.median(ratios):.3f}" if ratios else "-",
                 ]
             )
-    lines = [
-        "# Sweep throughput against the previous code and the yardstick",
-        "",
-        f"Command: `python -m benchmarks.bench_throughput {' '.join(argv or sys.argv[1:])}`",
-        "",
+    body = [
         f"N = {args.n} bucket samples (default box, noise {args.noise}), {args.steps} control "
         f"steps, RK4 x {args.substeps} substeps (yardstick: its own RK4 x 2), median of "
         f"{args.repeats} calls after compile per process, {args.rounds} interleaved "
         "round(s); one host device, XLA small-while-loop option."
         f" Baseline revision: {args.baseline_rev or '-'}; yardstick: "
-        f"{'yes' if yardstick else 'not found'}. A ratio above 1: run_sweep is faster.",
+        f"{'yes' if yardstick else 'not found'}. A ratio above 1: run_sweep is faster. "
+        f"Load average before: {load_before}.",
         "",
         markdown_table(header, rows),
-        "",
-        f"Machine: {machine_info()}; load average before {load_before}, after {load_average()}.",
     ]
-    if errors:
-        lines += ["", "Errors: " + "; ".join(errors)]
-    text = "\n".join(lines) + "\n"
-    write_atomic(args.out, text)
-    print(text)
-    return 0 if not errors else 1
+    command = f"python -m benchmarks.bench_throughput {' '.join(argv or sys.argv[1:])}"
+    title = "Sweep throughput against the previous code and the yardstick"
+    return write_report(args.out, title, command, body, errors)
 
 
 if __name__ == "__main__":
