@@ -35,7 +35,7 @@ from ._integrate import PeriodArgs, integrate_period
 from ._loads import AbstractLoad, NoLoad
 from ._metrics import AbstractMetric, Metrics, StepSample, accumulate, finalize, init_accumulator
 from ._options import SimulationOptions
-from ._params import PlantParams
+from ._params import PlantParams, _is_concrete
 from ._plant import PlantState, clip_pressures, hydraulic_force, initial_plant_state
 from ._references import AbstractReference, check_reference, paper_reference
 from ._sensors import AbstractSensor, PressureNoiseSensor
@@ -177,8 +177,7 @@ def _is_inexact(x) -> bool:
 
 
 def _all_concrete(*trees) -> bool:
-    leaves = [x for x in jax.tree.leaves(trees) if eqx.is_array(x)]
-    return not any(isinstance(x, jax.core.Tracer) for x in leaves)
+    return all(_is_concrete(x) for x in jax.tree.leaves(trees))
 
 
 def _inexact_leaves(tree):

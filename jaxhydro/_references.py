@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._params import AXES, PlantParams, load_axis
+from ._params import AXES, PlantParams, _is_concrete, load_axis
 
 PROFILES = ("minimum_jerk", "septic")
 DIGGING_PHASES = ("approach", "penetrate", "drag", "lift", "dump", "return")
@@ -57,10 +57,6 @@ class AbstractReference(eqx.Module):
 def _float_array(x) -> Array:
     x = jnp.asarray(x)
     return x if jnp.issubdtype(x.dtype, jnp.inexact) else x.astype(jnp.result_type(float))
-
-
-def _is_concrete(x: Any) -> bool:
-    return not isinstance(x, (jax.core.Tracer, jax.ShapeDtypeStruct))
 
 
 def _all_concrete(*xs) -> bool:
