@@ -10,7 +10,7 @@ design-rule gains; ``--gains`` a flat ``{name: value}`` file such as the tuner's
 (:func:`jaxhydro.worst_case`), half of them random points of the box and half the worst of the
 random screen, and compares the worst plant found with the worst of ``--samples`` (default
 4096) random samples of the box over the same horizon. Writes to ``--out`` (default
-``results/worst_case/<axis>``): ``worst_case.json`` (the worst plant's parameters, the values of
+``runs/worst_case/<axis>``): ``worst_case.json`` (the worst plant's parameters, the values of
 both searches, the ascent history), ``worst_case.md`` and ``worst_case.png`` (the worst plant's
 trajectory: error, valve command, pressures).
 
@@ -121,7 +121,7 @@ def main(argv=None) -> int:
     traj = jax.jit(
         lambda s, g: jh.simulate_scenarios(s, g, model, options=options, save_trajectory=True)
     )(both, cast)
-    out = args.out if args.out is not None else Path("results/worst_case") / args.axis
+    out = args.out if args.out is not None else Path("runs/worst_case") / args.axis
     out.mkdir(parents=True, exist_ok=True)
     random_worst = float(rms[i_rand])
     report = {

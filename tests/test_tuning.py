@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import jaxhydro as jh
 import tuning
@@ -169,12 +171,6 @@ def _smooth_setup():
     return tuning.make_setup(config)
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="open: forward-mode d loss / d log M and d log k_v differ from central differences "
-    "by 0.4 % / 3e-5 relative since the integrator changes (per-substep pressure clipping, "
-    "6 substeps); the other gains agree to 2e-5. Under investigation (closing note, #13).",
-)
 def test_gradient_matches_finite_differences_through_the_whole_loss():
     setup = _smooth_setup()
     assert setup.config.dtype == tuning.TuningConfig().dtype == "float64"
@@ -197,7 +193,12 @@ def test_gradient_matches_finite_differences_through_the_whole_loss():
     vec, unravel = setup.param.flatten(trainable)
     gf = np.asarray(setup.param.flatten(g_fwd)[0])
     np.testing.assert_allclose(np.asarray(setup.param.flatten(g_rev)[0]), gf, rtol=1e-8)
-    h = 1e-6
+    # h = 1e-4: the central difference's truncation error is O(h^2) (below 1e-8 relative here);
+    # at h = 1e-6 the round-off of the loss (about 1e2, with the failed sample's failure cost)
+    # over 2h swamps the smallest partial (d L / d log M ~ 6e-5): measured relative deviations
+    # of M's partial 4e-6 / 3e-5 / 7e-4 / 5e-3 at h = 1e-4 / 1e-5 / 1e-6 / 1e-7, converging to
+    # the forward-mode value as the step grows, not as it shrinks.
+    h = 1e-4
     fd = []
     for i in range(vec.size):
         e = jnp.zeros_like(vec).at[i].set(h)
@@ -219,7 +220,7 @@ def _main(config_path, out, *extra):
     return optimize.main([*argv, *extra])
 
 
-def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path):
+def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path, capsys):
     full, split = tmp_path / "full", tmp_path / "split"
     rc = _main(tiny_config, full)
     validation = json.loads((full / "validation.json").read_text())
@@ -235,7 +236,7 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path):
         "loss_curve.png",
         "validation_distribution.png",
         "trajectories.png",
-        "checkpoint.pkl",
+        "checkpoint.jhck",
     ):
         assert (full / name).exists(), name
     gains = json.loads((full / "gains.json").read_text())
@@ -265,8 +266,18 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path):
     counter, update = tuning._run.cached(setup, "adam_update", lambda: None)
     assert counter.count == 1 and update._cache_size() == 1
 
-    # Resuming with another configuration is refused.
+    # Resuming with another configuration is refused, naming the setting that differs.
+    capsys.readouterr()
     assert _main(tiny_config, split, "--resume", "--steps", "6") == 2
+    assert "steps: checkpoint 4, now 6" in capsys.readouterr().err
+    # A second fresh run into the same --out is refused (nothing overwritten silently) ...
+    before = (full / "gains.json").read_bytes()
+    assert _main(tiny_config, full) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (full / "gains.json").read_bytes() == before
+    # ... unless --overwrite: the old outputs go first, so none survives an interruption.
+    assert _main(tiny_config, full, "--overwrite", "--stop-after", "1") == 0
+    assert not (full / "gains.json").exists() and (full / "checkpoint.jhck").exists()
 
 
 def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path):
@@ -277,8 +288,12 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     assert history["train"][-1]["trajectories"] == TINY["steps"] * TINY["batch"]
     gains = json.loads((full / "gains.json").read_text())
     design = jh.gains_to_dict(jh.design_gains(jh.load_axis("bucket")))
+    # Inside the same box as Adam's (M >= its design value): the distribution mean is mapped
+    # into the bounds (pycma's unbounded mean can lie outside).
+    bounds = tuning.GainParametrisation(jh.design_gains(jh.load_axis("bucket"))).bounds
     for k in tuning.DEFAULT_TRAINABLE:
-        assert 0.1 <= gains[k] / design[k] <= 10.0
+        lo, hi = bounds[k]
+        assert lo * (1 - 1e-12) <= gains[k] / design[k] <= hi * (1 + 1e-12), k
     assert _main(tiny_config, split, "--method", "cmaes", "--stop-after", "1") == 0
     assert _main(tiny_config, split, "--method", "cmaes", "--resume") == rc
     assert json.loads((split / "gains.json").read_text()) == gains
@@ -304,6 +319,57 @@ def test_config_errors_name_the_field(tmp_path):
     bad.write_text("[tuning]\nsteps = 'many'\n")
     with pytest.raises(ValueError, match="bad.toml: tuning.steps"):
         tuning.load_config(bad)
+    # Each of these used to pass validation and fail later with a traceback.
+    for table, message in (
+        ({"bounds": {"K": [2, 10]}}, "tuning.bounds.K: need 0 < lower <= 1 <= upper"),
+        ({"bounds": {"K": ["a", 2]}}, "tuning.bounds.K: must be"),
+        ({"trainable": ["Q"]}, "tuning.trainable: unknown gain"),
+        ({"trainable": []}, "tuning.trainable: at least one"),
+        ({"loss": {"cvar_weight": "x"}}, "tuning.loss.cvar_weight: must be a number"),
+        ({"samples_val": 10**12}, "samples_val 1000000000000 .* GiB of memory"),
+        ({"val_duration_s": 1e9}, "val_duration_s 1e\\+09 s needs about"),
+        (
+            {"uncertainty": {"mass": {"mode": "relative", "lo": 0.0, "hi": 0.0}}},
+            "tuning.uncertainty.mass.lo",
+        ),
+        (
+            {"uncertainty": {"supply_pressure": {"mode": "relative", "lo": 0.0, "hi": 0.0}}},
+            "tuning.uncertainty.supply_pressure",
+        ),
+    ):
+        with pytest.raises(ValueError, match=message):
+            tuning.config_from_dict(table)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.dictionaries(
+        st.sampled_from(
+            ["steps", "batch", "learning_rate", "dtype", "trainable", "bounds", "loss", "seed"]
+            + ["samples_val", "train_duration_s", "method", "axis", "outlier_factor", "bogus"]
+        ),
+        st.one_of(
+            st.integers(-5, 10**13),
+            st.floats(allow_nan=True, allow_infinity=True),
+            st.text(max_size=5),
+            st.booleans(),
+            st.lists(st.one_of(st.text(max_size=3), st.floats(-1, 20)), max_size=3),
+            st.dictionaries(
+                st.sampled_from(["K", "k_p", "cvar_weight", "Q"]),
+                st.one_of(st.floats(-1, 20), st.text(max_size=2), st.lists(st.floats(0, 20))),
+                max_size=2,
+            ),
+        ),
+        max_size=4,
+    )
+)
+def test_any_tuning_table_gives_a_config_or_a_value_error_naming_a_field(table):
+    """Whatever a [tuning] table holds, the result is a valid config or a ValueError that
+    names the offending field; never another exception."""
+    try:
+        tuning.config_from_dict(table)
+    except ValueError as err:
+        assert str(err).startswith("tuning"), str(err)
 
 
 def _summary(cvar, mx, failed=0):

@@ -27,7 +27,7 @@ from typing import Any
 
 import jaxhydro as jh
 
-from ._gains import DEFAULT_TRAINABLE
+from ._gains import DEFAULT_TRAINABLE, GainParametrisation
 
 METHODS = ("adam", "cmaes")
 DTYPES = ("float32", "float64")
@@ -219,7 +219,40 @@ class TuningConfig:
         # Validate the nested parts now, with messages naming the field.
         self.loss_config()
         self.gain_bounds()
-        self.uncertainty_model()
+        # Trainable names and bounds against the axis's design gains (ValueError naming the
+        # gain: an unknown name, no trainable gain, a box that excludes the design value).
+        nominal = jh.load_axis(self.axis)
+        if not isinstance(self.trainable, tuple) or not all(
+            isinstance(k, str) for k in self.trainable
+        ):
+            bad("trainable", f"must be a list of gain names, got {self.trainable!r}")
+        GainParametrisation(jh.design_gains(nominal), list(self.trainable), self.gain_bounds())
+        # A box whose corners hold an invalid plant (mass 0, tank above supply pressure, ...)
+        # is refused before any simulation, naming the quantity and the bound.
+        jh.check_uncertainty_bounds(nominal, self.uncertainty_model(), "tuning.uncertainty")
+        from jaxhydro._cli import check_memory
+
+        check_memory(self.memory_bytes(), self._size_text())
+
+    def memory_bytes(self) -> int:
+        """Rough peak memory [bytes] of the run: the reverse-mode gradient of one minibatch
+        (checkpointed scan: about 64 values per control step and plant kept for the backward
+        pass), or a CMA-ES generation's forward runs, and the validation sweep."""
+        from jaxhydro._cli import sweep_memory_bytes
+
+        itemsize = 4 if self.dtype == "float32" else 8
+        period = jh.SimulationOptions().control_period
+        train_steps = int(math.ceil(self.train_duration_s / period))
+        val_steps = int(math.ceil(self.val_duration_s / period))
+        plants = self.batch if self.method == "adam" else self.cmaes_popsize * self.cmaes_batch
+        gradient = plants * train_steps * 64 * itemsize if self.method == "adam" else 0
+        return gradient + sweep_memory_bytes(self.samples_val, val_steps, itemsize)
+
+    def _size_text(self) -> str:
+        return (
+            f"tuning with batch {self.batch} x train_duration_s {self.train_duration_s:g} s "
+            f"and samples_val {self.samples_val} x val_duration_s {self.val_duration_s:g} s"
+        )
 
     # -- derived objects ------------------------------------------------------------------
 
@@ -294,6 +327,10 @@ class TuningConfig:
         return dataclasses.replace(self, **changes)
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _freeze(value):
     if isinstance(value, dict):
         return tuple((k, _freeze(v)) for k, v in sorted(value.items()))
@@ -335,13 +372,21 @@ def config_from_dict(table: dict[str, Any], base: TuningConfig | None = None) ->
                 raise ValueError("tuning.bounds: must be a table of gain = [lower, upper]")
             items = []
             for name, pair in value.items():
-                if not (isinstance(pair, list) and len(pair) == 2):
-                    raise ValueError(f"tuning.bounds.{name}: must be [lower, upper]")
+                if not (
+                    isinstance(pair, list) and len(pair) == 2 and all(_is_number(v) for v in pair)
+                ):
+                    raise ValueError(
+                        f"tuning.bounds.{name}: must be [lower, upper], two numbers (ratios to "
+                        f"the design gain), got {pair!r}"
+                    )
                 items.append((name, float(pair[0]), float(pair[1])))
             changes[key] = tuple(sorted(items))
         elif key == "loss":
             if not isinstance(value, dict):
                 raise ValueError("tuning.loss: must be a table of LossConfig fields")
+            for name, v in value.items():
+                if not _is_number(v):
+                    raise ValueError(f"tuning.loss.{name}: must be a number, got {v!r}")
             changes[key] = tuple(sorted(value.items()))
         elif key == "uncertainty":
             if not isinstance(value, dict):

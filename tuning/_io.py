@@ -1,16 +1,38 @@
-"""Atomic file output and checkpoints.
+"""Atomic file output, the run directory, and checkpoints.
 
 Every output is written to a temporary file in the target's directory and moved into place
 with ``os.replace`` (atomic on POSIX), so an interrupted run never leaves a half-written
-``gains.json`` or checkpoint behind: a reader sees the old file or the new one.
+``gains.json`` or checkpoint behind: a reader sees the old file or the new one. Temporary files
+that a killed process left behind are removed when the next run in the directory starts
+(:func:`prepare_out_dir`).
+
+**Checkpoints** (``checkpoint.jhck``) hold no pickle, so loading one runs no code whatever its
+content. One file, written atomically::
+
+    b"JAXHYDRO-CHECKPOINT\\n"           magic line
+    8 bytes, little-endian uint64       length of the header
+    header: UTF-8 JSON                  format version, the run's JSON payload (config,
+                                        history, counters), each array leaf's shape and dtype,
+                                        SHA-256 and length of the array section
+    array section                       the optimiser state's leaves, by
+                                        ``equinox.tree_serialise_leaves`` (NumPy ``.npy``
+                                        records, no pickle)
+
+A missing, truncated, corrupted, foreign or mismatching checkpoint is a :class:`ResumeError`
+(a ``ValueError``) that says which, never a traceback from the decoder.
 """
 
 from __future__ import annotations
 
-import pickle
+import hashlib
+import io
+import json
+import os
+import struct
 from pathlib import Path
 from typing import Any
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -22,41 +44,175 @@ from jaxhydro._io import (  # noqa: E402, F401 (the shared I/O module)
 )
 from jaxhydro._io import jsonable as _jsonable  # noqa: E402, F401
 
-CHECKPOINT_NAME = "checkpoint.pkl"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_NAME = "checkpoint.jhck"
+LEGACY_CHECKPOINT_NAME = "checkpoint.pkl"  # written by jaxhydro <= 0.2; never loaded
+CHECKPOINT_VERSION = 2
+MAGIC = b"JAXHYDRO-CHECKPOINT\n"
+# What a tuning run writes into its --out directory (besides the checkpoint).
+OUTPUT_NAMES = (
+    "gains.json",
+    "validation.json",
+    "history.json",
+    "history.csv",
+    "validation_history.csv",
+    "config.json",
+    "report.md",
+    "loss_curve.png",
+    "validation_distribution.png",
+    "trajectories.png",
+)
 
 
 class ResumeError(ValueError):
     """A checkpoint is missing or does not belong to this run (``--resume``)."""
 
 
+class OutputExistsError(ValueError):
+    """``--out`` holds another run's outputs and neither ``--resume`` nor ``--overwrite`` is
+    given."""
+
+
+def _plain(x):
+    """``json.dumps`` default: NumPy values as Python ones (non-finite floats kept)."""
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, tuple):
+        return list(x)
+    raise TypeError(f"checkpoint payload: {type(x).__name__} is not JSON-serialisable")
+
+
 def save_checkpoint(out_dir: str | Path, payload: dict[str, Any], arrays) -> None:
-    """Write ``payload`` (JSON-like) and the leaves of the pytree ``arrays`` atomically."""
-    leaves = [np.asarray(x) for x in jax.tree.leaves(arrays)]
-    blob = {"version": CHECKPOINT_VERSION, "payload": payload, "leaves": leaves}
-    atomic_write_bytes(Path(out_dir) / CHECKPOINT_NAME, pickle.dumps(blob, protocol=4))
+    """Write ``payload`` (JSON-like) and the array leaves of the pytree ``arrays`` atomically
+    (module docstring for the format)."""
+    buf = io.BytesIO()
+    eqx.tree_serialise_leaves(buf, arrays)
+    data = buf.getvalue()
+    header = {
+        "format": "jaxhydro tuning checkpoint",
+        "version": CHECKPOINT_VERSION,
+        "payload": payload,
+        "leaves": [
+            {"shape": list(np.shape(x)), "dtype": str(np.asarray(x).dtype)}
+            for x in jax.tree.leaves(arrays)
+        ],
+        "arrays_sha256": hashlib.sha256(data).hexdigest(),
+        "arrays_bytes": len(data),
+    }
+    head = json.dumps(header, default=_plain).encode()
+    blob = MAGIC + struct.pack("<Q", len(head)) + head + data
+    atomic_write_bytes(Path(out_dir) / CHECKPOINT_NAME, blob)
 
 
 def load_checkpoint(out_dir: str | Path, like):
     """``(payload, arrays)`` from a checkpoint; ``arrays`` takes the structure of ``like``.
 
-    Raises ``ValueError`` when there is no checkpoint or it does not fit ``like``.
+    Raises :class:`ResumeError` when there is no checkpoint, it is truncated or corrupted, not
+    a jaxhydro checkpoint, of another format version, or does not fit ``like``.
     """
     path = Path(out_dir) / CHECKPOINT_NAME
     if not path.exists():
-        raise ResumeError(f"--resume: no checkpoint at {path}")
-    with open(path, "rb") as f:
-        blob = pickle.load(f)
-    if blob.get("version") != CHECKPOINT_VERSION:
-        raise ResumeError(f"{path}: checkpoint version {blob.get('version')!r} is not supported")
-    like_leaves, treedef = jax.tree.flatten(like)
-    leaves = blob["leaves"]
-    if len(leaves) != len(like_leaves) or any(
-        np.shape(a) != np.shape(b) or np.asarray(a).dtype != np.asarray(b).dtype
-        for a, b in zip(leaves, like_leaves, strict=False)
-    ):
-        raise ResumeError(
-            f"{path}: checkpoint does not match this run's optimiser state (other trainable "
-            "gains, method or dtype?)"
+        legacy = Path(out_dir) / LEGACY_CHECKPOINT_NAME
+        hint = (
+            f" ({legacy.name} there is a pickle written by an older jaxhydro; pickles are "
+            "never loaded, since loading one can run arbitrary code: start afresh)"
+            if legacy.exists()
+            else ""
         )
-    return blob["payload"], jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
+        raise ResumeError(f"--resume: no checkpoint at {path}{hint}")
+    try:
+        raw = path.read_bytes()
+    except OSError as err:
+        raise ResumeError(f"{path}: cannot read the checkpoint: {err}") from None
+
+    def corrupt(why):
+        return ResumeError(
+            f"{path}: {why}; the checkpoint can not be used (start afresh without --resume)"
+        )
+
+    if not raw.startswith(MAGIC):
+        raise corrupt("not a jaxhydro tuning checkpoint (wrong magic bytes)")
+    start = len(MAGIC) + 8
+    if len(raw) < start:
+        raise corrupt("truncated (no header)")
+    (n_head,) = struct.unpack("<Q", raw[len(MAGIC) : start])
+    if len(raw) < start + n_head:
+        raise corrupt("truncated (header cut short)")
+    try:
+        header = json.loads(raw[start : start + n_head].decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise corrupt(f"corrupted header ({err})") from None
+    if not isinstance(header, dict) or header.get("version") != CHECKPOINT_VERSION:
+        version = header.get("version") if isinstance(header, dict) else None
+        raise corrupt(f"format version {version!r}, this jaxhydro reads {CHECKPOINT_VERSION}")
+    data = raw[start + n_head :]
+    if len(data) != header.get("arrays_bytes"):
+        raise corrupt(f"truncated ({len(data)} of {header.get('arrays_bytes')} array bytes)")
+    if hashlib.sha256(data).hexdigest() != header.get("arrays_sha256"):
+        raise corrupt("corrupted (the array section's SHA-256 does not match)")
+    like_leaves = jax.tree.leaves(like)
+    saved = header.get("leaves", [])
+    mismatch = len(saved) != len(like_leaves) or any(
+        list(np.shape(b)) != s.get("shape") or str(np.asarray(b).dtype) != s.get("dtype")
+        for s, b in zip(saved, like_leaves, strict=False)
+    )
+    if mismatch:
+        raise ResumeError(
+            f"{path}: the checkpoint's optimiser state ({len(saved)} arrays) does not match "
+            f"this run's ({len(like_leaves)}): other trainable gains, method or dtype?"
+        )
+    try:
+        arrays = eqx.tree_deserialise_leaves(io.BytesIO(data), like)
+    except Exception as err:  # a decoder error despite the checksum: report, never a traceback
+        raise corrupt(f"unreadable array section ({type(err).__name__}: {err})") from None
+    return header["payload"], arrays
+
+
+def remove_stale_temporaries(out_dir: str | Path) -> list[Path]:
+    """Delete the temporary files (``.<name>.*.tmp``) of interrupted atomic writes."""
+    removed = []
+    for name in (CHECKPOINT_NAME, *OUTPUT_NAMES):
+        for tmp in Path(out_dir).glob(f".{name}.*.tmp"):
+            try:
+                tmp.unlink()
+                removed.append(tmp)
+            except OSError:
+                pass
+    return removed
+
+
+def prepare_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Path:
+    """Check and prepare a tuning run's ``--out`` directory before any work.
+
+    - ``out_dir`` must be a directory (created if missing) that this process can write to;
+    - without ``resume`` or ``overwrite``, a directory holding another run's checkpoint or
+      outputs is refused (:class:`OutputExistsError`): nothing is overwritten silently;
+    - with ``overwrite`` (fresh start), the earlier run's checkpoint and outputs are deleted
+      first, so that no stale file sits beside the new run's;
+    - stale temporary files of interrupted writes are removed.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--out {out}: cannot create the directory: {err.strerror}") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {out}: not writable")
+    remove_stale_temporaries(out)
+    previous = [
+        n for n in (CHECKPOINT_NAME, LEGACY_CHECKPOINT_NAME, *OUTPUT_NAMES) if (out / n).exists()
+    ]
+    if resume:
+        return out
+    if previous and not overwrite:
+        raise OutputExistsError(
+            f"--out {out}: holds another run's outputs ({', '.join(previous[:3])}"
+            f"{', ...' if len(previous) > 3 else ''}); give --resume to continue that run, "
+            "--overwrite to replace it, or another --out"
+        )
+    for name in previous:
+        (out / name).unlink()
+    return out

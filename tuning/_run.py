@@ -9,9 +9,10 @@ cmaes_batch``).
 
 Reproducibility and ``--resume``: the training pool, the validation set and every minibatch
 are functions of the seed and the step index only (``fold_in(key, step)``), and a checkpoint
-holds the optimiser state (Adam moments and step count, or the pickled CMA-ES state, which
-includes its own random generator) and the history. A resumed run therefore repeats the
-computation an uninterrupted run would do, bit for bit.
+holds the optimiser state (Adam moments and step count; for CMA-ES the losses it was told, from
+which the strategy is rebuilt by replaying its ask/tell sequence from the seed, checked
+against digests of the candidates) and the history, with no pickle (:mod:`tuning._io`). A
+resumed run therefore repeats the computation an uninterrupted run would do, bit for bit.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import pickle
+import hashlib
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -297,10 +299,17 @@ def _validate_into(setup, theta, step, trajectories, history, bar=None, wall_s=0
 
 def _check_resume(payload: dict, config: TuningConfig, out_dir: Path):
     saved = payload.get("config")
-    if saved != _config_key(config):
+    current = json.loads(json.dumps(_config_key(config)))  # as the checkpoint holds it
+    if saved != current:
+        saved = saved if isinstance(saved, dict) else {}
+        differ = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+        detail = "; ".join(
+            f"{k}: checkpoint {saved.get(k)!r}, now {current.get(k)!r}" for k in differ[:4]
+        )
         raise ResumeError(
-            f"--resume: the checkpoint in {out_dir} was written with another configuration; "
-            "resume with the same arguments and config file, or start afresh without --resume"
+            f"--resume: the checkpoint in {out_dir} was written with another configuration "
+            f"({detail}{'; ...' if len(differ) > 4 else ''}); resume with the same arguments "
+            "and config file, or start afresh without --resume"
         )
 
 
@@ -631,30 +640,43 @@ def run_cmaes(
     # same candidates as an uninterrupted one whatever else uses np.random meanwhile.
     caller_state = np.random.get_state()
     payload = None
+    np.random.seed(config.seed + 1)
+    es = cma.CMAEvolutionStrategy(
+        np.zeros(len(param.trainable)),
+        config.cmaes_sigma0,
+        {
+            "bounds": [lo.tolist(), hi.tolist()],
+            "popsize": config.cmaes_popsize,
+            "seed": config.seed + 1,  # pycma treats seed 0 as "random"
+            "verbose": -9,
+            "maxiter": generations,
+            # A private generator for the samples, so that nothing else drawing from NumPy's
+            # global generator changes the candidates.
+            "randn": np.random.RandomState(config.seed + 1).randn,
+        },
+    )
+    rng_state = np.random.get_state()
+    np.random.set_state(caller_state)
+    # Every generation's candidates (digest) and losses: the checkpoint of the strategy.
+    tells: list[dict] = []
     if resume:
         payload, _ = load_checkpoint(out_dir, ())
         _check_resume(payload, config, out_dir)
         gen, history, before = payload["step"], payload["history"], payload["before"]
-        es = pickle.loads(payload["cmaes_state"])
-        rng_state = payload["numpy_rng_state"]
-    else:
-        np.random.seed(config.seed + 1)
-        es = cma.CMAEvolutionStrategy(
-            np.zeros(len(param.trainable)),
-            config.cmaes_sigma0,
-            {
-                "bounds": [lo.tolist(), hi.tolist()],
-                "popsize": config.cmaes_popsize,
-                "seed": config.seed + 1,  # pycma treats seed 0 as "random"
-                "verbose": -9,
-                "maxiter": generations,
-                # A private generator for the samples: pickled with the strategy (a bound
-                # np.random.randn would be pickled as a copy of the global generator).
-                "randn": np.random.RandomState(config.seed + 1).randn,
-            },
-        )
-        rng_state = np.random.get_state()
-    np.random.set_state(caller_state)
+        # Rebuild the strategy by replaying its ask/tell sequence with the saved losses (no
+        # simulation): deterministic from the seed, checked candidate by candidate.
+        for i, told in enumerate(payload["cmaes_tells"]):
+            with _numpy_rng(rng_state) as state:
+                candidates = np.asarray(es.ask())
+                if _digest(candidates) != told["candidates"]:
+                    raise ResumeError(
+                        f"--resume: replaying CMA-ES generation {i} from the checkpoint in "
+                        f"{out_dir} gave other candidates (another pycma or NumPy version?); "
+                        "start afresh without --resume"
+                    )
+                es.tell(list(candidates), [float(v) for v in told["losses"]])
+            rng_state = state[0]
+            tells.append(told)
     population_loss = cached(setup, "cmaes_population", lambda: make_population_loss(setup))
     pool_loss = cached(setup, "pool_loss", lambda: make_pool_loss(setup))
     # The same pool monitor as Adam's, at the same budget points: the result is the
@@ -687,7 +709,7 @@ def run_cmaes(
             before, before_result = _validate_into(setup, theta0, 0, 0, history, bar)
             if config.monitor_every:
                 check_pool(np.zeros(len(param.trainable)))
-            _save_cma(out_dir, config, gen, history, before, es, rng_state, monitor, on_checkpoint)
+            _save_cma(out_dir, config, gen, history, before, tells, monitor, on_checkpoint)
         done_here = 0
         while gen < generations:
             with _numpy_rng(rng_state) as state:
@@ -711,9 +733,12 @@ def run_cmaes(
             with _numpy_rng(rng_state) as state:
                 es.tell(list(candidates), losses.tolist())
             rng_state = state[0]
+            tells.append({"candidates": _digest(candidates), "losses": losses.tolist()})
             gen += 1
             done_here += 1
-            mean = np.asarray(es.mean)
+            # The distribution mean mapped into the box (pycma's es.mean is the unbounded
+            # genotype and may lie outside the bounds; xfavorite is its bounded phenotype).
+            mean = np.asarray(es.result.xfavorite)
             previous = gen * per_generation - per_generation
             if (gen * per_generation) // monitor_budget > previous // monitor_budget or (
                 gen == generations
@@ -746,9 +771,7 @@ def run_cmaes(
                     _wall(t_start),
                 )
             if gen % config.checkpoint_every == 0 or gen == generations:
-                _save_cma(
-                    out_dir, config, gen, history, before, es, rng_state, monitor, on_checkpoint
-                )
+                _save_cma(out_dir, config, gen, history, before, tells, monitor, on_checkpoint)
             if stop_after is not None and done_here >= stop_after and gen < generations:
                 return None
         # The distribution mean (pycma's estimate of the optimum under noise) with the best
@@ -779,7 +802,7 @@ def run_cmaes(
     )
 
 
-def _save_cma(out_dir, config, gen, history, before, es, rng_state, monitor, on_checkpoint):
+def _save_cma(out_dir, config, gen, history, before, tells, monitor, on_checkpoint):
     _save(
         out_dir,
         config,
@@ -788,12 +811,13 @@ def _save_cma(out_dir, config, gen, history, before, es, rng_state, monitor, on_
         before,
         (),
         on_checkpoint,
-        extra={
-            "cmaes_state": pickle.dumps(es, protocol=4),
-            "numpy_rng_state": rng_state,
-            "monitor": monitor,
-        },
+        extra={"cmaes_tells": tells, "monitor": monitor},
     )
+
+
+def _digest(candidates) -> str:
+    """SHA-256 (hex, 16 digits) of a generation's candidates, exact float64 bytes."""
+    return hashlib.sha256(np.ascontiguousarray(candidates, np.float64).tobytes()).hexdigest()[:16]
 
 
 @contextlib.contextmanager

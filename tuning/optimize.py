@@ -21,8 +21,11 @@ Validates on held-out plants (another seed, the full 20 s task) at the start, ev
   per step and every validation;
 - ``report.md`` with ``loss_curve.png``, ``validation_distribution.png``,
   ``trajectories.png``;
-- ``checkpoint.pkl`` every ``checkpoint_every`` steps (atomic); ``--resume`` continues from it
-  to the result an uninterrupted run gives.
+- ``checkpoint.jhck`` every ``checkpoint_every`` steps (atomic, no pickle: ``tuning/_io.py``);
+  ``--resume`` continues from it to the result an uninterrupted run gives.
+
+An ``--out`` directory that holds another run's outputs is refused unless ``--resume``
+(continue it) or ``--overwrite`` (delete its outputs first, then start afresh) is given.
 
 Exit codes: 0 tuned gains not worse than the design gains; 2 an error (too many invalid
 simulations, a refused ``--resume``; one line on stderr); 3 the run finished but the tuned
@@ -46,7 +49,11 @@ from ._config import DTYPES, METHODS, TuningConfig, load_config
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m tuning.optimize", description=__doc__.split("\n\n")[0]
+        prog="python -m tuning.optimize",
+        description=__doc__.split("\n\n")[0],
+        epilog="Defaults of every option not given here: tuning/_config.py (TuningConfig); "
+        "exit codes: 0 ok, 2 error, 3 tuned gains not better than the design gains.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--axis", choices=("boom", "stick", "bucket"), default=None)
     p.add_argument(
@@ -60,6 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, help="TOML file with a [tuning] table")
     p.add_argument("--out", type=Path, help="output directory (default runs/tune/<axis>)")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="delete the outputs and checkpoint of an earlier run in --out, then start afresh",
+    )
     p.add_argument("--method", choices=METHODS, default=None)
     p.add_argument("--dtype", choices=DTYPES, default=None)
     p.add_argument(
@@ -118,7 +130,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     config = config_from_args(args, parser)
 
-    from ._io import ResumeError
+    from ._io import ResumeError, prepare_out_dir
     from ._report import write_outputs
     from ._run import make_setup, run_adam, run_cmaes
 
@@ -129,7 +141,13 @@ def main(argv=None) -> int:
         name if config.method == "adam" else f"{name}-{config.method}"
     )
     out = args.out if args.out is not None else default_out
-    out.mkdir(parents=True, exist_ok=True)
+    if args.resume and args.overwrite:
+        parser.error("--resume and --overwrite are exclusive")
+    try:
+        prepare_out_dir(out, resume=args.resume, overwrite=args.overwrite)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     command = "python -m tuning.optimize " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
     )
