@@ -73,12 +73,13 @@ def run_one(axis: str, seed: int, folder: Path, config: Path | None, cmaes: bool
     extra = ["--config", str(config)] if config is not None else []
     base = ["tuning.optimize", "--axis", axis, "--seed", str(seed), "--no-progress", *extra]
     row: dict = {"axis": axis, "seed": seed}
-    rc, wall, err = _run([*base, "--out", str(folder / "adam")], timeout)
+    rc, wall, err = _run([*base, "--out", str(folder / "adam"), "--overwrite"], timeout)
     row.update(adam_exit=rc, adam_wall_s=wall, adam_error=err)
     if rc not in (0, 3):
         return row
     if cmaes:
-        rc, wall, err = _run([*base, "--method", "cmaes", "--out", str(folder / "cmaes")], timeout)
+        cma = [*base, "--method", "cmaes", "--out", str(folder / "cmaes"), "--overwrite"]
+        rc, wall, err = _run(cma, timeout)
         row.update(cmaes_exit=rc, cmaes_wall_s=wall, cmaes_error=err)
         if rc in (0, 3):
             _run(
@@ -108,6 +109,7 @@ def collect(row: dict, folder: Path) -> dict:
     hist = json.loads((folder / "adam" / "history.json").read_text())
     b, a = val["before"]["rms_position_error_m"], val["after"]["rms_position_error_m"]
     checks = hist.get("monitor", [])
+    undone = sum(1 for r in hist["train"] if r.get("action") not in (None, "accepted"))
     rejected = sum(1 for m in checks if str(m.get("action", "")).startswith("rejected"))
     wc = val.get("worst_case", {})
     row.update(
@@ -123,6 +125,8 @@ def collect(row: dict, folder: Path) -> dict:
         failed_after=val["after"]["failed"]["count"],
         monitor_checks=len(checks),
         monitor_rejected=rejected,
+        undone_steps=undone,
+        steps=len(hist["train"]),
         trajectories=val["after"].get("trajectories", {}).get("total"),
     )
     if wc.get("searched"):
@@ -137,6 +141,8 @@ def collect(row: dict, folder: Path) -> dict:
             cmaes_trajectories=cmp["cmaes_trajectories"],
             adam_to_reach=cmp["adam_trajectories_to_reach_cmaes_final"],
             trajectory_ratio=cmp["trajectory_ratio"],
+            adam_to_reach_cvar=cmp.get("adam_trajectories_to_reach_cmaes_final_cvar90"),
+            trajectory_ratio_cvar=cmp.get("trajectory_ratio_cvar90"),
             adam_opt_wall_s=cmp["adam_wall_s"],
             cmaes_opt_wall_s=cmp["cmaes_wall_s"],
         )
@@ -164,14 +170,15 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str) -> str:
         "",
         "| axis | CVaR90 design [mm] | CVaR90 tuned [mm] | ratio | max design [mm] | "
         "max tuned [mm] | worst-case design [mm] | worst-case tuned [mm] | limit cycles | "
-        "pool rejections | CMA-ES CVaR90 [mm] | Adam trajectories to CMA-ES final | "
-        "CMA-ES trajectories | ratio | wall Adam [s] | wall CMA-ES [s] | not improved |",
-        "|" + "---|" * 17,
+        "undone steps | CMA-ES CVaR90 [mm] | Adam trajectories to CMA-ES final loss | "
+        "CMA-ES trajectories | ratio | Adam trajectories to CMA-ES final CVaR90 | ratio | "
+        "wall Adam [s] | wall CMA-ES [s] | not improved |",
+        "|" + "---|" * 19,
     ]
     for axis in dict.fromkeys(r["axis"] for r in rows):
         rs = [r for r in rows if r["axis"] == axis]
-        rej = sum(r.get("monitor_rejected", 0) for r in rs)
-        chk = sum(r.get("monitor_checks", 0) for r in rs)
+        rej = sum(r.get("undone_steps", 0) + r.get("monitor_rejected", 0) for r in rs)
+        chk = sum(r.get("steps", 0) + r.get("monitor_checks", 0) for r in rs)
         lines.append(
             f"| {axis} | {_stat(rs, 'cvar_before_mm')} | {_stat(rs, 'cvar_after_mm')} | "
             f"{_stat(rs, 'cvar_ratio', '{:.2f}')} | {_stat(rs, 'max_before_mm')} | "
@@ -181,7 +188,10 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str) -> str:
             f"{rej} of {chk} | {_stat(rs, 'cmaes_cvar_mm')} | "
             f"{_stat(rs, 'adam_to_reach', '{:.0f}')} | "
             f"{_stat(rs, 'cmaes_trajectories', '{:.0f}')} | "
-            f"{_stat(rs, 'trajectory_ratio', '{:.1f}')} | {_stat(rs, 'adam_wall_s', '{:.0f}')} | "
+            f"{_stat(rs, 'trajectory_ratio', '{:.1f}')} | "
+            f"{_stat(rs, 'adam_to_reach_cvar', '{:.0f}')} | "
+            f"{_stat(rs, 'trajectory_ratio_cvar', '{:.1f}')} | "
+            f"{_stat(rs, 'adam_wall_s', '{:.0f}')} | "
             f"{_stat(rs, 'cmaes_wall_s', '{:.0f}')} | "
             f"{sum(1 for r in rs if r.get('improved') is False)} of {len(rs)} |"
         )

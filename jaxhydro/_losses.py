@@ -18,13 +18,18 @@ where ``CVaR_alpha`` is the mean of the worst ``1 - alpha`` share of the samples
 "expected shortfall"; with a fractional count of samples, the boundary sample gets a fractional
 weight, so the value is continuous in the costs).
 
-Defaults (:class:`LossConfig`): e_ref = 1 mm, w_F = 0.01 with F_ref = 1 kN, w_TV = 1 with
+Defaults (:class:`LossConfig`): e_ref = 1 mm, w_F = 0.01 with F_ref = 1 kN, w_TV = 0.25 with
 TV_ref = 1000 V/s (a +-1 V oscillation at the 250 Hz Nyquist frequency of T = 2 ms), w_sat = 1,
 alpha = 0.9, lambda = 1. The chattering weight sets the trade-off between tracking and the
 valve command's noise (with 0-0.1 MPa pressure-sensor noise, a stiffer force loop passes more
-of it to u): on the boom axis, w_TV = 0.05 / 0.2 / 0.5 gave a validation CVaR90 of the RMS
-position error 10.6x / 8.0x / 6.7x below the design-rule gains', with the p95 total variation
-of u 3.6x / 2.3x / 1.6x above theirs; w_TV = 1 keeps it near the design rules' level.
+of it to u). Measured on the bucket (seed 0, 60 Adam steps of 32 plants, 1024 held-out plants):
+with w_TV = 1 the chattering term was twice the position term at the tuned point (0.11 vs 0.05
+on 512 training plants), and the tuned gains ended at a validation CVaR90 of 0.44 mm with a p95
+total variation of u of 4.4 kV (design rules: 38.6 kV); with w_TV = 0.25, 0.35 mm at 7.2 kV, still
+5x below the design rules' chattering (``tuning/README.md``). On the boom, an earlier version
+measured w_TV = 0.05 / 0.2 / 0.5 at 10.6x / 8.0x / 6.7x below the design gains' CVaR90 with the
+p95 total variation 3.6x / 2.3x / 1.6x above theirs; the tuner's verdict checks the tuned
+gains' chattering against 1.25x the design's.
 
 The saturation fraction is piecewise constant in the gains (zero gradient); it scores
 candidates (CMA-ES, validation) while the force term, which grows whenever the valve
@@ -77,7 +82,7 @@ class LossConfig(eqx.Module):
     position_scale_m: float = eqx.field(static=True, default=1.0e-3)
     force_weight: float = eqx.field(static=True, default=0.01)
     force_scale_N: float = eqx.field(static=True, default=1.0e3)
-    chattering_weight: float = eqx.field(static=True, default=1.0)
+    chattering_weight: float = eqx.field(static=True, default=0.25)
     chattering_scale_V_per_s: float = eqx.field(static=True, default=1.0e3)
     saturation_weight: float = eqx.field(static=True, default=1.0)
     cvar_alpha: float = eqx.field(static=True, default=0.9)

@@ -299,6 +299,27 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     assert json.loads((split / "gains.json").read_text()) == gains
 
 
+def test_paired_acceptance_test_undoes_steps_that_fail_the_shared_plants(tmp_path):
+    """A learning rate far too large (1 in log-gain units): steps that raise the shared half's
+    cost above accept_factor x, or fail too many plants, are undone -- the gains go back to
+    those before the previous step and the step size is halved -- instead of ending the run."""
+    config = tuning.config_from_dict(dict(TINY, steps=5, learning_rate=1.0, warmup_steps=0))
+    setup = tuning.make_setup(config)
+    run = tuning.run_adam(setup, tmp_path, progress=False)
+    train = run.history["train"]
+    design = setup.param.gains_dict(setup.param.init(jnp.float64))
+    names = [f"gain_{k}" for k in design]
+    undone = [i for i, r in enumerate(train) if r["action"] != "accepted"]
+    assert undone, "expected at least one undone step at this learning rate"
+    for i in undone:
+        back = train[i - 2] if i >= 2 else {f"gain_{k}": v for k, v in design.items()}
+        assert [train[i][n] for n in names] == pytest.approx([back[n] for n in names], rel=1e-12)
+        scale = train[i]["learning_rate"] / train[i - 1]["learning_rate"]
+        assert scale < 0.75  # halved (the schedule itself changes by far less per step)
+    assert all(r["paired_ratio"] is None or r["paired_ratio"] >= 0 for r in train)
+    assert np.isfinite(run.after["rms_position_error_m"]["cvar90"])
+
+
 def test_too_many_failures_stop_the_run(tiny_config, tmp_path):
     setup = tuning.make_setup(tuning.load_config(tiny_config))
     pool = setup.pool

@@ -48,8 +48,14 @@ class TuningConfig:
     # Validation tasks are held out too (drawn from the validation seed).
     task: str = "paper"
     method: str = "adam"  # "adam" (gradient descent) or "cmaes" (gradient-free baseline)
-    steps: int = 60  # optimiser steps; CMA-ES gets the same number of simulated trajectories
-    batch: int = 32  # training plants per step (minibatch)
+    # Optimiser steps x plants per step: 1920 simulated trajectories (CMA-ES gets as many).
+    # 120 x 16 rather than 60 x 32: at the same budget, measured on seed 0 (1024 held-out
+    # plants), the boom ended at a validation CVaR90 of 0.154 mm instead of 0.262 mm, the
+    # bucket reached 0.344 mm after 640 trajectories instead of 0.575 mm (tuning/README.md);
+    # with per-plant outlier clipping a 16-plant gradient has median cosine 0.85 to a
+    # 512-plant one at the design gains (32 plants: 0.93).
+    steps: int = 120
+    batch: int = 16  # training plants per step (minibatch)
     samples_train: int = 2048  # training pool the minibatches are drawn from
     samples_val: int = 4096  # held-out validation plants (another seed)
     seed: int = 0  # training pool and minibatches; validation uses seed + val_seed_offset
@@ -72,7 +78,7 @@ class TuningConfig:
     # Validation runs the full task: the paper's 20 s sinusoid.
     val_duration_s: float = 20.0
     val_metric_start_s: float = 1.0
-    val_every: int = 10  # validate every this many steps (and at the start and the end)
+    val_every: int = 20  # validate every this many steps (and at the start and the end)
     checkpoint_every: int = 10
     # Pool monitor (run_adam): robust loss of the whole training pool every monitor_every
     # steps; a step that raises it above reject_factor x the best is undone (lr halved), and
@@ -90,6 +96,14 @@ class TuningConfig:
     outlier_factor: float = 5.0
     # Trust region: the largest change of any log-gain in one step (0: no cap).
     max_step: float = 0.0
+    # Paired acceptance test (0: off; reverse mode): consecutive minibatches share half their
+    # plants, so the shared half's mean cost is known before and after each step at no extra
+    # simulation. A step that raised it above accept_factor x its value before is undone
+    # (parameters and Adam moments), the step size is halved and recovers by accept_recovery
+    # per accepted step. It stops the walk over a stability cliff that the smooth majority's
+    # gradient does not see (tuning/README.md).
+    accept_factor: float = 2.0
+    accept_recovery: float = 1.1
     # Stability barrier on the design rules' margins (0: off); see StabilityBarrier.
     barrier_weight: float = 10.0
     barrier_onset: float = 0.7
@@ -122,6 +136,14 @@ class TuningConfig:
     def __post_init__(self):
         def bad(name, why):
             raise ValueError(f"tuning.{name}: {why}")
+
+        # Lists (as a user writes them) become tuples: the config is hashable (make_setup's
+        # cache) and compares equal however it was built.
+        for name in ("trainable", "bounds", "loss"):
+            value = getattr(self, name)
+            if isinstance(value, list):
+                value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+                object.__setattr__(self, name, value)
 
         if self.axis not in jh.AXES and not Path(self.axis).is_file():
             bad("axis", f"unknown axis {self.axis!r}; choose from {jh.AXES} or give a file")
@@ -198,10 +220,26 @@ class TuningConfig:
                 bad(name, f"must be a finite number > 0, got {v!r}")
         if not self.reject_factor >= 1:
             bad("reject_factor", f"must be >= 1, got {self.reject_factor!r}")
-        for name in ("outlier_factor", "max_step", "barrier_weight"):
+        for name in ("outlier_factor", "max_step", "barrier_weight", "accept_factor"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 bad(name, f"must be a finite number >= 0, got {v!r}")
+        if self.accept_factor and not (
+            math.isfinite(self.accept_factor) and self.accept_factor >= 1
+        ):
+            bad(
+                "accept_factor",
+                f"must be 0 (off) or a finite number >= 1, got {self.accept_factor!r}",
+            )
+        if not (isinstance(self.accept_recovery, (int, float)) and self.accept_recovery >= 1):
+            bad("accept_recovery", f"must be a number >= 1, got {self.accept_recovery!r}")
+        pool_part = self.batch - (self.adversarial_keep if self.adversarial_every else 0)
+        if self.accept_factor and self.method == "adam" and (pool_part < 2 or pool_part % 2):
+            bad(
+                "batch",
+                f"the paired acceptance test needs an even number >= 2 of pool plants per "
+                f"minibatch, got {pool_part} (set accept_factor = 0 to turn it off)",
+            )
         if self.adversarial_every and self.adversarial_keep > self.adversarial_starts:
             bad("adversarial_keep", "must not exceed adversarial_starts")
         if self.monitor_samples > self.samples_train:

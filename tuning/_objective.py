@@ -187,6 +187,13 @@ class Objective(eqx.Module):
                 trainable, fixed, scenarios
             )
             return loss, grad, info
+        return self._reverse_masked(trainable, fixed, scenarios)[:3]
+
+    def value_grad_and_costs(self, trainable, fixed, scenarios: jh.Scenarios):
+        """``(loss, grad, info, costs)``: reverse mode as :meth:`value_and_grad`, plus the
+        per-sample :class:`jaxhydro.SampleCosts` (the paired acceptance test uses them)."""
+        if type(self).loss is not Objective.loss:
+            raise ValueError("value_grad_and_costs: needs the Objective's own loss")
         return self._reverse_masked(trainable, fixed, scenarios)
 
     def per_sample_grads(self, trainable, fixed, scenarios):
@@ -239,7 +246,7 @@ class Objective(eqx.Module):
             )
             loss = loss + value
             grad = jax.tree.map(jnp.add, grad, g_barrier)
-        return loss, grad, info
+        return loss, grad, info, costs
 
 
 def clip_outliers(grads, valid, factor: float):

@@ -573,7 +573,24 @@ def _verdict_lines(validation: dict) -> list[str]:
 
 
 def _monitor_line(run: RunResult, config) -> str:
+    undone = [r["step"] for r in run.history["train"] if r.get("action", "accepted") != "accepted"]
+    paired = ""
+    if any(r.get("paired_ratio") is not None for r in run.history["train"]):
+        paired = (
+            f"- Paired acceptance test (consecutive minibatches share half their plants; a step "
+            f"that raised their mean cost above {config.accept_factor:g}x, or failed too many "
+            f"plants, is undone and the step size halved): {len(undone)} of "
+            f"{len(run.history['train'])} steps undone"
+            + (f" (at steps {', '.join(map(str, undone))})" if undone else "")
+            + ".\n"
+        )
+    return paired + _pool_monitor_line(run, config)
+
+
+def _pool_monitor_line(run: RunResult, config) -> str:
     checks = run.history.get("monitor", [])
+    if not checks:
+        return "- Pool monitor: off (the result is the last point)."
     rejected = [m["step"] for m in checks if str(m.get("action", "")).startswith("rejected")]
     selected = run.after.get("selected_step")
     text = (

@@ -173,18 +173,41 @@ def validation_record(step: int, trajectories: int, summary: dict) -> dict:
     }
 
 
-def minibatch(pool: jh.Scenarios, key, step, size: int, extra=None) -> jh.Scenarios:
-    """Minibatch ``step``: ``size`` distinct pool samples, a function of (key, step) only.
+def minibatch(
+    pool: jh.Scenarios, key, step, size: int, extra=None, overlap: bool = False
+) -> jh.Scenarios:
+    """Minibatch ``step``: ``size`` pool samples, a function of (key, step) only.
 
     ``extra`` (adversarial plants, fixed size ``a``): the batch is ``size - a`` pool samples
     followed by ``extra``, so the budget per step stays ``size``.
+
+    ``overlap``: the pool part is two halves ``H(step), H(step + 1)`` (each ``(size - a) / 2``
+    distinct samples drawn by ``fold_in(key, .)``), so consecutive minibatches share a half:
+    the paired acceptance test compares the loss of the shared half before and after a step.
+    Without it: ``size - a`` distinct samples.
     """
     n_extra = 0 if extra is None else extra.size
-    index = jax.random.choice(
-        jax.random.fold_in(key, step), pool.size, (size - n_extra,), replace=False
-    )
+    n = size - n_extra
+    if overlap:
+        half = n // 2
+
+        def draw(s):
+            return jax.random.choice(jax.random.fold_in(key, s), pool.size, (half,), replace=False)
+
+        index = jnp.concatenate([draw(step), draw(step + 1)])
+    else:
+        index = jax.random.choice(jax.random.fold_in(key, step), pool.size, (n,), replace=False)
     batch = pool.take(index)
     return batch if extra is None else batch.concatenate(extra)
+
+
+def paired_halves(costs, config: TuningConfig):
+    """Mean cost (failure cost for invalid samples) of the two pool halves of an overlapping
+    minibatch (:func:`minibatch`): ``(head, tail)``, the shared-with-previous and the
+    shared-with-next half."""
+    half = (config.batch - (config.adversarial_keep if config.adversarial_every else 0)) // 2
+    total = costs.total
+    return jnp.mean(total[:half]), jnp.mean(total[half : 2 * half])
 
 
 # -- Adam ---------------------------------------------------------------------------------
@@ -200,6 +223,14 @@ def make_optimizer(config: TuningConfig):
         end_value=config.learning_rate * config.final_lr_fraction,
     )
     return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule)), schedule
+
+
+def uses_paired_test(setup: Setup) -> bool:
+    """Whether the Adam run applies the paired acceptance test: reverse mode, and the
+    objective's own loss (a subclass with another loss has no per-sample costs)."""
+    config = setup.config
+    own_loss = type(setup.objective).loss is Objective.loss
+    return config.accept_factor > 0 and config.gradient_mode == "reverse" and own_loss
 
 
 class TraceCounter:
@@ -219,13 +250,21 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
     """
     config, param, objective = setup.config, setup.param, setup.objective
     key = jax.random.key(config.seed)
+    paired = uses_paired_test(setup)
 
     @jax.jit
     def update(trainable, fixed, opt_state, pool, step, lr_scale, extra=None):
         if counter is not None:
             counter.count += 1  # Python side effect: runs only while tracing
-        batch = minibatch(pool, key, step, config.batch, extra)
-        loss, grad, info = objective.value_and_grad(trainable, fixed, batch, config.gradient_mode)
+        batch = minibatch(pool, key, step, config.batch, extra, overlap=paired)
+        if paired:
+            loss, grad, info, costs = objective.value_grad_and_costs(trainable, fixed, batch)
+            head, tail = paired_halves(costs, config)
+        else:
+            loss, grad, info = objective.value_and_grad(
+                trainable, fixed, batch, config.gradient_mode
+            )
+            head = tail = jnp.full((), jnp.nan, loss.dtype)
         # optax computes decay ** count with an int32 count: allowed under the standard
         # promotion rules, refused under "strict" (which the test suite enables).
         with jax.numpy_dtype_promotion("standard"):
@@ -240,6 +279,8 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
             "loss": loss,
             "grad_norm": optax.tree.norm(grad),
             "info": info,
+            "head": head,
+            "tail": tail,
         }
         return trainable, opt_state, stats
 
@@ -405,7 +446,11 @@ def run_adam(
     trainable, fixed = param.partition(theta0)
     opt_state = optimizer.init(trainable)
     best = (trainable, opt_state)
+    prev = (trainable, opt_state)  # the point before the last accepted step (paired test)
     monitor = {"best_loss": None, "best_step": 0, "lr_scale": 1.0, "rejected": []}
+    paired = uses_paired_test(setup)
+    # Paired acceptance test: the shared half's mean cost before the current point's step.
+    accept = {"ref": None, "rejected": [], "can_undo": False}
     counts = {"train": 0, "monitor": 0, "adversarial": 0}
     adversarial = config.adversarial_every > 0
     extra = setup.pool.take(slice(0, config.adversarial_keep)) if adversarial else None
@@ -413,14 +458,15 @@ def run_adam(
     history: dict[str, list] = {"train": [], "validation": [], "monitor": [], "adversarial": []}
     before = None
     if resume:
-        like = (trainable, opt_state, trainable, opt_state, _extra_arrays(extra))
+        like = (trainable, opt_state, trainable, opt_state, _extra_arrays(extra), *prev)
         payload, arrays = load_checkpoint(out_dir, like)
         _check_resume(payload, config, out_dir)
         trainable, opt_state = arrays[0], arrays[1]
         best = (arrays[2], arrays[3])
         extra = _extra_from_arrays(arrays[4], setup.pool.nominal)
+        prev = (arrays[5], arrays[6])
         step, history, before = payload["step"], payload["history"], payload["before"]
-        monitor, counts = payload["monitor"], payload["counts"]
+        monitor, counts, accept = payload["monitor"], payload["counts"], payload["accept"]
     # counter.count: how often the update step was traced (compiled) in this process for this
     # setup, over every run that reused it; 1 means it compiled once.
     counter, update = cached(setup, "adam_update", lambda: _counted_update(setup, optimizer))
@@ -439,9 +485,9 @@ def run_adam(
             step,
             history,
             before,
-            (trainable, opt_state, *best, _extra_arrays(extra)),
+            (trainable, opt_state, *best, _extra_arrays(extra), *prev),
             on_checkpoint,
-            extra={"monitor": monitor, "counts": counts},
+            extra={"monitor": monitor, "counts": counts, "accept": accept},
         )
 
     def check_pool():
@@ -491,7 +537,7 @@ def run_adam(
             save()
         done_here = 0
         while step < config.steps:
-            trainable, opt_state, stats = update(
+            new_trainable, new_opt_state, stats = update(
                 trainable,
                 fixed,
                 opt_state,
@@ -501,7 +547,36 @@ def run_adam(
                 extra,
             )
             info = _info_dict(stats["info"])
-            jh.check_failures(stats["info"], setup.objective.loss_config, f"training step {step}")
+            ratio = None
+            if paired and accept["ref"] is not None:
+                # The current point came from the last step; this minibatch's first half is
+                # that step's second half: the same plants, before and after it.
+                ratio = float(stats["head"]) / max(float(accept["ref"]), 1e-300)
+            too_many = float(stats["info"].failed) > (
+                setup.objective.loss_config.max_failure_fraction * config.batch
+            )
+            worse = ratio is not None and not ratio <= config.accept_factor  # NaN: worse
+            if paired and accept["can_undo"] and (worse or too_many):
+                # Undo the last step (parameters and Adam moments) and halve the step size;
+                # this step's gradient, taken at the rejected point, is discarded. Also when
+                # the point fails too many plants of this batch (a cliff's far side).
+                trainable, opt_state = prev
+                monitor["lr_scale"] *= 0.5
+                accept["ref"] = None
+                accept["can_undo"] = False
+                accept["rejected"].append(step)
+                action = "undid the previous step"
+            else:
+                jh.check_failures(
+                    stats["info"], setup.objective.loss_config, f"training step {step}"
+                )
+                prev = (trainable, opt_state)
+                trainable, opt_state = new_trainable, new_opt_state
+                if paired:
+                    accept["ref"] = float(stats["tail"])
+                    accept["can_undo"] = True
+                    monitor["lr_scale"] = min(1.0, monitor["lr_scale"] * config.accept_recovery)
+                action = "accepted"
             step += 1
             done_here += 1
             counts["train"] += config.batch
@@ -516,6 +591,8 @@ def run_adam(
                 "loss": float(stats["loss"]),
                 "grad_norm": float(stats["grad_norm"]),
                 "learning_rate": float(schedule(step - 1)) * monitor["lr_scale"],
+                "paired_ratio": ratio,
+                "action": action,
                 **{f"info_{k}": v for k, v in info.items() if k != "loss"},
                 **{
                     f"gain_{k}": v
@@ -833,10 +910,11 @@ def _numpy_rng(state):
         np.random.set_state(caller)
 
 
-def trajectories_to_reach(history: dict, target: float) -> int | None:
-    """Simulated trajectories at the first validation whose loss is <= ``target``."""
+def trajectories_to_reach(history: dict, target: float, key: str = "loss") -> int | None:
+    """Simulated trajectories at the first validation whose ``key`` (the robust loss, or
+    e.g. ``"rms_position_cvar90_m"``) is <= ``target``."""
     for rec in history["validation"]:
-        if rec["loss"] is not None and rec["loss"] <= target and rec["trajectories"] > 0:
+        if rec.get(key) is not None and rec[key] <= target and rec["trajectories"] > 0:
             return int(rec["trajectories"])
     return None
 

@@ -47,6 +47,9 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
     cma_final = cma["history"]["validation"][-1]
     cma_budget = cma_final["trajectories"]
     reached = trajectories_to_reach(adam["history"], cma_final["loss"])
+    reached_cvar = trajectories_to_reach(
+        adam["history"], cma_final["rms_position_cvar90_m"], "rms_position_cvar90_m"
+    )
     adam_final = adam["history"]["validation"][-1]
     result = {
         "axis": adam["config"]["axis"],
@@ -56,6 +59,8 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         "adam_trajectories": adam_final["trajectories"],
         "adam_trajectories_to_reach_cmaes_final": reached,
         "trajectory_ratio": (cma_budget / reached) if reached else None,
+        "adam_trajectories_to_reach_cmaes_final_cvar90": reached_cvar,
+        "trajectory_ratio_cvar90": (cma_budget / reached_cvar) if reached_cvar else None,
         "adam_final_cvar90_m": adam_final["rms_position_cvar90_m"],
         "cmaes_final_cvar90_m": cma_final["rms_position_cvar90_m"],
         "adam_wall_s": adam_final.get("wall_s"),
@@ -103,6 +108,17 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         lines.append(
             f"Adam did not reach CMA-ES's final validation loss ({cma_final['loss']:.4g}) "
             "within its budget."
+        )
+    if reached_cvar:
+        lines.append(
+            f"\nOn the headline metric, Adam first reached CMA-ES's final validation CVaR90 "
+            f"({cma_final['rms_position_cvar90_m'] * 1e3:.4g} mm) after **{reached_cvar}** "
+            f"trajectories: **{cma_budget / reached_cvar:.1f}x fewer**."
+        )
+    else:
+        lines.append(
+            f"\nAdam did not reach CMA-ES's final validation CVaR90 "
+            f"({cma_final['rms_position_cvar90_m'] * 1e3:.4g} mm) within its budget."
         )
     lines += [
         "",
