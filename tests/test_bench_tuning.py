@@ -13,7 +13,9 @@ def test_bench_tuning_quick_writes_its_table(tmp_path):
     text = out.read_text()
     assert text == (tmp_path / "runs" / "tuning.md").read_text()
     rows = [r for r in text.splitlines() if r.startswith("| bucket |")]
-    assert len(rows) == 1 and rows[0].count("|") == 18
+    (header,) = [r for r in text.splitlines() if r.startswith("| axis |")]
+    assert "undone steps" in header and "CMA-ES final CVaR90" in header
+    assert len(rows) == 1 and rows[0].count("|") == header.count("|") == 20
     (row,) = json.loads((tmp_path / "runs" / "tuning.json").read_text())
     assert row["adam_exit"] in (0, 3) and row["cmaes_exit"] in (0, 3)
     assert row["trajectories"] > 0 and row["cmaes_trajectories"] > 0

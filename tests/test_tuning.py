@@ -320,6 +320,27 @@ def test_paired_acceptance_test_undoes_steps_that_fail_the_shared_plants(tmp_pat
     assert np.isfinite(run.after["rms_position_error_m"]["cvar90"])
 
 
+def test_limit_cycle_plants_are_named_with_their_place_in_the_box():
+    from types import SimpleNamespace
+
+    from tuning._report import limit_cycle_plants
+
+    setup = tuning.make_setup(tuning.config_from_dict(dict(TINY)))
+    error = np.full(TINY["samples_val"], 1e-4)
+    error[3] = 5e-3  # far above 5x the CVaR90 of the others
+    status = np.zeros(TINY["samples_val"], np.int32)
+    status[5] = 1  # an invalid plant is not a limit cycle, whatever its error
+    error[5] = 1.0
+    result = SimpleNamespace(metrics=SimpleNamespace(rms_position_error_m=error), status=status)
+    summary = {"rms_position_error_m": {"cvar90": 2e-4}}
+    cycles = limit_cycle_plants(setup, result, summary)
+    assert cycles["count"] == 1 and cycles["plants"][0]["index"] == 3
+    assert cycles["threshold_m"] == pytest.approx(1e-3)
+    mass = float(setup.val.plant.mass[3]) / float(setup.nominal.mass)
+    assert cycles["plants"][0]["quantities"]["mass"] == pytest.approx(mass, rel=1e-12)
+    assert cycles["ranges"]["mass"] == pytest.approx([mass, mass])
+
+
 def test_too_many_failures_stop_the_run(tiny_config, tmp_path):
     setup = tuning.make_setup(tuning.load_config(tiny_config))
     pool = setup.pool

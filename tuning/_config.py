@@ -97,13 +97,15 @@ class TuningConfig:
     # Trust region: the largest change of any log-gain in one step (0: no cap).
     max_step: float = 0.0
     # Paired acceptance test (0: off; reverse mode): consecutive minibatches share half their
-    # plants, so the shared half's mean cost is known before and after each step at no extra
-    # simulation. A step that raised it above accept_factor x its value before is undone
-    # (parameters and Adam moments), the step size is halved and recovers by accept_recovery
-    # per accepted step. It stops the walk over a stability cliff that the smooth majority's
-    # gradient does not see (tuning/README.md).
+    # plants, so each shared plant's cost is known before and after each step at no extra
+    # simulation (same plant, same noise: only the gains differ). A step that raised any shared
+    # plant's cost above accept_factor x its value before (costs below accept_floor count as
+    # accept_floor) is undone (parameters and Adam moments), the step size is halved and
+    # recovers by accept_recovery per accepted step. It stops the walk over a stability cliff
+    # that the smooth majority's gradient does not see (tuning/README.md).
     accept_factor: float = 2.0
     accept_recovery: float = 1.1
+    accept_floor: float = 0.1  # costs below this count as this in the per-plant ratio
     # Stability barrier on the design rules' margins (0: off); see StabilityBarrier.
     barrier_weight: float = 10.0
     barrier_onset: float = 0.7
@@ -220,7 +222,13 @@ class TuningConfig:
                 bad(name, f"must be a finite number > 0, got {v!r}")
         if not self.reject_factor >= 1:
             bad("reject_factor", f"must be >= 1, got {self.reject_factor!r}")
-        for name in ("outlier_factor", "max_step", "barrier_weight", "accept_factor"):
+        for name in (
+            "outlier_factor",
+            "max_step",
+            "barrier_weight",
+            "accept_factor",
+            "accept_floor",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 bad(name, f"must be a finite number >= 0, got {v!r}")

@@ -360,6 +360,7 @@ def write_outputs(
     }
     worst = worst_case_check(setup, theta0, run.theta)
     judged = verdict(run.before, run.after, limits, worst)
+    cycles = limit_cycle_plants(setup, run.after_result, run.after)
     validation = {
         "improved": judged["improved"],
         "reasons": judged["reasons"],
@@ -377,6 +378,7 @@ def write_outputs(
         "after": run.after,
         "limits": limits,
         "sliding_condition": sliding,
+        "limit_cycle_plants": cycles,
     }
     atomic_write_json(out_dir / "validation.json", validation)
     atomic_write_json(out_dir / "history.json", run.history)
@@ -543,6 +545,16 @@ def _verdict_lines(validation: dict) -> list[str]:
             f"invalid plants found {wc['before']['invalid_found']} vs "
             f"{wc['after']['invalid_found']}."
         )
+    cycles = validation.get("limit_cycle_plants", {})
+    if cycles.get("count"):
+        spans = ", ".join(f"{k} {lo:.3g}-{hi:.3g}" for k, (lo, hi) in cycles["ranges"].items())
+        errors = [p["rms_position_error_m"] * 1e3 for p in cycles["plants"]]
+        lines.append(
+            f"Limit-cycle rule: {cycles['count']} of {validation['samples']} validation plants "
+            f"above 5x the CVaR90 ({min(errors):.3g}-{max(errors):.3g} mm RMS); their uncertain "
+            f"quantities (factor on nominal, or absolute): {spans} (validation.json: "
+            "limit_cycle_plants)."
+        )
     for w in validation["warnings"]:
         lines.append(f"Warning: {w}.")
     lim = validation["limits"]
@@ -572,13 +584,50 @@ def _verdict_lines(validation: dict) -> list[str]:
     return lines
 
 
+def limit_cycle_plants(setup: Setup, result, summary: dict, limit: int = 20) -> dict:
+    """The valid validation plants the verdict's limit-cycle rule flags (RMS position error
+    above 5x the CVaR90), and where they sit in the uncertainty box: each uncertain
+    quantity's value over its nominal (or absolute, for absolute-mode quantities)."""
+    cvar = summary["rms_position_error_m"]["cvar90"]
+    if cvar is None:
+        return {"count": 0, "threshold_m": None, "plants": [], "ranges": {}}
+    error = np.asarray(result.metrics.rms_position_error_m, np.float64)
+    ok = np.asarray(result.status) == 0
+    index = np.nonzero(ok & (error > 5.0 * cvar))[0]
+    index = index[np.argsort(-error[index])]
+    values = setup.val.values(setup.uncertainty.names)
+    factors = {}
+    for name in setup.uncertainty.names:
+        v = np.asarray(values[name], np.float64)[index]
+        spec = setup.uncertainty[name]
+        nominal = getattr(setup.nominal, name, None)
+        if spec.mode == "relative" and nominal is not None and float(nominal) != 0:
+            v = v / float(nominal)
+        factors[name] = v
+    plants = [
+        {
+            "index": int(i),
+            "rms_position_error_m": float(error[i]),
+            "quantities": {k: float(v[j]) for k, v in factors.items()},
+        }
+        for j, i in enumerate(index[:limit])
+    ]
+    ranges = {k: [float(v.min()), float(v.max())] for k, v in factors.items() if v.size}
+    return {
+        "count": int(index.size),
+        "threshold_m": 5.0 * cvar,
+        "plants": plants,
+        "ranges": ranges,
+    }
+
+
 def _monitor_line(run: RunResult, config) -> str:
     undone = [r["step"] for r in run.history["train"] if r.get("action", "accepted") != "accepted"]
     paired = ""
     if any(r.get("paired_ratio") is not None for r in run.history["train"]):
         paired = (
             f"- Paired acceptance test (consecutive minibatches share half their plants; a step "
-            f"that raised their mean cost above {config.accept_factor:g}x, or failed too many "
+            f"that raised one of their costs above {config.accept_factor:g}x, or failed too many "
             f"plants, is undone and the step size halved): {len(undone)} of "
             f"{len(run.history['train'])} steps undone"
             + (f" (at steps {', '.join(map(str, undone))})" if undone else "")

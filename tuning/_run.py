@@ -202,12 +202,21 @@ def minibatch(
 
 
 def paired_halves(costs, config: TuningConfig):
-    """Mean cost (failure cost for invalid samples) of the two pool halves of an overlapping
-    minibatch (:func:`minibatch`): ``(head, tail)``, the shared-with-previous and the
-    shared-with-next half."""
+    """Per-sample costs (failure cost for invalid samples) of the two pool halves of an
+    overlapping minibatch (:func:`minibatch`): ``(head, tail)``, the shared-with-previous and
+    the shared-with-next half, each ``[(batch - a) / 2]``."""
     half = (config.batch - (config.adversarial_keep if config.adversarial_every else 0)) // 2
     total = costs.total
-    return jnp.mean(total[:half]), jnp.mean(total[half : 2 * half])
+    return total[:half], total[half : 2 * half]
+
+
+def paired_ratio(head, ref, floor: float) -> float:
+    """The largest per-plant cost ratio of the shared half, after / before the step; costs
+    below ``floor`` count as ``floor`` (a plant whose cost grows from nearly nothing to still
+    nothing is no warning)."""
+    head, ref = np.asarray(head, np.float64), np.asarray(ref, np.float64)
+    ratio = np.maximum(head, floor) / np.maximum(ref, floor)
+    return float(np.max(np.where(np.isfinite(ratio), ratio, np.inf)))
 
 
 # -- Adam ---------------------------------------------------------------------------------
@@ -264,7 +273,8 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
             loss, grad, info = objective.value_and_grad(
                 trainable, fixed, batch, config.gradient_mode
             )
-            head = tail = jnp.full((), jnp.nan, loss.dtype)
+            half = max((config.batch - (extra.size if extra is not None else 0)) // 2, 1)
+            head = tail = jnp.full((half,), jnp.nan, loss.dtype)
         # optax computes decay ** count with an int32 count: allowed under the standard
         # promotion rules, refused under "strict" (which the test suite enables).
         with jax.numpy_dtype_promotion("standard"):
@@ -292,10 +302,41 @@ def _counted_update(setup, optimizer):
     return counter, make_update(setup, optimizer, counter)
 
 
-def _progress(total, desc, initial=0, enabled=True):
-    from tqdm.auto import tqdm
+class _Progress:
+    """The tuner's progress: :class:`jaxhydro._cli.Progress` (a "compiling" phase apart, so
+    the ETA counts only compiled steps; a tqdm bar on a terminal, a plain line every 10 s in
+    a log) plus ``write`` for validation lines and ``set_postfix`` for the bar."""
 
-    return tqdm(total=total, initial=initial, desc=desc, unit="step", disable=not enabled)
+    def __init__(self, total, desc, initial=0, enabled=True):
+        from jaxhydro._cli import Progress
+
+        self._p = Progress(total, desc, "step", enabled=enabled)
+        self._p.n = int(initial)
+        self._enabled = enabled
+
+    def write(self, text: str) -> None:
+        if not self._enabled:
+            return
+        bar = self._p._bar
+        if bar is not None:
+            bar.write(text)
+        else:
+            print(text, file=self._p.file, flush=True)
+
+    def update(self, k: int = 1) -> None:
+        self._p.compiled()  # after the first step has returned: compilation is over
+        self._p.update(k)
+
+    def set_postfix(self, **values) -> None:
+        if self._p._bar is not None:
+            self._p._bar.set_postfix(**values)
+
+    def close(self) -> None:
+        self._p.close()
+
+
+def _progress(total, desc, initial=0, enabled=True):
+    return _Progress(total, desc, initial, enabled)
 
 
 def _info_dict(info) -> dict[str, float]:
@@ -449,7 +490,7 @@ def run_adam(
     prev = (trainable, opt_state)  # the point before the last accepted step (paired test)
     monitor = {"best_loss": None, "best_step": 0, "lr_scale": 1.0, "rejected": []}
     paired = uses_paired_test(setup)
-    # Paired acceptance test: the shared half's mean cost before the current point's step.
+    # Paired acceptance test: the shared half's per-plant costs before the current point's step.
     accept = {"ref": None, "rejected": [], "can_undo": False}
     counts = {"train": 0, "monitor": 0, "adversarial": 0}
     adversarial = config.adversarial_every > 0
@@ -551,7 +592,7 @@ def run_adam(
             if paired and accept["ref"] is not None:
                 # The current point came from the last step; this minibatch's first half is
                 # that step's second half: the same plants, before and after it.
-                ratio = float(stats["head"]) / max(float(accept["ref"]), 1e-300)
+                ratio = paired_ratio(stats["head"], accept["ref"], config.accept_floor)
             too_many = float(stats["info"].failed) > (
                 setup.objective.loss_config.max_failure_fraction * config.batch
             )
@@ -573,7 +614,7 @@ def run_adam(
                 prev = (trainable, opt_state)
                 trainable, opt_state = new_trainable, new_opt_state
                 if paired:
-                    accept["ref"] = float(stats["tail"])
+                    accept["ref"] = [float(c) for c in np.asarray(stats["tail"])]
                     accept["can_undo"] = True
                     monitor["lr_scale"] = min(1.0, monitor["lr_scale"] * config.accept_recovery)
                 action = "accepted"
