@@ -50,7 +50,9 @@ class _UserError(Exception):
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m experiments.identify", description=__doc__.split("\n\n")[0]
+        prog="python -m experiments.identify",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--axis", default="bucket", help="shipped axis name or axis TOML (nominal)")
     p.add_argument("--log", action="append", type=Path, help="log CSV (repeat for several)")

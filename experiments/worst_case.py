@@ -29,7 +29,9 @@ from pathlib import Path
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m experiments.worst_case", description=__doc__.split("\n\n")[0]
+        prog="python -m experiments.worst_case",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--axis", choices=("boom", "stick", "bucket"), default="bucket")
     p.add_argument("--gains", type=Path, help="flat {name: value} gains file (default: design)")

@@ -168,7 +168,11 @@ def plot_comparison(runs: dict, path: Path, title: str | None = None) -> Path:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tuning.compare", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m tuning.compare",
+        description=__doc__.split("\n")[0].replace("``", ""),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     p.add_argument("--adam", type=Path, required=True, help="output folder of the Adam run")
     p.add_argument("--cmaes", type=Path, required=True, help="output folder of the CMA-ES run")
     p.add_argument("--out", type=Path, help="markdown file (default <adam>/comparison.md)")

@@ -47,37 +47,63 @@ import jax
 from ._config import DTYPES, METHODS, TuningConfig, load_config
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Help with each option's default: the config's value (``TuningConfig``) for the options
+    that override it (their own default is ``None``: "not given, keep the config's")."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = _CONFIG_DEFAULTS.get(action.dest, action.default)
+        if default is None or default is False or action.default is argparse.SUPPRESS:
+            return text
+        return f"{text} (default: {default})"
+
+
+_DEFAULT = TuningConfig()
+_CONFIG_DEFAULTS = {
+    name: getattr(_DEFAULT, name)
+    for name in ("axis", "steps", "batch", "samples_val", "samples_train", "seed")
+    + ("method", "dtype", "task")
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m tuning.optimize",
-        description=__doc__.split("\n\n")[0],
-        epilog="Defaults of every option not given here: tuning/_config.py (TuningConfig); "
-        "exit codes: 0 ok, 2 error, 3 tuned gains not better than the design gains.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description=__doc__.split("\n\n")[0].replace("``", ""),
+        epilog="Every other setting: a [tuning] table in --config (fields of TuningConfig in "
+        "tuning/_config.py). Exit codes: 0 tuned gains not worse than the design-rule gains, "
+        "2 an error, 3 tuned gains worse than the design-rule gains somewhere (validation.json "
+        "says where).",
+        formatter_class=_HelpFormatter,
     )
-    p.add_argument("--axis", choices=("boom", "stick", "bucket"), default=None)
+    p.add_argument("--axis", choices=("boom", "stick", "bucket"), default=None, help="axis")
     p.add_argument(
         "--axis-file", type=Path, help="axis TOML (e.g. from experiments.identify) as the nominal"
     )
     p.add_argument("--steps", type=int, help="optimiser steps (CMA-ES: same trajectory budget)")
     p.add_argument("--batch", type=int, help="training plants per step")
-    p.add_argument("--samples-val", type=int, help="held-out validation plants (default 4096)")
+    p.add_argument("--samples-val", type=int, help="held-out validation plants")
     p.add_argument("--samples-train", type=int, help="training pool size")
     p.add_argument("--seed", type=int, help="seed of the training pool (validation: seed + offset)")
     p.add_argument("--config", type=Path, help="TOML file with a [tuning] table")
-    p.add_argument("--out", type=Path, help="output directory (default runs/tune/<axis>)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="output directory (runs/tune/<axis>, or <axis>-cmaes, if not given)",
+    )
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     p.add_argument(
         "--overwrite",
         action="store_true",
         help="delete the outputs and checkpoint of an earlier run in --out, then start afresh",
     )
-    p.add_argument("--method", choices=METHODS, default=None)
-    p.add_argument("--dtype", choices=DTYPES, default=None)
+    p.add_argument("--method", choices=METHODS, default=None, help="optimiser")
+    p.add_argument("--dtype", choices=DTYPES, default=None, help="floating-point precision")
     p.add_argument(
         "--task",
         default=None,
-        help="task of the scenarios: paper (default), point_to_point, digging or a task TOML",
+        help="task of the scenarios: paper, point_to_point, digging or a task TOML",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     # Stops after N steps of this invocation, as an interruption would (tests of --resume).
