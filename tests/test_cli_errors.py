@@ -177,6 +177,23 @@ def test_help_shows_defaults_and_no_internal_references():
         assert "issue" not in text.lower() and "``" not in text and ":func:" not in text
 
 
+def test_help_of_the_tuner_and_other_clis_shows_defaults_without_markup(capsys):
+    import tuning.compare
+    import tuning.optimize
+    from experiments import identify, worst_case
+
+    text = tuning.optimize.build_parser().format_help()
+    # The tuner's options default to "keep the config's value": the help shows that value.
+    assert "(default: 120)" in text and "(default: 16)" in text and "(default: bucket)" in text
+    assert "(default: None)" not in text
+    assert "issue" not in text.lower() and "``" not in text
+    for main in (tuning.compare.main, identify.main, worst_case.main):
+        with pytest.raises(SystemExit):
+            main(["--help"])
+        out = capsys.readouterr().out
+        assert "``" not in out and ":func:" not in out and "issue" not in out.lower()
+
+
 def test_help_of_benchmarks_has_no_markup(capsys):
     for module in (bench_sweep, bench_simulate):
         with pytest.raises(SystemExit):
