@@ -273,8 +273,7 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
             loss, grad, info = objective.value_and_grad(
                 trainable, fixed, batch, config.gradient_mode
             )
-            half = max((config.batch - (extra.size if extra is not None else 0)) // 2, 1)
-            head = tail = jnp.full((half,), jnp.nan, loss.dtype)
+            head = tail = jnp.full((), jnp.nan, loss.dtype)  # unused without the test
         # optax computes decay ** count with an int32 count: allowed under the standard
         # promotion rules, refused under "strict" (which the test suite enables).
         with jax.numpy_dtype_promotion("standard"):
@@ -593,11 +592,14 @@ def run_adam(
                 # The current point came from the last step; this minibatch's first half is
                 # that step's second half: the same plants, before and after it.
                 ratio = paired_ratio(stats["head"], accept["ref"], config.accept_floor)
-            too_many = float(stats["info"].failed) > (
-                setup.objective.loss_config.max_failure_fraction * config.batch
-            )
+            where = f"training step {step}"
+            try:
+                jh.check_failures(stats["info"], setup.objective.loss_config, where)
+                too_many = None
+            except jh.TooManyFailuresError as err:
+                too_many = err
             worse = ratio is not None and not ratio <= config.accept_factor  # NaN: worse
-            if paired and accept["can_undo"] and (worse or too_many):
+            if paired and accept["can_undo"] and (worse or too_many is not None):
                 # Undo the last step (parameters and Adam moments) and halve the step size;
                 # this step's gradient, taken at the rejected point, is discarded. Also when
                 # the point fails too many plants of this batch (a cliff's far side).
@@ -608,9 +610,8 @@ def run_adam(
                 accept["rejected"].append(step)
                 action = "undid the previous step"
             else:
-                jh.check_failures(
-                    stats["info"], setup.objective.loss_config, f"training step {step}"
-                )
+                if too_many is not None:  # nothing to undo: the run stops
+                    raise too_many
                 prev = (trainable, opt_state)
                 trainable, opt_state = new_trainable, new_opt_state
                 if paired:
