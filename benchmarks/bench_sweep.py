@@ -13,7 +13,12 @@ horizon = 10,000 control periods) for N = 1, 64, 1024, 4096 samples in float32 a
   extrapolated per control step) and (b) a hand-written fixed-step ``lax.scan`` RK4 of the
   same closed loop (:mod:`benchmarks.rk4_baseline`), run with the same chunking, sharding
   and XLA options as the sweep;
-- float32 against float64 on the summary statistics.
+- float32 against float64 on the summary statistics;
+- the project's throughput yardstick, the independent hand-written kernel ``run.py`` in
+  ``--yardstick DIR`` (default ``../shared/bench/yardstick``, never copied into this
+  repository), run as a subprocess beside ``run_sweep`` at the largest N in the same
+  invocation, with the same XLA options and one device each, at the yardstick's integrator
+  (RK4 x 2), interleaved over two rounds (:mod:`benchmarks.bench_throughput`'s workers).
 
 Writes a markdown table to ``--out`` (default ``runs/bench/sweep.md``; the tracked table
 ``benchmarks/results/sweep.md`` is updated only when ``--out`` names it) and prints it.
@@ -38,6 +43,7 @@ import numpy as np
 from jaxhydro._cli import HelpFormatter, Progress, check_memory, sweep_memory_bytes
 
 from ._common import (
+    REPO,
     check_out_file,
     default_out,
     emit,
@@ -55,6 +61,7 @@ from ._common import (
 )
 
 DEFAULT_OUT = default_out("sweep")
+DEFAULT_YARDSTICK = REPO.parent / "shared" / "bench" / "yardstick"
 SUMMARY_METRICS = ("rms_position_error_m", "rms_force_error_N", "saturation_fraction")
 SUMMARY_STATS = ("mean", "p50", "p95")
 CONTROL_PERIOD = 0.002
@@ -347,6 +354,13 @@ def _parse(argv):
         action="store_true",
         help="skip the headline config's one-device and no-XLA-options runs",
     )
+    ap.add_argument(
+        "--yardstick",
+        type=Path,
+        default=DEFAULT_YARDSTICK,
+        help="folder of the yardstick's run.py (skipped when absent)",
+    )
+    ap.add_argument("--no-yardstick", action="store_true", help="skip the yardstick rows")
     ap.add_argument("--timeout", type=float, default=3600.0, help="per worker process [s]")
     ap.add_argument("--worker", type=str, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -671,9 +685,74 @@ def main(argv=None) -> int:
             results += run_workers("benchmarks.bench_sweep", group, args.timeout)
             bar.update(len(group))
     text = _report(args, argv, info, results, load_before, load_average())
+    if not args.no_yardstick and (args.yardstick / "run.py").exists():
+        text += yardstick_section(args, results)
     write_atomic(args.out, text)
     print(text)
     return 1 if any("error" in r for r in results) else 0
+
+
+def yardstick_section(args, results) -> str:
+    """Markdown: run_sweep against the yardstick at the largest N, per dtype (module doc)."""
+    import json
+    import statistics
+    from types import SimpleNamespace
+
+    from .bench_throughput import _run_sweep, _run_yardstick
+
+    n = max(args.sizes)
+    steps = int(round(args.duration / CONTROL_PERIOD))
+    cfg = SimpleNamespace(n=n, steps=steps, repeats=args.repeats, noise="default", substeps=2)
+    rounds = 1 if args.quick else 2
+    scipy = [r for r in results if r.get("spec", {}).get("engine") == "scipy" and "error" not in r]
+    scipy_rate = scipy[0]["sample_steps_per_s"] if scipy else None
+    lines = [
+        "",
+        f"Against the yardstick (`{args.yardstick.name}/run.py`, independent hand-written kernel, "
+        f"no noise, 2 metrics): N = {n}, {steps} control steps, RK4 x 2 in both, one device, "
+        f"XLA small-while-loop option, median of the timed calls per process, {rounds} "
+        "interleaved round(s); ratio = run_sweep / yardstick per round, then the median "
+        "(above 1: run_sweep faster).",
+        "",
+    ]
+    header = ["dtype", "run_sweep M sample-steps/s", "yardstick M sample-steps/s", "ratio"]
+    header += ["run_sweep x scipy"] if scipy_rate else []
+    rows = []
+    for d in args.dtypes:
+        got = {"run_sweep": [], "yardstick": []}
+        for r in range(rounds):  # interleaved: a busy moment hits both kernels alike
+            for name in ("run_sweep", "yardstick") if r == 0 else ("yardstick", "run_sweep"):
+                if name == "run_sweep":
+                    row = _run_sweep(REPO, cfg, d)
+                else:
+                    row = _run_yardstick(args.yardstick, cfg, d)
+                print(json.dumps({"round": r, "kernel": name, "dtype": d, **row}), flush=True)
+                got[name].append(row)
+        sweep, yard = got["run_sweep"], got["yardstick"]
+        ok = [
+            (a, b)
+            for a, b in zip(sweep, yard, strict=True)
+            if "msteps_per_s" in a and "msteps_per_s" in b
+        ]
+        if not ok:
+            errors = [x.get("error") for x in sweep + yard if "error" in x]
+            rows.append([d, "error", "error", f"{errors[:1]}"] + ([""] if scipy_rate else []))
+            continue
+        a = statistics.median(x["msteps_per_s"] for x, _ in ok)
+        b = statistics.median(y["msteps_per_s"] for _, y in ok)
+        ratio = statistics.median(x["msteps_per_s"] / y["msteps_per_s"] for x, y in ok)
+        row = [d, f"{a:.3g}", f"{b:.3g}", f"{ratio:.2f}"]
+        if scipy_rate:
+            row.append(f"{a * 1e6 / scipy_rate:.0f}")
+        rows.append(row)
+    lines.append(markdown_table(header, rows))
+    if scipy_rate:
+        lines.append("")
+        lines.append(
+            "`run_sweep x scipy`: per-sample throughput of this one-device RK4 x 2 run over the "
+            "scipy LSODA loop's above (single core, finished samples)."
+        )
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

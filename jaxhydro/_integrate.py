@@ -23,9 +23,9 @@ for the nominal boom and 6.7e3 1/s at the box corner (k_v x1.4, beta x1.2): with
 stability limit h lambda = 2.785) that needs h <= 0.42 ms, 5 substeps of a 2 ms period; the
 earlier default of 2 was unstable there and settled to spurious states. End-stop contact
 (k = 1e8 N/m on a 150 kg bucket: 0.8e3 rad/s) and the pressure gates are resolved by accuracy,
-not stability. The default (``SimulationOptions``: RK4, 8 substeps, h = 0.25 ms) is the
-cheapest setting measured within 0.1 % of stroke and of P_S on every case and corner
-(``benchmarks/results/integrators.md``).
+not stability. The default (``SimulationOptions``: RK4, 6 substeps, h = 0.33 ms, h lambda
+<= 2.23 at the box corner) is the cheapest setting measured within 0.1 % of stroke and of
+P_S on every case and corner (``benchmarks/results/integrators.md``).
 """
 
 from __future__ import annotations

@@ -49,9 +49,10 @@ def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
     One Threefry-2x32 block (JAX's own counter-based generator, ``jax.extend.random``) of the
     key and the counter ``(step, 0)`` gives two 32-bit words; each becomes a uniform in
     (-1, 1) from its top 23 bits and a normal by ``sqrt(2) erfinv(u)``, the transform of
-    ``jax.random.normal``. Distinct steps are distinct counters, so the draws are independent
-    across steps and channels (tested: mean, variance, lag-1 autocorrelation, cross
-    correlation, Kolmogorov-Smirnov against the normal CDF); the tails are cut at
+    ``jax.random.normal`` (:func:`normal_from_bits`). Distinct steps are distinct counters,
+    so the draws are independent across steps and channels (tested: mean, variance, lag-1
+    autocorrelation, cross correlation, Kolmogorov-Smirnov against the normal CDF); the
+    tails are cut at
     ``sqrt(2) erfinv(1 - 2^-23) = 5.3`` standard deviations (probability 1e-7). Computed in
     float32 whatever ``dtype`` (then cast), so float32 and float64 runs of the same scenario
     see the same noise. One block per step costs half of ``normal(fold_in(key, step))``
@@ -63,13 +64,23 @@ def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
             return z[0].astype(dtype), z[1].astype(dtype)
         key = jax.random.key_data(key)
     count = jnp.stack([jnp.asarray(step).astype(jnp.uint32), jnp.zeros((), jnp.uint32)])
-    bits = threefry_2x32(key, count)
-    # 23 random mantissa bits -> [1, 2) -> uniform in (-1, 1) (odd multiples of 2^-23).
-    mantissa = (bits >> jnp.uint32(9)) | jnp.uint32(0x3F800000)
-    u = jax.lax.bitcast_convert_type(mantissa, jnp.float32)  # [1, 2)
-    u = 2.0 * u - 3.0 + jnp.float32(2.0**-23)  # (-1, 1), symmetric
-    z = jnp.float32(np.sqrt(2.0)) * jax.lax.erf_inv(u)
+    z = normal_from_bits(threefry_2x32(key, count))
     return z[0].astype(dtype), z[1].astype(dtype)
+
+
+def normal_from_bits(bits: ArrayLike) -> ArrayLike:
+    """Standard normals (float32) from 32-bit words: the top 23 bits ``k`` give the uniform
+    ``u = (2 k + 1 - 2^23) 2^-23`` in (-1, 1) (odd multiples of 2^-23, symmetric), then
+    ``sqrt(2) erfinv(u)``, ``|z| <= 5.3``.
+
+    ``u`` is built in integer arithmetic and converted once, exactly, so no floating-point
+    rewrite by the compiler can move it onto +-1. (An earlier ``2 x - 3 + 2^-23`` from the
+    float ``x`` in [1, 2) was rewritten under ``jit`` so that ``k = 0`` gave ``u = -1`` and
+    ``z = -inf``: one draw in 2^23, a non-finite pressure reading in ~0.2 % of 20 s runs.)
+    """
+    k = (jnp.asarray(bits, jnp.uint32) >> jnp.uint32(9)).astype(jnp.int32)  # [0, 2^23)
+    u = (2 * k + (1 - 2**23)).astype(jnp.float32) * jnp.float32(2.0**-23)  # exact
+    return jnp.float32(np.sqrt(2.0)) * jax.lax.erf_inv(u)
 
 
 class PressureNoiseSensor(AbstractSensor):

@@ -7,7 +7,9 @@ only that every configuration ran and the table has its rows.
 
 import re
 
-from benchmarks import bench_integrators, bench_simulate, bench_sweep
+import pytest
+
+from benchmarks import bench_closed_loop_accuracy, bench_integrators, bench_simulate, bench_sweep
 
 
 def _table_rows(text: str) -> list[list[str]]:
@@ -20,8 +22,24 @@ def _table_rows(text: str) -> list[list[str]]:
 
 def test_bench_sweep_quick_writes_table(tmp_path, capsys):
     out = tmp_path / "sweep.md"
-    assert bench_sweep.main(["--quick", "--out", str(out)]) == 0
+    # A stand-in for the yardstick's run.py (the real one lives outside the repository): the
+    # same command line and JSON lines, a fixed throughput of 0.5 M sample-steps/s.
+    fake = tmp_path / "yardstick"
+    fake.mkdir()
+    (fake / "run.py").write_text(
+        "import json, sys\n"
+        "for dt in ('float32', 'float64'):\n"
+        "    print(json.dumps(dict(kernel='yardstick', dtype=dt, N=int(sys.argv[1]),\n"
+        "                          steps=int(sys.argv[2]), msteps_per_s=0.5)))\n"
+    )
+    assert bench_sweep.main(["--quick", "--out", str(out), "--yardstick", str(fake)]) == 0
     text = out.read_text()
+    assert "Against the yardstick" in text
+    yard = [r for r in _table_rows(text) if r[0] == "float32" and len(r) == 5]
+    assert len(yard) == 1 and float(yard[0][2]) == 0.5
+    # ratio = run_sweep's throughput over the yardstick's, and the scipy factor beside it
+    assert float(yard[0][3]) == pytest.approx(float(yard[0][1]) / 0.5, rel=0.02)
+    assert float(yard[0][4]) > 0
     assert text in capsys.readouterr().out  # printed as well
     assert "Errors:" not in text
     rows = [r for r in _table_rows(text) if r[0] in ("run_sweep", "hand-written RK4")]
@@ -61,3 +79,19 @@ def test_bench_integrators_quick_writes_table(tmp_path):
     assert set(closed) == {"rk4 x 2", "rk4 x 8"}
     assert all(float(r[3]) > 0 for r in closed.values())  # throughput measured
     assert closed["rk4 x 2"][4] == "1.00"
+
+
+def test_bench_closed_loop_accuracy_small_run(tmp_path):
+    out = tmp_path / "cla.md"
+    argv = ["--samples", "3", "--check", "2", "--duration", "0.3", "--out", str(out)]
+    assert bench_closed_loop_accuracy.main(argv) == 0
+    text = out.read_text()
+    rows = [r for r in _table_rows(text) if len(r) == 9 and r[0].isdigit()]
+    assert len(rows) == 2
+    for r in rows:
+        default, reference, tight = (float(x) for x in r[1:4])
+        # the printed differences are those of the printed RMS errors (5 digits)
+        assert float(r[5]) == pytest.approx(abs(default / reference - 1), abs=2e-4)
+        assert float(r[6]) == pytest.approx(abs(reference / tight - 1), abs=2e-4)
+        assert r[8] in ("yes", "no")
+    assert "plants > 0.5 %" in text

@@ -13,11 +13,14 @@ import pytest
 
 from tuning._io import (
     CHECKPOINT_NAME,
+    READY_NAME,
+    STAGING_NAME,
     OutputExistsError,
     ResumeError,
     load_checkpoint,
     prepare_out_dir,
     save_checkpoint,
+    staged_outputs,
 )
 
 
@@ -116,6 +119,85 @@ def test_prepare_out_dir_refuses_overwrites_and_cleans_temporaries(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(ValueError, match="not a directory"):
         prepare_out_dir(tmp_path / "file", resume=False, overwrite=False)
+
+
+def _write_set(out, tag):
+    for name in ("gains.json", "validation.json", "report.md"):
+        (out / name).write_text(tag)
+
+
+def test_outputs_are_committed_as_one_set(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    _write_set(out, "old")
+    # an error while writing the new set leaves the old set whole and no staging directory
+    with pytest.raises(KeyError):
+        with staged_outputs(out) as stage:
+            (stage / "gains.json").write_text("new")
+            raise KeyError("killed")
+    assert {f.name: f.read_text() for f in out.iterdir()} == {
+        "gains.json": "old",
+        "validation.json": "old",
+        "report.md": "old",
+    }
+    with staged_outputs(out) as stage:
+        assert stage.parent == out and stage.name == STAGING_NAME
+        _write_set(stage, "new")
+        assert (out / "gains.json").read_text() == "old"  # nothing visible before the commit
+    assert sorted(f.name for f in out.iterdir()) == ["gains.json", "report.md", "validation.json"]
+    assert all(f.read_text() == "new" for f in out.iterdir())
+    with pytest.raises(RuntimeError, match="OUTPUT_NAMES"):  # every output known to --overwrite
+        with staged_outputs(out) as stage:
+            (stage / "unlisted.txt").write_text("x")
+    assert not (out / STAGING_NAME).exists() and not (out / "unlisted.txt").exists()
+
+
+def test_an_interrupted_commit_is_finished_or_undone_by_the_next_start(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    _write_set(out, "old")
+    # killed after the commit point: the ready set is moved into place by the next start
+    (out / READY_NAME).mkdir()
+    _write_set(out / READY_NAME, "new")
+    (out / "gains.json").unlink()
+    (out / "gains.json").write_text("new")  # part of the move had happened
+    (out / READY_NAME / "gains.json").unlink()
+    prepare_out_dir(out, resume=True, overwrite=False)
+    assert not (out / READY_NAME).exists()
+    assert all(f.read_text() == "new" for f in out.iterdir())
+    # killed before the commit point: the staging directory is deleted, the set stays
+    (out / STAGING_NAME).mkdir()
+    (out / STAGING_NAME / "gains.json").write_text("newer")
+    prepare_out_dir(out, resume=True, overwrite=False)
+    assert not (out / STAGING_NAME).exists()
+    assert (out / "gains.json").read_text() == "new"
+
+
+def test_a_run_killed_while_writing_its_outputs_leaves_the_previous_set(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    _write_set(out, "old")
+    script = (
+        "import os, sys, time\n"
+        "from pathlib import Path\n"
+        "from tuning._io import staged_outputs\n"
+        "with staged_outputs(sys.argv[1]) as stage:\n"
+        "    (stage / 'gains.json').write_text('new')\n"
+        "    print('written', flush=True)\n"
+        "    time.sleep(60)\n"
+        "    (stage / 'report.md').write_text('new')\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script, str(out)], stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout.readline().strip() == "written"
+    proc.kill()
+    proc.wait()
+    assert all(f.read_text() == "old" for f in out.glob("*.*") if f.is_file())
+    prepare_out_dir(out, resume=True, overwrite=False)
+    assert not (out / STAGING_NAME).exists()
+    assert sorted(f.name for f in out.iterdir()) == ["gains.json", "report.md", "validation.json"]
+    assert all(f.read_text() == "old" for f in out.iterdir())
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")

@@ -40,6 +40,8 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
         (["experiments.robustness", "--out", str(taken)], "--overwrite"),
         (["experiments.paper_simulation", "--duration", "1e9"], "--duration"),
         (["benchmarks.bench_sweep", "--sizes", "10**12"], "--sizes"),
+        (["experiments.identify_chain", "--steps", "0"], "--steps"),
+        (["experiments.identify_chain", "--out", str(taken)], "--overwrite"),
     ]
 
 

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy import special
 
 import jaxhydro as jh
 
@@ -315,6 +316,26 @@ def test_noise_statistics():
     # The same draws in float32 (cast), so float32 and float64 sweeps see the same noise.
     z32 = jax.vmap(lambda k: jnp.stack(jh.blocks.pressure_noise(key, k, jnp.float32)))(steps[:50])
     np.testing.assert_array_equal(np.asarray(z32, np.float64), z[:50])
+
+
+def test_noise_transform_is_finite_and_the_same_under_jit_for_every_word():
+    from jaxhydro._sensors import normal_from_bits
+
+    # every value of the 23 bits used (the low 9 bits are dropped), under jit + vmap, where
+    # XLA fuses the arithmetic: an earlier float construction gave -inf for the word 0
+    words = (jnp.arange(2**23, dtype=jnp.uint32) << jnp.uint32(9)) | jnp.uint32(0x1FF)
+    z = np.asarray(jax.jit(jax.vmap(normal_from_bits))(words))
+    assert np.all(np.isfinite(z))
+    bound = np.sqrt(2.0) * special.erfinv(1 - 2.0**-23)
+    assert np.max(np.abs(z)) == pytest.approx(bound, rel=1e-5)
+    np.testing.assert_array_equal(z, -z[::-1])  # symmetric: k and 2^23 - 1 - k
+    # the same numbers eagerly as compiled (a sample), so no step of a sweep sees other noise
+    sample = words[:: 2**13]
+    np.testing.assert_array_equal(np.asarray(normal_from_bits(sample)), z[:: 2**13])
+    # against scipy's inverse error function of the same uniforms
+    k = np.arange(0, 2**23, 2**13)
+    u = (2 * k + 1 - 2**23) * 2.0**-23
+    np.testing.assert_allclose(z[:: 2**13], np.sqrt(2) * special.erfinv(u), rtol=2e-5, atol=1e-6)
 
 
 def test_noise_is_independent_of_chunking_and_really_used():

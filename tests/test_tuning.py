@@ -341,6 +341,74 @@ def test_limit_cycle_plants_are_named_with_their_place_in_the_box():
     assert cycles["ranges"]["mass"] == pytest.approx([mass, mass])
 
 
+def test_stability_barrier_margins_against_their_formulas():
+    from tuning._objective import make_barrier
+
+    nominal = jh.load_axis("bucket")
+    unc = jh.default_uncertainty()
+    barrier = make_barrier(nominal, unc, jh.SimulationOptions())
+    m, w = float(nominal.mass), float(nominal.viscous_friction)
+    assert barrier.mass_max == pytest.approx(m * unc["mass"].hi)  # the heaviest plant
+    r = unc["valve_flow_gain"].hi * unc["bulk_modulus"].hi
+    g = jh.design_gains(nominal)
+    q = {k: float(v) for k, v in barrier.ratios(g).items()}
+    kp, kv, K, phi, L1 = (float(getattr(g, n)) for n in ("k_p", "k_v", "K", "phi", "L1"))
+    assert q["force_loop"] == pytest.approx(K / phi * 0.002 * r / 2.0, rel=1e-12)
+    assert q["observer"] == pytest.approx(1.5 * np.sqrt(kp / m) / (L1 + w / m), rel=1e-12)
+    zeta = (kv + w) / (2 * np.sqrt(kp * 2 * m))
+    assert zeta == pytest.approx(1.87, abs=0.01)  # the design rules' damping at 2x mass
+    assert q["damping"] == pytest.approx(0.25 / zeta, rel=1e-12)
+    assert float(barrier(g)) == 0.0  # the design gains sit far inside every edge
+    # k_p x4, k_v x0.25: damping at the heaviest plant 0.23 < 0.25, past its edge
+    low = dataclasses.replace(g, k_p=jnp.asarray(4 * kp), k_v=jnp.asarray(0.25 * kv))
+    q_low = float(barrier.ratios(low)["damping"])
+    assert q_low > 1.0
+    onset = barrier.onset
+    expected = barrier.weight * max(q_low - onset, 0) ** 2 / (1 - onset) ** 2
+    others = {k: float(v) for k, v in barrier.ratios(low).items() if k != "damping"}
+    expected += sum(
+        barrier.weight * max(v - onset, 0) ** 2 / (1 - onset) ** 2 for v in others.values()
+    )
+    assert float(barrier(low)) == pytest.approx(expected, rel=1e-12)
+    off = dataclasses.replace(barrier, edge_damping=0.0)
+    assert "damping" not in off.ratios(low)
+
+
+def test_edge_weighted_pool_moves_a_share_of_plants_towards_the_box_faces():
+    base = dict(TINY, samples_train=400)
+    plain = tuning.make_setup(tuning.config_from_dict(base))
+    edge = tuning.make_setup(tuning.config_from_dict(dict(base, edge_fraction=0.5)))
+    unc, nominal = plain.uncertainty, plain.nominal
+    z0 = jh.box_from_scenarios(plain.pool, unc, nominal)
+    z1 = jh.box_from_scenarios(edge.pool, unc, nominal)
+    varying = np.ptp(z0, axis=0) > 0  # quantities the box lets vary
+    moved = np.any(np.abs(z1 - z0)[:, varying] > 1e-9, axis=1)
+    # about half the plants moved (seeded share), the others bit for bit unchanged
+    assert 150 < moved.sum() < 250
+    for a, b in zip(
+        jax.tree.leaves(plain.pool.plant), jax.tree.leaves(edge.pool.plant), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a)[~moved], np.asarray(b)[~moved])
+    # each moved coordinate keeps its side of the box and is nearer the face, by the formula
+    d0, d1 = 2 * z0[moved][:, varying] - 1, 2 * z1[moved][:, varying] - 1
+    np.testing.assert_allclose(d1, np.sign(d0) * np.abs(d0) ** 0.25, atol=1e-9)
+    # so the box's faces are reached far more often: share of coordinates within 5 % of a face
+    near = lambda z: np.mean(np.minimum(z, 1 - z)[:, varying] < 0.05)  # noqa: E731
+    assert near(z1[moved]) > 3 * near(z0[moved])
+    # the validation plants are the box's own distribution, the same in both runs
+    for a, b in zip(jax.tree.leaves(plain.val.plant), jax.tree.leaves(edge.val.plant), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(
+        jax.random.key_data(edge.pool.noise_key), jax.random.key_data(plain.pool.noise_key)
+    )
+    for v in (-0.1, 1.5, "x"):
+        with pytest.raises(ValueError, match="tuning.edge_fraction"):
+            tuning.TuningConfig(edge_fraction=v)
+    for v in (0, 1.5, True):
+        with pytest.raises(ValueError, match="tuning.edge_exponent"):
+            tuning.TuningConfig(edge_exponent=v)
+
+
 def test_too_many_failures_stop_the_run(tiny_config, tmp_path):
     setup = tuning.make_setup(tuning.load_config(tiny_config))
     pool = setup.pool

@@ -58,6 +58,16 @@ class TuningConfig:
     batch: int = 16  # training plants per step (minibatch)
     samples_train: int = 2048  # training pool the minibatches are drawn from
     samples_val: int = 4096  # held-out validation plants (another seed)
+    # Edge-weighted training pool: this share of the pool's plants (chosen at random) has its
+    # box coordinates z in [0, 1] of every uncertain quantity pushed towards the box's faces,
+    # z' = 1/2 + sign(d) |d|^edge_exponent / 2 with d = 2 z - 1 (exponent 1: unchanged), so
+    # that the corners where tuned gains lose stability are in the training draw at all; the
+    # validation plants stay as the box's own distribution (tuning._run.edge_weighted).
+    # Off: measured on the bucket (seed 0, 0.25 of the pool), the corner plants' limit cycles
+    # stayed (7 of 4096 held-out plants, max 3.7 mm); the damping margin of the barrier
+    # (barrier_edge_damping) removed them (tuning/README.md).
+    edge_fraction: float = 0.0
+    edge_exponent: float = 0.25
     seed: int = 0  # training pool and minibatches; validation uses seed + val_seed_offset
     val_seed_offset: int = 1_000_003
     # float64: the float32 gradient of the robust loss has cosine -0.01 to the float64 one on
@@ -109,6 +119,9 @@ class TuningConfig:
     # Stability barrier on the design rules' margins (0: off); see StabilityBarrier.
     barrier_weight: float = 10.0
     barrier_onset: float = 0.7
+    # Position-loop damping edge of the barrier at the box's heaviest plant (0: no damping
+    # margin); see StabilityBarrier in tuning/_objective.py.
+    barrier_edge_damping: float = 0.25
     # Adversarial training: every adversarial_every steps (0: never), a worst-case search
     # (jaxhydro.worst_case) from adversarial_starts random plants of the pool, for
     # adversarial_steps ascent steps, adds its adversarial_keep worst plants to the pool.
@@ -226,6 +239,7 @@ class TuningConfig:
             "outlier_factor",
             "max_step",
             "barrier_weight",
+            "barrier_edge_damping",
             "accept_factor",
             "accept_floor",
         ):
@@ -252,7 +266,18 @@ class TuningConfig:
             bad("adversarial_keep", "must not exceed adversarial_starts")
         if self.monitor_samples > self.samples_train:
             bad("monitor_samples", f"exceeds samples_train ({self.samples_train})")
-        for name in ("final_lr_fraction", "saturation_limit_increase", "barrier_onset"):
+        if not (
+            isinstance(self.edge_exponent, (int, float))
+            and not isinstance(self.edge_exponent, bool)
+            and 0 < self.edge_exponent <= 1
+        ):
+            bad("edge_exponent", f"must lie in (0, 1], got {self.edge_exponent!r}")
+        for name in (
+            "final_lr_fraction",
+            "saturation_limit_increase",
+            "barrier_onset",
+            "edge_fraction",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v <= 1):
                 bad(name, f"must lie in [0, 1], got {v!r}")

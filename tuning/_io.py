@@ -6,6 +6,16 @@ with ``os.replace`` (atomic on POSIX), so an interrupted run never leaves a half
 that a killed process left behind are removed when the next run in the directory starts
 (:func:`prepare_out_dir`).
 
+**Outputs as one set.** A finished run's outputs (:data:`OUTPUT_NAMES`) are written into a
+staging directory ``.outputs.staging`` inside ``--out`` (:func:`staged_outputs`); when all are
+written, the directory is renamed to ``.outputs.ready`` (one atomic rename: the commit point),
+then its files are moved over the run's. A kill before the commit leaves the previous set
+untouched and the staging directory is deleted by the next start; a kill after it is rolled
+forward by the next start (:func:`recover_staged_outputs`), so ``--out`` never holds a mix of
+two runs' outputs. (The experiments' :class:`jaxhydro._io.OutputDir` replaces a whole
+directory instead; a tuning directory also holds the checkpoint that ``--resume`` needs, so
+its outputs are staged inside it.)
+
 **Checkpoints** (``checkpoint.jhck``) hold no pickle, so loading one runs no code whatever its
 content. One file, written atomically::
 
@@ -24,10 +34,12 @@ A missing, truncated, corrupted, foreign or mismatching checkpoint is a :class:`
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
 import os
+import shutil
 import struct
 from pathlib import Path
 from typing import Any
@@ -182,6 +194,67 @@ def remove_stale_temporaries(out_dir: str | Path) -> list[Path]:
     return removed
 
 
+STAGING_NAME = ".outputs.staging"
+READY_NAME = ".outputs.ready"
+
+
+def recover_staged_outputs(out_dir: str | Path) -> str | None:
+    """Finish or undo an interrupted commit of a run's outputs (module docstring).
+
+    Returns ``"rolled forward"`` (a committed set was moved into place), ``"discarded"`` (an
+    uncommitted staging directory was deleted) or ``None`` (nothing to do).
+    """
+    out = Path(out_dir)
+    done = None
+    staging, ready = out / STAGING_NAME, out / READY_NAME
+    if ready.is_dir():
+        for f in sorted(ready.iterdir()):
+            os.replace(f, out / f.name)
+        ready.rmdir()
+        done = "rolled forward"
+    if staging.is_dir():
+        shutil.rmtree(staging)
+        done = done or "discarded"
+    return done
+
+
+@contextlib.contextmanager
+def staged_outputs(out_dir: str | Path):
+    """Context manager: yields a staging directory to write a run's outputs into; on normal
+    exit they replace the run's outputs in ``out_dir`` as one set (module docstring). On an
+    exception the staging directory is deleted and ``out_dir`` is left as it was."""
+    out = Path(out_dir)
+    recover_staged_outputs(out)
+    staging = out / STAGING_NAME
+    staging.mkdir()
+    try:
+        yield staging
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    unknown = sorted(f.name for f in staging.iterdir() if f.name not in OUTPUT_NAMES)
+    if unknown:  # a programming error: every output must be known to --overwrite
+        shutil.rmtree(staging, ignore_errors=True)
+        raise RuntimeError(f"outputs not listed in OUTPUT_NAMES: {unknown}")
+    _fsync_dir(staging)
+    os.replace(staging, out / READY_NAME)  # the commit point
+    _fsync_dir(out)
+    recover_staged_outputs(out)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 def prepare_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Path:
     """Check and prepare a tuning run's ``--out`` directory before any work.
 
@@ -190,7 +263,8 @@ def prepare_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Pa
       outputs is refused (:class:`OutputExistsError`): nothing is overwritten silently;
     - with ``overwrite`` (fresh start), the earlier run's checkpoint and outputs are deleted
       first, so that no stale file sits beside the new run's;
-    - stale temporary files of interrupted writes are removed.
+    - stale temporary files of interrupted writes are removed, and an interrupted commit of
+      outputs is finished or undone (:func:`recover_staged_outputs`).
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -202,6 +276,7 @@ def prepare_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Pa
     if not os.access(out, os.W_OK | os.X_OK):
         raise ValueError(f"--out {out}: not writable")
     remove_stale_temporaries(out)
+    recover_staged_outputs(out)
     previous = [
         n for n in (CHECKPOINT_NAME, LEGACY_CHECKPOINT_NAME, *OUTPUT_NAMES) if (out / n).exists()
     ]

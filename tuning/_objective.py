@@ -101,6 +101,14 @@ class StabilityBarrier(eqx.Module):
       frequency when ``(K/phi) T r`` approaches 1-2 (notes); ``edge_force = 2`` (CMA-ES's best
       bucket gains sit at 1.27, so an edge at 1 would exclude the better region).
 
+    - position-loop damping at the heaviest plant: ``q_D = edge_damping / zeta``, ``zeta =
+      (k_v + w) / (2 sqrt(k_p m_max))`` with ``m_max`` the largest mass of the uncertainty
+      set. Measured on the bucket (seed 0, 4096 held-out plants, after the noise fix): the
+      validation loss was lowest while zeta(m_max) was 0.32-0.40 and rose as Adam pushed it
+      below 0.3 (k_p 4x, k_v 0.27x of the design values), when 14 corner plants (valve gain
+      >= 1.3x, bulk modulus <= 0.77x, mass >= 1.65x) went into 1.7-3.8 mm limit cycles;
+      the design rules give 1.87 (boom 0.72, stick 0.81). ``edge_damping = 0.25`` (0: off).
+
     The Routh bound of the over-cancelled damping is not used: CMA-ES's best bucket gains
     exceed it 2x and are stable on every validation plant (the bound is linear and assumes
     the largest C_gain with the stiffest chamber at once).
@@ -117,13 +125,20 @@ class StabilityBarrier(eqx.Module):
     onset: float = eqx.field(static=True, default=0.7)
     edge_force: float = eqx.field(static=True, default=2.0)
     edge_observer: float = eqx.field(static=True, default=1.5)
+    mass_max: float = eqx.field(static=True, default=0.0)  # 0: the nominal mass
+    edge_damping: float = eqx.field(static=True, default=0.25)
 
     def ratios(self, gains) -> dict:
         lam = gains.K / gains.phi
         q_force = lam * self.period * self.c_gain_ratio_max / self.edge_force
         omega_p = jnp.sqrt(gains.k_p / self.mass)
         q_obs = self.edge_observer * omega_p / (gains.L1 + self.viscous_friction / self.mass)
-        return {"force_loop": q_force, "observer": q_obs}
+        out = {"force_loop": q_force, "observer": q_obs}
+        if self.edge_damping > 0:
+            m_max = self.mass_max if self.mass_max > 0 else self.mass
+            zeta = (gains.k_v + self.viscous_friction) / (2.0 * jnp.sqrt(gains.k_p * m_max))
+            out["damping"] = self.edge_damping / zeta
+        return out
 
     def __call__(self, gains):
         total = 0.0
@@ -309,6 +324,7 @@ def make_barrier(nominal: jh.PlantParams, uncertainty: jh.UncertaintyModel, opti
         period=float(options.control_period),
         c_gain_ratio_max=float(r_max),
         mass=float(nominal.mass),
+        mass_max=float(nominal.mass) * max(ratio("mass"), 1.0),
         viscous_friction=float(nominal.viscous_friction),
         **kwargs,
     )

@@ -12,7 +12,13 @@ import numpy as np
 
 import jaxhydro as jh
 
-from ._io import atomic_write_bytes, atomic_write_csv, atomic_write_json, atomic_write_text
+from ._io import (
+    atomic_write_bytes,
+    atomic_write_csv,
+    atomic_write_json,
+    atomic_write_text,
+    staged_outputs,
+)
 from ._run import RunResult, Setup, cached
 
 
@@ -333,8 +339,13 @@ def _fmt(x, scale=1.0, digits=4):
 def write_outputs(
     out_dir: str | Path, setup: Setup, run: RunResult, *, method: str, command: str
 ) -> dict:
-    """Write every output file of a finished run; returns the validation.json content."""
-    out_dir = Path(out_dir)
+    """Write every output file of a finished run, committed as one set
+    (:func:`tuning._io.staged_outputs`); returns the validation.json content."""
+    with staged_outputs(out_dir) as stage:
+        return _write_outputs(stage, setup, run, method=method, command=command)
+
+
+def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, command: str):
     config = setup.config
     theta0 = setup.param.init(setup.dtype)
     gains_before = setup.param.gains_dict(theta0)

@@ -83,6 +83,8 @@ def make_setup(config: TuningConfig) -> Setup:
         return jh.sample_scenarios(key, nominal, n, uncertainty, task=task)
 
     pool = draw(config.seed, config.samples_train)
+    if config.edge_fraction > 0:
+        pool = edge_weighted(pool, nominal, uncertainty, config)
     val = draw(config.seed + config.val_seed_offset, config.samples_val)
     pool, val = cast_floats(pool, dtype), cast_floats(val, dtype)
     model = cast_floats(jh.NominalModel.from_plant(nominal), dtype)
@@ -94,6 +96,7 @@ def make_setup(config: TuningConfig) -> Setup:
             config.train_options(),
             weight=config.barrier_weight,
             onset=config.barrier_onset,
+            edge_damping=float(config.barrier_edge_damping),
         )
     objective = Objective(
         param,
@@ -106,6 +109,38 @@ def make_setup(config: TuningConfig) -> Setup:
     return Setup(
         config, nominal, param, objective, pool, val, config.val_options(), uncertainty, dtype
     )
+
+
+def edge_weighted(pool: jh.Scenarios, nominal, uncertainty, config: TuningConfig):
+    """The pool with ``config.edge_fraction`` of its plants pushed towards the box's faces.
+
+    A plant's box coordinates ``z`` (:func:`jaxhydro.box_from_scenarios`; uniform for
+    the default box's uniform and log-uniform quantities) become ``1/2 + sign(d) |d|^g / 2``,
+    ``d = 2 z - 1``, ``g = config.edge_exponent``: a monotone map of each coordinate that keeps
+    its side of the box, so a plant near a corner moves nearer it. The chosen plants (a
+    seeded random share) keep their noise keys and tasks; the others are unchanged bit for
+    bit. Why: on the bucket the tuned gains' limit cycles sat in the corner valve gain >= 1.3x,
+    bulk modulus <= 0.77x, mass >= 1.7x (0.17 % of the box's plants), which a 16-plant
+    minibatch of a uniform pool hardly ever holds (tuning/README.md).
+    """
+    z = jh.box_from_scenarios(pool, uncertainty, nominal)
+    d = 2.0 * z - 1.0
+    z_edge = 0.5 + 0.5 * np.sign(d) * np.abs(d) ** float(config.edge_exponent)
+    dtype = jnp.result_type(pool.plant.mass)
+    moved = jh.scenarios_from_box(jnp.asarray(z_edge, dtype), nominal, uncertainty, pool.noise_key)
+    rng = np.random.default_rng([config.seed, 0xED6E])
+    chosen = rng.random(pool.size) < config.edge_fraction
+    mask = jnp.asarray(chosen)
+
+    def pick(a, b):
+        m = mask.reshape(mask.shape + (1,) * (jnp.ndim(a) - 1))
+        return jnp.where(m, b, a)
+
+    plant = jax.tree.map(pick, pool.plant, moved.plant)
+    p0 = tuple(
+        pick(a, b) for a, b in zip(pool.initial_pressures, moved.initial_pressures, strict=True)
+    )
+    return jh.Scenarios(plant, p0, pool.noise_key, pool.nominal, pool.task)
 
 
 _CACHE: dict = {}
