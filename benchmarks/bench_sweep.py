@@ -528,7 +528,8 @@ def _report(args, argv, info, results, load_before, load_after) -> str:
         "",
         f"Workload: {args.axis} axis, default uncertainty (`sample_scenarios`, seed "
         f"{args.seed}), design-rule gains, {args.duration:g} s horizon = {steps} control "
-        f"steps of {CONTROL_PERIOD * 1e3:g} ms, RK4 x 2 substeps; wall = median of "
+        f"steps of {CONTROL_PERIOD * 1e3:g} ms, RK4 x {_default_substeps()} substeps (the "
+        "default); wall = median of "
         f"{args.repeats} runs after a first (compiling) run; compile = JAX's tracing + "
         "lowering + XLA compile time in that first run (jax.monitoring events).",
         "",
@@ -692,6 +693,12 @@ def main(argv=None) -> int:
     return 1 if any("error" in r for r in results) else 0
 
 
+def _default_substeps() -> int:
+    import jaxhydro as jh
+
+    return jh.SimulationOptions().substeps
+
+
 def yardstick_section(args, results) -> str:
     """Markdown: run_sweep against the yardstick at the largest N, per dtype (module doc)."""
     import json
@@ -741,7 +748,7 @@ def yardstick_section(args, results) -> str:
         a = statistics.median(x["msteps_per_s"] for x, _ in ok)
         b = statistics.median(y["msteps_per_s"] for _, y in ok)
         ratio = statistics.median(x["msteps_per_s"] / y["msteps_per_s"] for x, y in ok)
-        row = [d, f"{a:.3g}", f"{b:.3g}", f"{ratio:.2f}"]
+        row = [d, f"{a:.3g}", f"{b:.3g}", f"{ratio:.3g}"]
         if scipy_rate:
             row.append(f"{a * 1e6 / scipy_rate:.0f}")
         rows.append(row)

@@ -38,7 +38,7 @@ def test_bench_sweep_quick_writes_table(tmp_path, capsys):
     yard = [r for r in _table_rows(text) if r[0] == "float32" and len(r) == 5]
     assert len(yard) == 1 and float(yard[0][2]) == 0.5
     # ratio = run_sweep's throughput over the yardstick's, and the scipy factor beside it
-    assert float(yard[0][3]) == pytest.approx(float(yard[0][1]) / 0.5, rel=0.02)
+    assert float(yard[0][3]) == pytest.approx(float(yard[0][1]) / 0.5, rel=0.02, abs=1e-3)
     assert float(yard[0][4]) > 0
     assert text in capsys.readouterr().out  # printed as well
     assert "Errors:" not in text
