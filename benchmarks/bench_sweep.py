@@ -17,8 +17,9 @@ horizon = 10,000 control periods) for N = 1, 64, 1024, 4096 samples in float32 a
 - the project's throughput yardstick, the independent hand-written kernel ``run.py`` in
   ``--yardstick DIR`` (default :data:`DEFAULT_YARDSTICK`, the shared bench folder next to
   the checkout; never copied into this repository), run as a subprocess beside
-  ``run_sweep`` at the largest N in the same invocation, with the same XLA options and one device each, at the yardstick's integrator
-  (RK4 x 2), interleaved over two rounds (:mod:`benchmarks.bench_throughput`'s workers).
+  ``run_sweep`` at the largest N in the same invocation, with the same XLA options and
+  one device each, at the yardstick's integrator (RK4 x 2), interleaved over two rounds
+  (:mod:`benchmarks.bench_throughput`'s workers).
 
 Writes a markdown table to ``--out`` (default ``runs/bench/sweep.md``; the tracked table
 ``benchmarks/results/sweep.md`` is updated only when ``--out`` names it) and prints it.
