@@ -320,6 +320,28 @@ def test_paired_acceptance_test_undoes_steps_that_fail_the_shared_plants(tmp_pat
     assert np.isfinite(run.after["rms_position_error_m"]["cvar90"])
 
 
+def test_learning_curve_is_the_first_validation_plants_and_the_ends_the_whole_set(tmp_path):
+    """val_curve_samples: the curve's records are on the first 4 of 8 validation plants, each
+    equal to an independent sweep of those 4 plants alone; the design and result summaries
+    cover all 8, and the curve's end points come from the same sweeps."""
+    config = tuning.config_from_dict(dict(TINY, val_curve_samples=4))
+    setup = tuning.make_setup(config)
+    run = tuning.run_adam(setup, tmp_path, progress=False)
+    curve = run.history["validation"]
+    assert [r["step"] for r in curve] == [0, 2, 4]
+    assert [r["samples"] for r in curve] == [4, 4, 4]
+    assert run.before["samples"] == run.after["samples"] == 8
+    first = setup.val.take(slice(0, 4))
+    for rec, theta in ((curve[0], setup.param.init(jnp.float64)), (curve[-1], run.theta)):
+        alone, _ = tuning.evaluate(setup, theta, first)
+        assert rec["loss"] == pytest.approx(alone["loss"]["loss"], rel=1e-12)
+        cvar = alone["rms_position_error_m"]["cvar90"]
+        assert rec["rms_position_cvar90_m"] == pytest.approx(cvar, rel=1e-12)
+    # The whole-set CVaR90 is not the curve's (the other 4 plants count).
+    whole = run.after["rms_position_error_m"]["cvar90"]
+    assert whole != pytest.approx(curve[-1]["rms_position_cvar90_m"], rel=1e-9)
+
+
 def test_limit_cycle_plants_are_named_with_their_place_in_the_box():
     from types import SimpleNamespace
 

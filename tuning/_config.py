@@ -88,7 +88,14 @@ class TuningConfig:
     # Validation runs the full task: the paper's 20 s sinusoid.
     val_duration_s: float = 20.0
     val_metric_start_s: float = 1.0
-    val_every: int = 20  # validate every this many steps (and at the start and the end)
+    # Learning curve: every val_every steps the gains are validated on the first
+    # val_curve_samples plants of the validation set (0 or more than samples_val: all of
+    # them); the design gains (step 0) and the result are validated on the whole set, and
+    # their curve points are taken from the same sweep. The curve is what `tuning.compare`
+    # reads (trajectories to reach a loss); the headline numbers come from the whole set.
+    # 512 plants every 10 steps cost a fifth of 4096 every 20 (tuning/README.md, "Wall time").
+    val_every: int = 10
+    val_curve_samples: int = 512
     checkpoint_every: int = 10
     # Pool monitor (run_adam): robust loss of the whole training pool every monitor_every
     # steps; a step that raises it above reject_factor x the best is undone (lr halved), and
@@ -205,6 +212,7 @@ class TuningConfig:
             "report_sliding_samples",
             "monitor_every",
             "monitor_samples",
+            "val_curve_samples",
             "adversarial_every",
             "adversarial_starts",
             "adversarial_steps",

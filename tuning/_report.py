@@ -262,7 +262,8 @@ def _plots(out_dir: Path, setup: Setup, run: RunResult, labels, traj_b, traj_a, 
         [r["trajectories"] for r in val],
         [r["loss"] for r in val],
         "o-",
-        label=f"validation ({setup.config.val_duration_s:g} s)",
+        label=f"validation ({setup.config.val_duration_s:g} s, "
+        f"first {val[-1].get('samples', setup.config.samples_val) if val else 0} plants)",
     )
     ax.set_xlabel("simulated trajectories")
     ax.set_ylabel("robust loss (mean + lambda CVaR)")
@@ -432,7 +433,9 @@ def _write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comm
         f"pool of {config.samples_train} plants, seed {config.seed}), {config.dtype}.",
         f"- Validation: {config.samples_val} held-out plants (seed "
         f"{config.seed + config.val_seed_offset}), the full {config.val_duration_s:g} s task, "
-        "the same samples before and after.",
+        "the same samples before and after; the learning curve on the first "
+        f"{config.val_curve_samples or config.samples_val} of them every {config.val_every} "
+        "steps.",
         _monitor_line(run, config),
         f"- Wall time of the run: {run.wall_s:.0f} s on {platform.machine()} "
         f"({jax.devices()[0].platform}); update step traced {run.trace_count} time(s).",

@@ -178,6 +178,12 @@ def evaluate(setup: Setup, theta: jh.Gains, scenarios=None, options=None):
     # the sweep's results are then identical to a single-device run.
     sharded = len(jax.devices()) > 1
     result = jh.run_sweep(scenarios, gains, setup.model, options=options, sharded=sharded)
+    return summarize_result(setup, result, options), result
+
+
+def summarize_result(setup: Setup, result: jh.SweepResult, options=None) -> dict:
+    """:func:`jaxhydro.summarize` of ``result`` plus its robust loss (``"loss"``)."""
+    options = setup.val_options if options is None else options
     summary = jh.summarize(result)
     metrics = jax.tree.map(lambda x: jnp.asarray(x, setup.dtype), result.metrics)
     _, info = jh.robust_loss(
@@ -187,7 +193,13 @@ def evaluate(setup: Setup, theta: jh.Gains, scenarios=None, options=None):
         scored_time=jh.scored_time(options),
     )
     summary["loss"] = {f.name: float(getattr(info, f.name)) for f in dataclasses.fields(info)}
-    return summary, result
+    return summary
+
+
+def curve_size(setup: Setup) -> int:
+    """Validation plants of the learning curve: the first ``val_curve_samples`` (0: all)."""
+    n = setup.config.val_curve_samples
+    return setup.val.size if n == 0 else min(n, setup.val.size)
 
 
 def validation_record(step: int, trajectories: int, summary: dict) -> dict:
@@ -393,24 +405,41 @@ def _wall(t_start):
     return time.perf_counter() - t_start
 
 
-def _validate_into(setup, theta, step, trajectories, history, bar=None, wall_s=0.0):
-    """Validate ``theta`` and append a record; ``wall_s``: the run's wall time so far, of
-    which the time spent in earlier validations is subtracted (``record["wall_s"]``: the
-    optimiser's own wall time)."""
+def _validate_into(setup, theta, step, trajectories, history, bar=None, wall_s=0.0, *, full=False):
+    """Validate ``theta`` and append a learning-curve record; ``wall_s``: the run's wall time
+    so far, of which the time spent in earlier validations is subtracted (``record["wall_s"]``:
+    the optimiser's own wall time).
+
+    The curve record is on the first :func:`curve_size` validation plants. ``full``: sweep the
+    whole validation set (the design gains and the result), take the curve record from the
+    same sweep's first plants and return ``(summary, result)`` of the whole set; otherwise
+    sweep the curve plants only and return ``None``.
+    """
     t0 = time.perf_counter()
-    summary, result = evaluate(setup, theta)
-    record = validation_record(step, trajectories, summary)
+    n = curve_size(setup)
+    if full or n == setup.val.size:
+        summary, result = evaluate(setup, theta)
+        if n == setup.val.size:
+            curve = summary
+        else:
+            curve = summarize_result(setup, jax.tree.map(lambda x: x[:n], result))
+        out = (summary, result)
+    else:
+        curve, _ = evaluate(setup, theta, setup.val.take(slice(0, n)))
+        out = None
+    record = validation_record(step, trajectories, curve)
+    record["samples"] = n
     spent = history.get("validation_wall_s", 0.0)
     record["wall_s"] = max(float(wall_s) - spent, 0.0)
     history["validation_wall_s"] = spent + (time.perf_counter() - t0)
     history["validation"].append(record)
     if bar is not None:
         bar.write(
-            f"validation @ step {step}: loss {record['loss']:.4g}, RMS position error "
-            f"CVaR90 {record['rms_position_cvar90_m'] * 1e3:.3f} mm, "
+            f"validation @ step {step} ({n} plants): loss {record['loss']:.4g}, RMS position "
+            f"error CVaR90 {record['rms_position_cvar90_m'] * 1e3:.3f} mm, "
             f"p95 {record['rms_position_p95_m'] * 1e3:.3f} mm, failed {record['failed']}"
         )
-    return summary, result
+    return out
 
 
 def _check_resume(payload: dict, config: TuningConfig, out_dir: Path):
@@ -604,7 +633,7 @@ def run_adam(
 
     try:
         if before is None:
-            before, before_result = _validate_into(setup, theta0, 0, 0, history, bar)
+            before, before_result = _validate_into(setup, theta0, 0, 0, history, bar, full=True)
             if config.monitor_every:
                 check_pool()
             if adversarial:
@@ -696,7 +725,7 @@ def run_adam(
         final = best[0] if config.monitor_every else trainable
         theta = eqx.combine(final, fixed)
         after, after_result = _validate_into(
-            setup, theta, step, total(), history, bar, _wall(t_start)
+            setup, theta, step, total(), history, bar, _wall(t_start), full=True
         )
         after["selected_step"] = monitor["best_step"] if config.monitor_every else step
         after["trajectories"] = dict(counts, total=total())
@@ -860,7 +889,7 @@ def run_cmaes(
     val_budget = config.val_every * config.batch
     try:
         if before is None:
-            before, before_result = _validate_into(setup, theta0, 0, 0, history, bar)
+            before, before_result = _validate_into(setup, theta0, 0, 0, history, bar, full=True)
             if config.monitor_every:
                 check_pool(np.zeros(len(param.trainable)))
             _save_cma(out_dir, config, gen, history, before, tells, monitor, on_checkpoint)
@@ -932,7 +961,9 @@ def run_cmaes(
         # pool loss.
         theta = param.theta_from_vector(np.asarray(monitor["best"]), setup.dtype)
         spent = gen * per_generation + monitor["trajectories"]
-        after, after_result = _validate_into(setup, theta, gen, spent, history, bar, _wall(t_start))
+        after, after_result = _validate_into(
+            setup, theta, gen, spent, history, bar, _wall(t_start), full=True
+        )
         after["selected_step"] = monitor["best_step"]
         after["trajectories"] = {
             "train": gen * per_generation,

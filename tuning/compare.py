@@ -14,8 +14,11 @@ and the number of trajectories Adam needed
 to first reach (at a validation) the validation loss CMA-ES ended with: the ratio of the
 CMA-ES budget to that number measures what the gradient is worth. With validations every
 ``val_every`` steps the Adam count is rounded up to a validation point, so the ratio is a
-lower bound. Writes ``comparison.md``/``.json``/``.png`` (validation CVaR90 against trajectories
-and against wall time; default: in the Adam run's folder) and prints the table.
+lower bound. The learning curves (and so the trajectories to reach) are on the first
+``val_curve_samples`` validation plants, the same plants for both runs; the final results in
+the table are on the whole validation set (``validation.json``). Writes
+``comparison.md``/``.json``/``.png`` (validation CVaR90 against trajectories and against wall
+time; default: in the Adam run's folder) and prints the table.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import json
 from pathlib import Path
 
 from ._io import atomic_write_text
-from ._run import trajectories_to_reach
+from ._run import trajectories_to_reach, validation_record
 
 
 def _load(folder: Path) -> dict:
@@ -38,19 +41,44 @@ def _load(folder: Path) -> dict:
     return out
 
 
+def _final_record(run: dict, which: str = "after") -> dict:
+    """A validation-history-like record of the whole-set summary in ``validation.json``."""
+    summary = run["validation"][which]
+    record = validation_record(0, 0, summary)
+    if which == "after":
+        record["trajectories"] = run["history"]["validation"][-1]["trajectories"]
+    return record
+
+
 def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
     adam, cma = _load(adam_dir), _load(cmaes_dir)
-    keys = ("axis", "seed", "samples_train", "samples_val", "train_duration_s", "loss", "dtype")
-    for k in keys:
-        if adam["config"][k] != cma["config"][k]:
-            raise ValueError(f"the runs differ in {k!r}: {adam['config'][k]} vs {cma['config'][k]}")
-    cma_final = cma["history"]["validation"][-1]
-    cma_budget = cma_final["trajectories"]
-    reached = trajectories_to_reach(adam["history"], cma_final["loss"])
-    reached_cvar = trajectories_to_reach(
-        adam["history"], cma_final["rms_position_cvar90_m"], "rms_position_cvar90_m"
+    keys = (
+        "axis",
+        "seed",
+        "samples_train",
+        "samples_val",
+        "val_curve_samples",
+        "train_duration_s",
+        "loss",
+        "dtype",
     )
-    adam_final = adam["history"]["validation"][-1]
+    for k in keys:
+        if adam["config"].get(k) != cma["config"].get(k):
+            raise ValueError(
+                f"the runs differ in {k!r}: {adam['config'].get(k)} vs {cma['config'].get(k)}"
+            )
+    # Trajectories to reach CMA-ES's final point: on the learning curves (the same plants).
+    cma_curve = cma["history"]["validation"][-1]
+    cma_budget = cma_curve["trajectories"]
+    reached = trajectories_to_reach(adam["history"], cma_curve["loss"])
+    reached_cvar = trajectories_to_reach(
+        adam["history"], cma_curve["rms_position_cvar90_m"], "rms_position_cvar90_m"
+    )
+    # The final results: the whole validation set.
+    adam_final = _final_record(adam)
+    cma_final = _final_record(cma)
+    design = _final_record(adam, "before")
+    curve_n = cma_curve.get("samples", adam["config"]["samples_val"])
     result = {
         "axis": adam["config"]["axis"],
         "cmaes_final_validation_loss": cma_final["loss"],
@@ -63,8 +91,11 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         "trajectory_ratio_cvar90": (cma_budget / reached_cvar) if reached_cvar else None,
         "adam_final_cvar90_m": adam_final["rms_position_cvar90_m"],
         "cmaes_final_cvar90_m": cma_final["rms_position_cvar90_m"],
-        "adam_wall_s": adam_final.get("wall_s"),
-        "cmaes_wall_s": cma_final.get("wall_s"),
+        "curve_samples": curve_n,
+        "cmaes_curve_final_loss": cma_curve["loss"],
+        "cmaes_curve_final_cvar90_m": cma_curve["rms_position_cvar90_m"],
+        "adam_wall_s": adam["history"]["validation"][-1].get("wall_s"),
+        "cmaes_wall_s": cma_curve.get("wall_s"),
     }
     rows = [
         ("validation loss", "loss", "{:.4g}", 1.0),
@@ -75,14 +106,15 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         ("control TV p95 [V]", "control_tv_p95_V", "{:.4g}", 1.0),
         ("failed samples", "failed", "{}", 1),
     ]
-    design = adam["history"]["validation"][0]
     lines = [
         f"# Adam (gradients through the simulation) vs CMA-ES: {result['axis']} axis",
         "",
         f"Same loss, training pool (seed {adam['config']['seed']}), "
         f"{adam['config']['samples_val']} held-out validation plants, "
         f"{adam['config']['val_duration_s']:g} s validation task; budgets in simulated "
-        f"{adam['config']['train_duration_s']:g} s training trajectories.",
+        f"{adam['config']['train_duration_s']:g} s training trajectories. The table: the "
+        f"whole validation set; the learning curves and the trajectories to reach: its first "
+        f"{curve_n} plants.",
         "",
         "| | design-rule gains | Adam | CMA-ES |",
         "|---|---|---|---|",
@@ -98,7 +130,8 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
     lines += [""]
     if reached:
         lines.append(
-            f"Adam first reached CMA-ES's final validation loss ({cma_final['loss']:.4g}) after "
+            f"Adam first reached CMA-ES's final validation loss ({cma_curve['loss']:.4g} on "
+            f"the curve's {curve_n} plants) after "
             f"**{reached}** trajectories (at a validation point), against CMA-ES's {cma_budget}: "
             f"**{cma_budget / reached:.1f}x fewer** simulated trajectories (a lower bound: "
             "validations are every "
@@ -106,23 +139,23 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         )
     else:
         lines.append(
-            f"Adam did not reach CMA-ES's final validation loss ({cma_final['loss']:.4g}) "
+            f"Adam did not reach CMA-ES's final validation loss ({cma_curve['loss']:.4g}) "
             "within its budget."
         )
     if reached_cvar:
         lines.append(
             f"\nOn the headline metric, Adam first reached CMA-ES's final validation CVaR90 "
-            f"({cma_final['rms_position_cvar90_m'] * 1e3:.4g} mm) after **{reached_cvar}** "
+            f"({cma_curve['rms_position_cvar90_m'] * 1e3:.4g} mm) after **{reached_cvar}** "
             f"trajectories: **{cma_budget / reached_cvar:.1f}x fewer**."
         )
     else:
         lines.append(
             f"\nAdam did not reach CMA-ES's final validation CVaR90 "
-            f"({cma_final['rms_position_cvar90_m'] * 1e3:.4g} mm) within its budget."
+            f"({cma_curve['rms_position_cvar90_m'] * 1e3:.4g} mm) within its budget."
         )
     lines += [
         "",
-        "Validation history (trajectories: loss):",
+        f"Learning curves ({curve_n} validation plants; trajectories: loss):",
         "",
         "- Adam: "
         + ", ".join(f"{r['trajectories']}: {r['loss']:.4g}" for r in adam["history"]["validation"]),

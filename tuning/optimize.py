@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -141,6 +142,7 @@ def config_from_args(args, parser) -> TuningConfig:
 
 
 def main(argv=None) -> int:
+    t_main = time.perf_counter()
     parser = build_parser()
     args = parser.parse_args(argv)
     import jaxhydro as jh
@@ -206,7 +208,9 @@ def main(argv=None) -> int:
         f"{config.axis} ({config.method}): validation CVaR90 RMS position error "
         f"{b * 1e3:.3f} mm -> {a * 1e3:.3f} mm ({lim['cvar90_rms_position_improvement']:.2f}x); "
         f"saturation {'ok' if lim['saturation_ok'] else 'EXCEEDED'}, chattering "
-        f"{'ok' if lim['chattering_ok'] else 'EXCEEDED'}; {run.wall_s:.0f} s; outputs in {out}"
+        f"{'ok' if lim['chattering_ok'] else 'EXCEEDED'}; {run.wall_s:.0f} s tuning and "
+        f"validation, "
+        f"{time.perf_counter() - t_main:.0f} s in all; outputs in {out}"
     )
     if not validation["improved"]:
         print(
