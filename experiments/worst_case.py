@@ -2,6 +2,7 @@
 
     python -m experiments.worst_case --axis {boom,stick,bucket} [--gains F] [--starts N]
         [--steps N] [--samples N] [--duration S] [--seed S] [--out DIR] [--dtype D]
+        [--task {paper,point_to_point,digging,FILE}]
 
 Searches the default uncertainty box (every uncertain quantity, the initial chamber pressures
 included) for the plants that maximise the RMS position error of the given gains (default: the
@@ -12,7 +13,10 @@ random screen, and compares the worst plant found with the worst of ``--samples`
 4096) random samples of the box over the same horizon. Writes to ``--out`` (default
 ``runs/worst_case/<axis>``): ``worst_case.json`` (the worst plant's parameters, the values of
 both searches, the ascent history), ``worst_case.md`` and ``worst_case.png`` (the worst plant's
-trajectory: error, valve command, pressures).
+trajectory: error, valve command, pressures). ``--task``: each random plant runs its own task
+drawn from that task distribution (``jaxhydro.sample_tasks``; default the paper's sinusoid),
+and each ascent start keeps the task of the screen plant it came from, so the worst case is a
+(plant, task) pair.
 
 Exit codes: 0 done; 2 bad arguments or an unreadable gains file (one line on stderr).
 """
@@ -43,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dtype", choices=("float32", "float64"), default="float64")
     p.add_argument("--out", type=Path, help="output directory")
+    p.add_argument(
+        "--task",
+        default="paper",
+        help="task distribution: paper, point_to_point, digging or a task TOML",
+    )
     return p
 
 
@@ -67,6 +76,17 @@ def main(argv=None) -> int:
 
     nominal = jh.load_axis(args.axis)
     uncertainty = jh.default_uncertainty(args.axis)
+    try:
+        if args.task in ("paper", "point_to_point", "digging"):
+            axis = args.axis if args.task == "digging" else None
+            tasks = (
+                None if args.task == "paper" else jh.default_task_distribution(args.task, axis=axis)
+            )
+        else:
+            tasks = jh.load_task_distribution(args.task)
+    except (OSError, ValueError) as err:
+        print(f"error: --task: {err}", file=sys.stderr)
+        return 2
     if args.gains is not None:
         try:
             gains = jh.load_gains(args.gains)
@@ -83,7 +103,12 @@ def main(argv=None) -> int:
     key = jax.random.key(args.seed)
     t0 = time.perf_counter()
     # Random screen: the worst of --samples plants of the box.
-    screen = jh.sample_scenarios(jax.random.fold_in(key, 1), nominal, args.samples, uncertainty)
+    task = None
+    if tasks is not None:
+        k_task = jax.random.fold_in(key, 4)
+        task = jh.sample_tasks(k_task, nominal, args.samples, tasks, args.duration)
+    k_screen = jax.random.fold_in(key, 1)
+    screen = jh.sample_scenarios(k_screen, nominal, args.samples, uncertainty, task=task)
     screen = screen.astype(dtype)
     cast = jax.tree.map(lambda x: jnp.asarray(x, dtype), gains)
     sweep = jh.run_sweep(screen, cast, model, options=options, sharded=len(jax.devices()) > 1)
@@ -103,6 +128,11 @@ def main(argv=None) -> int:
     keys = jnp.concatenate(
         [screen.noise_key[order], jax.random.split(jax.random.fold_in(key, 3), args.starts - half)]
     )
+    start_task = None
+    if task is not None:  # screen starts keep their tasks; random starts take random ones
+        rng = np.random.default_rng(args.seed)
+        picks = rng.choice(args.samples, args.starts - half, replace=args.samples < args.starts)
+        start_task = screen.take(np.concatenate([order, picks])).task
     t1 = time.perf_counter()
     result = worst_case(
         cast,
@@ -115,6 +145,7 @@ def main(argv=None) -> int:
         learning_rate=args.learning_rate,
         initial=(z0, keys),
         dtype=dtype,
+        task=start_task,
     )
     t_search = time.perf_counter() - t1
     # Trajectory of the worst plant found and of the screen's worst.
@@ -131,6 +162,7 @@ def main(argv=None) -> int:
         "gains": label,
         "horizon_s": args.duration,
         "dtype": args.dtype,
+        "task": args.task,
         "random_samples": args.samples,
         "random_worst_rms_position_error_m": random_worst,
         "random_invalid": int((~sweep.ok).sum()),
@@ -151,7 +183,7 @@ def main(argv=None) -> int:
     }
     (out / "worst_case.json").write_text(json.dumps(report, indent=2) + "\n")
     lines = [
-        f"# Worst case, {args.axis} axis ({label}, {args.duration:g} s)",
+        f"# Worst case, {args.axis} axis ({label}, {args.duration:g} s, task {args.task})",
         "",
         f"- Worst of {args.samples} random plants of the box: RMS position error "
         f"**{random_worst * 1e3:.4g} mm** ({report['random_invalid']} invalid runs).",

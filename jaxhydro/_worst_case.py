@@ -13,6 +13,11 @@ Starts are random points of the box, optionally the worst of a random screen (``
 plants sampled and simulated first, the ``starts`` worst kept): the search then refines the
 screen's worst cases.
 
+Each start may carry its own **task** (``task``: a batched :class:`~jaxhydro.Task` with one
+reference and load per start, e.g. the tasks of sampled scenarios): the search then varies the
+plant under that start's task, and the result's scenarios carry it. Without a task every start
+runs the paper's sinusoid.
+
 The objective is the RMS position error (``objective="rms_position_error"``, default) or the
 robust loss's per-sample cost (``"cost"``). Invalid runs (status not ok: non-finite state,
 solver failure, or the validity bits of the simulation such as left stroke or a large error)
@@ -70,8 +75,11 @@ def _ranges(uncertainty: UncertaintyModel):
     return tuple((q.quantity, q.distribution, q.mode, q.lo, q.hi) for q in uncertainty.quantities)
 
 
-def scenarios_from_box(z, nominal: PlantParams, uncertainty: UncertaintyModel, noise_key):
-    """Scenarios at box coordinates ``z`` [N, Q] (``Q`` = the model's quantities, in order)."""
+def scenarios_from_box(
+    z, nominal: PlantParams, uncertainty: UncertaintyModel, noise_key, task=None
+):
+    """Scenarios at box coordinates ``z`` [N, Q] (``Q`` = the model's quantities, in order);
+    ``task``: their batched tasks [N] (``None``: the paper's sinusoid)."""
     z = jnp.asarray(z)
     n = z.shape[0]
     dtype = z.dtype
@@ -101,7 +109,7 @@ def scenarios_from_box(z, nominal: PlantParams, uncertainty: UncertaintyModel, n
                 pt, ps = fields["tank_pressure"], fields["supply_pressure"]
                 draw = pt + draw * (ps - pt)
             p0[i] = draw
-    return Scenarios(plant, (p0[0], p0[1]), noise_key, nominal)
+    return Scenarios(plant, (p0[0], p0[1]), noise_key, nominal, task)
 
 
 def box_from_scenarios(scenarios: Scenarios, uncertainty: UncertaintyModel, nominal) -> np.ndarray:
@@ -160,6 +168,7 @@ def worst_case(
     loss_config: LossConfig = LossConfig(),
     simulate_fn=None,
     dtype=None,
+    task=None,
 ) -> WorstCaseResult:
     """Plants of ``uncertainty``'s box that maximise the tracking error for ``gains``.
 
@@ -168,9 +177,13 @@ def worst_case(
     ``screen > 0``: the starts are the worst of ``screen`` random plants instead of random
     points; ``initial = (z [S, Q], noise_keys [S])``: given starts. ``model``: the
     controller's nominal model (default: ``nominal``'s). ``simulate_fn(plant, gains, model,
-    options, p0, key)``: the per-sample simulation (default :func:`jaxhydro.simulate`,
-    metrics only). Returns a :class:`WorstCaseResult`, starts sorted worst first. Compiled
-    once per (uncertainty, options, steps, learning_rate, objective, simulate_fn, dtype).
+    options, p0, key[, task=])``: the per-sample simulation (default :func:`jaxhydro.simulate`,
+    metrics only; ``task`` is passed only when given). ``task``: a batched
+    :class:`~jaxhydro.Task` with leading axis ``starts`` (start ``i`` runs task ``i``; with
+    ``screen``, the screen's plant ``j`` runs task ``j mod starts``), or ``None``. Returns a
+    :class:`WorstCaseResult`, starts sorted worst first, its scenarios with their tasks.
+    Compiled once per (uncertainty, options, steps, learning_rate, objective, simulate_fn,
+    dtype).
     """
     if objective not in OBJECTIVES:
         raise ValueError(f"worst_case: unknown objective {objective!r}; choose from {OBJECTIVES}")
@@ -188,6 +201,14 @@ def worst_case(
         )
 
     model, gains, nom = cast(model), cast(gains), cast(nominal)
+    if task is not None:
+        task = cast(task)
+        sizes = {int(np.shape(x)[0]) for x in jax.tree.leaves(task) if eqx.is_array(x)}
+        if sizes != {starts}:
+            raise ValueError(
+                f"worst_case: task must be batched with leading axis starts = {starts}, "
+                f"got leading sizes {sorted(sizes)}"
+            )
     key = jax.random.key(0) if key is None else key
     k_start, k_noise, k_screen = jax.random.split(key, 3)
     nq = len(uncertainty.quantities)
@@ -210,24 +231,32 @@ def worst_case(
     elif screen > 0:
         sampled = sample_scenarios(k_screen, nominal, screen, uncertainty).astype(dtype)
         z_all = jnp.asarray(box_from_scenarios(sampled, uncertainty, nominal), dtype)
-        vals = np.asarray(fns["screen"](z_all, sampled.noise_key, gains, nom, model))
+        screen_task = None
+        if task is not None:
+            which = np.arange(screen) % starts
+            screen_task = jax.tree.map(lambda x: x[which] if eqx.is_array(x) else x, task)
+        vals = np.asarray(fns["screen"](z_all, sampled.noise_key, screen_task, gains, nom, model))
         order = np.argsort(-np.where(np.isfinite(vals), vals, -np.inf))[:starts]
         z0 = z_all[order]
         noise_keys = sampled.noise_key[order]
+        if task is not None:  # each kept plant keeps the task it was screened with
+            task = jax.tree.map(lambda x: x[which[order]] if eqx.is_array(x) else x, task)
         evaluations += screen
     else:
         z0 = jax.random.uniform(k_start, (starts, nq), dtype)
         noise_keys = jax.random.split(k_noise, starts)
-    best_z, best_v, trace, invalid = fns["ascend"](z0, noise_keys, gains, nom, model, steps)
+    best_z, best_v, trace, invalid = fns["ascend"](z0, noise_keys, task, gains, nom, model, steps)
     evaluations += starts * (steps + 1)
     best_v = np.asarray(best_v)
     order = np.argsort(-np.where(np.isfinite(best_v), best_v, -np.inf))
     best_z = np.asarray(best_z)[order]
     trace = np.asarray(trace)[order].T
+    if task is not None:
+        task = jax.tree.map(lambda x: x[order] if eqx.is_array(x) else x, task)
     scen = scenarios_from_box(
         jnp.asarray(best_z, dtype), nom, uncertainty, jnp.asarray(noise_keys)[order]
     )
-    scen = Scenarios(scen.plant, scen.initial_pressures, scen.noise_key, nominal)
+    scen = Scenarios(scen.plant, scen.initial_pressures, scen.noise_key, nominal, task)
     return WorstCaseResult(
         value=best_v[order],
         z=best_z,
@@ -240,12 +269,13 @@ def worst_case(
     )
 
 
-def _default_simulate(plant, gains, model, options, p0, key):
+def _default_simulate(plant, gains, model, options, p0, key, task=None):
     return simulate(
         plant,
         gains,
         model,
         options=options,
+        task=task,
         initial_pressures=p0,
         noise_key=key,
         save_trajectory=False,
@@ -257,28 +287,29 @@ def _compiled(uncertainty, options, learning_rate, objective, loss_config, simul
     scored = float(options.duration - options.metric_start)
     opt = optax.adam(learning_rate)
 
-    def value_of(z1, noise_key, gains, nominal, model):
+    def value_of(z1, noise_key, task, gains, nominal, model):
         scen = scenarios_from_box(z1[None], nominal, uncertainty, noise_key[None])
         plant, p0 = jax.tree.map(lambda a: a[0], (scen.plant, scen.initial_pressures))
-        result = simulate_fn(plant, gains, model, options, p0, noise_key)
+        kwargs = {} if task is None else {"task": task}
+        result = simulate_fn(plant, gains, model, options, p0, noise_key, **kwargs)
         return _objective_value(result, objective, loss_config, scored)
 
     @jax.jit
-    def screen_values(z, keys, gains, nominal, model):
-        return jax.vmap(lambda a, b: value_of(a, b, gains, nominal, model)[0])(z, keys)
+    def screen_values(z, keys, tasks, gains, nominal, model):
+        return jax.vmap(lambda a, b, c: value_of(a, b, c, gains, nominal, model)[0])(z, keys, tasks)
 
-    def value_and_grad_one(z, noise_key, gains, nominal, model):
+    def value_and_grad_one(z, noise_key, task, gains, nominal, model):
         (v, valid), g = jax.value_and_grad(
-            lambda z1: value_of(z1, noise_key, gains, nominal, model), has_aux=True
+            lambda z1: value_of(z1, noise_key, task, gains, nominal, model), has_aux=True
         )(z)
         return v, valid, jnp.where(valid & jnp.isfinite(g), g, jnp.zeros_like(g))
 
     @jax.jit
-    def step(z, state, keys, gains, nominal, model):
+    def step(z, state, keys, tasks, gains, nominal, model):
         """One projected Adam ascent step of every start (a Python loop drives it: an outer
         ``lax.scan`` around the simulation's scan made XLA's CPU compile take minutes)."""
-        v, valid, g = jax.vmap(lambda a, b: value_and_grad_one(a, b, gains, nominal, model))(
-            z, keys
+        v, valid, g = jax.vmap(lambda a, b, c: value_and_grad_one(a, b, c, gains, nominal, model))(
+            z, keys, tasks
         )
         dtype = z.dtype
         # optax minimises: ascend by descending -v. int32 step counts under strict promotion
@@ -289,7 +320,7 @@ def _compiled(uncertainty, options, learning_rate, objective, loss_config, simul
         z_new = optax.projections.projection_box(z_new, jnp.zeros((), dtype), jnp.ones((), dtype))
         return z_new, state, v, valid
 
-    def ascend(z0, keys, gains, nominal, model, steps):
+    def ascend(z0, keys, tasks, gains, nominal, model, steps):
         with jax.numpy_dtype_promotion("standard"):
             state = opt.init(z0)
         z = z0
@@ -299,9 +330,9 @@ def _compiled(uncertainty, options, learning_rate, objective, loss_config, simul
         trace = []
         for i in range(steps + 1):
             if i < steps:
-                z_next, state, v, valid = step(z, state, keys, gains, nominal, model)
+                z_next, state, v, valid = step(z, state, keys, tasks, gains, nominal, model)
             else:  # the last point counts too
-                v, valid = screen_pair(z, keys, gains, nominal, model)
+                v, valid = screen_pair(z, keys, tasks, gains, nominal, model)
                 z_next = z
             v, valid = np.asarray(v), np.asarray(valid)
             better = valid & (v > best_v)
@@ -313,8 +344,8 @@ def _compiled(uncertainty, options, learning_rate, objective, loss_config, simul
         return best_z, best_v, np.stack(trace, axis=1), invalid
 
     @jax.jit
-    def screen_pair(z, keys, gains, nominal, model):
-        return jax.vmap(lambda a, b: value_of(a, b, gains, nominal, model))(z, keys)
+    def screen_pair(z, keys, tasks, gains, nominal, model):
+        return jax.vmap(lambda a, b, c: value_of(a, b, c, gains, nominal, model))(z, keys, tasks)
 
     return {"screen": screen_values, "ascend": ascend}
 

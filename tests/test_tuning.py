@@ -592,5 +592,32 @@ def test_tuning_over_sampled_digging_tasks_holds_out_tasks():
     )
     with pytest.raises(ValueError, match="tuning.task"):
         TuningConfig(task="swimming")
-    with pytest.raises(ValueError, match="adversarial_every"):
-        TuningConfig(task="digging", adversarial_every=5)
+
+
+def test_adversarial_training_and_the_worst_case_check_carry_the_tasks(tmp_path):
+    """With a task distribution, the adversarial search runs each start under its pool
+    plant's task, the buffer (plants and tasks) survives a checkpoint: an interrupted and
+    resumed run ends with the same gains; the final worst-case check runs held-out tasks."""
+    from tuning._report import worst_case_check
+
+    config = tuning.config_from_dict(
+        dict(
+            TINY,
+            task="digging",
+            batch=6,
+            adversarial_every=2,
+            adversarial_starts=2,
+            adversarial_steps=1,
+            adversarial_keep=2,
+        )
+    )
+    setup = tuning.make_setup(config)
+    run = tuning.run_adam(setup, tmp_path / "whole", progress=False)
+    assert [r["step"] for r in run.history["adversarial"]] == [0, 2]
+    assert all(np.isfinite(r["costs"]).all() for r in run.history["adversarial"])
+    assert tuning.run_adam(setup, tmp_path / "split", progress=False, stop_after=3) is None
+    resumed = tuning.run_adam(setup, tmp_path / "split", progress=False, resume=True)
+    assert setup.param.gains_dict(resumed.theta) == setup.param.gains_dict(run.theta)
+    check = worst_case_check(setup, setup.param.init(jnp.float64), run.theta)
+    assert check["tasks"] == "held-out validation tasks"
+    assert np.isfinite(check["after"]["worst_rms_position_error_m"])

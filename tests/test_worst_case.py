@@ -68,6 +68,39 @@ def test_projected_ascent_raises_the_error_and_stays_in_the_box():
         worst_case(gains, nominal, unc, options=SHORT, objective="nope")
 
 
+def test_worst_case_searches_each_start_under_its_own_task():
+    """Starts carrying sampled digging tasks: each start's best value is the RMS error of an
+    independent simulate of the returned scenario with its task (the task was used, and is
+    returned with its plant), and differs from the same plant on the paper's sinusoid."""
+    nominal = jh.load_axis("bucket")
+    unc = jh.default_uncertainty("bucket")
+    gains = jh.design_gains(nominal)
+    dist = jh.default_task_distribution("digging", axis="bucket")
+    tasks = jh.sample_tasks(jax.random.key(5), nominal, 2, dist, SHORT.duration)
+    res = worst_case(
+        gains, nominal, unc, options=SHORT, starts=2, steps=1, key=jax.random.key(1), task=tasks
+    )
+    assert res.scenarios.task is not None
+    for i in range(2):
+        scen = res.scenarios.take(slice(i, i + 1))
+        plant, p0, key, task = jax.tree.map(
+            lambda a: a[0], (scen.plant, scen.initial_pressures, scen.noise_key, scen.task)
+        )
+        kwargs = dict(options=SHORT, initial_pressures=p0, noise_key=key, save_trajectory=False)
+        model = jh.NominalModel.from_plant(nominal)
+        with_task = jh.simulate(plant, gains, model, task=task, **kwargs)
+        paper = jh.simulate(plant, gains, model, **kwargs)
+        rms = float(with_task.metrics.rms_position_error_m)
+        assert res.value[i] == pytest.approx(rms, rel=1e-9)
+        assert rms != pytest.approx(float(paper.metrics.rms_position_error_m), rel=1e-3)
+    # The returned tasks are the given ones, reordered with their starts.
+    given = np.asarray(jax.tree.leaves(tasks)[0])
+    got = np.asarray(jax.tree.leaves(res.scenarios.task)[0])
+    assert sorted(got.tolist()) == sorted(given.tolist())
+    with pytest.raises(ValueError, match="leading axis starts = 3"):
+        worst_case(gains, nominal, unc, options=SHORT, starts=3, steps=0, task=tasks)
+
+
 def test_worst_case_cli_reports_and_rejects_a_bad_gains_file(tmp_path):
     from experiments import worst_case as cli
 
@@ -94,6 +127,15 @@ def test_worst_case_cli_reports_and_rejects_a_bad_gains_file(tmp_path):
     )  # half the starts are the screen's worst, refined
     assert (out / "worst_case.png").exists() and (out / "worst_case.md").exists()
     assert set(report["worst_parameters"]) == set(jh.default_uncertainty("bucket").names)
+    # With sampled digging tasks: the same comparison over (plant, task) pairs.
+    assert cli.main([*argv[:-1], str(tmp_path / "dig"), "--task", "digging"]) == 0
+    dig = json.loads((tmp_path / "dig" / "worst_case.json").read_text())
+    assert dig["task"] == "digging"
+    assert (
+        dig["search_worst_rms_position_error_m"] >= dig["random_worst_rms_position_error_m"] - 1e-12
+    )
+    assert dig["random_worst_rms_position_error_m"] != report["random_worst_rms_position_error_m"]
+    assert cli.main([*argv, "--task", str(tmp_path / "no-such-task.toml")]) == 2
     proc = subprocess.run(
         [sys.executable, "-m", "experiments.worst_case", "--gains", str(tmp_path / "none.json")],
         capture_output=True,

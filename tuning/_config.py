@@ -182,8 +182,6 @@ class TuningConfig:
             self.task_distribution()
         except ValueError as err:
             bad("task", str(err))
-        if self.task != "paper" and self.adversarial_every:
-            bad("adversarial_every", "adversarial plants carry no task: use 0 with a task")
         if self.dtype not in DTYPES:
             bad("dtype", f"unknown {self.dtype!r}; choose from {DTYPES}")
         if self.gradient_mode not in ("forward", "reverse"):

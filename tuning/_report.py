@@ -78,7 +78,8 @@ def worst_case_check(setup: Setup, theta_before, theta_after) -> dict:
 
     The same random starts of the uncertainty box for both, ``check_worst_case_steps``
     ascent steps of the RMS position error over the training horizon (every per-sample run
-    through :func:`tuning._objective.simulate_one`).
+    through :func:`tuning._objective.simulate_one`). With a task distribution, start ``i``
+    runs the task of validation scenario ``i`` (held-out tasks).
     """
     from jaxhydro._worst_case import worst_case
 
@@ -93,6 +94,12 @@ def worst_case_check(setup: Setup, theta_before, theta_after) -> dict:
         "steps": config.check_worst_case_steps,
         "horizon_s": config.train_duration_s,
     }
+    task = None
+    if setup.val.task is not None:
+        n = min(config.check_worst_case_starts, setup.val.size)
+        which = np.arange(config.check_worst_case_starts) % n
+        task = setup.val.take(which).task
+        out["tasks"] = "held-out validation tasks"
     for label, theta in (("before", theta_before), ("after", theta_after)):
         res = worst_case(
             setup.param.gains(theta),
@@ -105,6 +112,7 @@ def worst_case_check(setup: Setup, theta_before, theta_after) -> dict:
             steps=config.check_worst_case_steps,
             simulate_fn=simulate_one,
             dtype=setup.dtype,
+            task=task,
         )
         out[label] = {
             "worst_rms_position_error_m": res.worst,

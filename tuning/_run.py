@@ -506,6 +506,7 @@ def adversarial_search(setup: Setup, theta, round_index: int):
         simulate_fn=simulate_one,
         dtype=setup.dtype,
         initial=(box_from_scenarios(starts, setup.uncertainty, setup.nominal), starts.noise_key),
+        task=starts.task,  # each start searched under its pool plant's task
     )
     keep = result.scenarios.take(slice(0, config.adversarial_keep))
     keep = cast_floats(keep, setup.dtype)
@@ -746,18 +747,19 @@ def run_adam(
 
 
 def _extra_arrays(extra):
-    """The adversarial buffer as plain arrays (PRNG keys as their key data) for checkpoints."""
+    """The adversarial buffer as plain arrays (PRNG keys as their key data; the tasks, if
+    any) for checkpoints."""
     if extra is None:
         return None
-    return (extra.plant, extra.initial_pressures, jax.random.key_data(extra.noise_key))
+    return (extra.plant, extra.initial_pressures, jax.random.key_data(extra.noise_key), extra.task)
 
 
 def _extra_from_arrays(arrays, nominal):
     if arrays is None:
         return None
-    plant, p0, key_data = arrays
+    plant, p0, key_data, task = arrays
     keys = jax.random.wrap_key_data(jnp.asarray(key_data))
-    return jh.Scenarios(plant, tuple(p0), keys, nominal)
+    return jh.Scenarios(plant, tuple(p0), keys, nominal, task)
 
 
 def _save(out_dir, config, step, history, before, arrays, on_checkpoint, extra=None):
