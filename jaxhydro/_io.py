@@ -9,6 +9,10 @@ everyone, as outputs meant to be shared; ``tempfile.mkstemp`` alone gives 0600).
 directory that holds another run's outputs unless told to overwrite, and writes the whole
 set into a staging directory first, moved into place only when complete, so a killed run
 never leaves new files beside old ones.
+
+Input: :func:`read_json` and :func:`read_toml` parse a file with one ``ValueError`` per way
+it can be wrong, starting with the path; :func:`config_number` and :func:`pick_table` are the
+checks every TOML loader of the package shares.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import math
 import os
 import shutil
 import tempfile
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -98,20 +103,59 @@ def atomic_savefig(fig, path: str | Path, dpi: int = 120) -> Path:
     return Path(path)
 
 
-def read_json(path: str | Path, what: str = "file") -> Any:
-    """Parse a JSON file; ``ValueError`` starting with the path for a missing, unreadable or
-    malformed file."""
+def _read_parsed(path: str | Path, what: str, parse, decode_error, kind: str) -> Any:
     path = Path(path)
     try:
-        return json.loads(path.read_text())
+        return parse(path.read_text())
     except FileNotFoundError:
         raise ValueError(f"{path}: {what} not found") from None
     except IsADirectoryError:
         raise ValueError(f"{path}: is a directory, expected a {what}") from None
     except (OSError, UnicodeDecodeError) as err:
         raise ValueError(f"{path}: cannot read {what}: {err}") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON: {err}") from None
+    except decode_error as err:
+        raise ValueError(f"{path}: not valid {kind}: {err}") from None
+
+
+def read_json(path: str | Path, what: str = "file") -> Any:
+    """Parse a JSON file; ``ValueError`` starting with the path for a missing, unreadable or
+    malformed file."""
+    return _read_parsed(path, what, json.loads, json.JSONDecodeError, "JSON")
+
+
+def read_toml(path: str | Path, what: str = "file") -> dict:
+    """Parse a TOML file; ``ValueError`` starting with the path for a missing, unreadable or
+    malformed file."""
+    return _read_parsed(path, what, tomllib.loads, tomllib.TOMLDecodeError, "TOML")
+
+
+def parse_toml(text: str, where: str) -> dict:
+    """Parse TOML text; ``ValueError`` naming ``where`` when it is malformed."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{where}: not valid TOML: {err}") from None
+
+
+def config_number(v: Any, where: str) -> float:
+    """A TOML value that must be a number (not a bool), as a finite-range float."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"{where}: must be a number, got {v!r}")
+    try:
+        return float(v)
+    except OverflowError:  # an integer beyond the float range
+        raise ValueError(f"{where}: must be finite, got {v!r}") from None
+
+
+def pick_table(tables: dict, name: str | None, where: str, what: str) -> tuple[str, Any]:
+    """``(name, tables[name])``; ``name=None`` picks the only table (error if several)."""
+    if name is None:
+        if len(tables) != 1:
+            raise ValueError(f"{where}: holds {', '.join(tables)}; pick one with name=")
+        name = next(iter(tables))
+    if name not in tables:
+        raise ValueError(f"{where}: no {what} {name!r}; it holds {', '.join(tables)}")
+    return name, tables[name]
 
 
 class OutputDir:

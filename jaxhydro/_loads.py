@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import abc
 import math
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._io import config_number, parse_toml, pick_table
 from ._references import _all_concrete, _float_array, read_samples_csv
 
 
@@ -216,22 +216,13 @@ def _soil_table(entry: Any, where: str) -> SoilParams:
         unit = spec.get("unit")
         if unit != SOIL_UNITS[name]:
             raise ValueError(f"{where}.{name}.unit: expected {SOIL_UNITS[name]!r}, got {unit!r}")
-        v = spec["value"]
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ValueError(f"{where}.{name}.value: must be a number, got {v!r}")
-        try:
-            values[name] = float(v)
-        except OverflowError:  # an integer beyond the float range
-            raise ValueError(f"{where}.{name}.value: must be finite, got {v!r}") from None
+        values[name] = config_number(spec["value"], f"{where}.{name}.value")
     check_soil_values(values, where)
     return SoilParams(**values)
 
 
 def _read_soils(text: str, where: str) -> dict[str, Any]:
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{where}: not valid TOML: {err}") from None
+    data = parse_toml(text, where)
     unknown = [k for k in data if k != "soil"]
     if unknown:
         raise ValueError(f"{where}: unknown top-level table(s) {', '.join(unknown)}")
@@ -285,13 +276,8 @@ def load_soil(path_or_name: str | Path, name: str | None = None) -> SoilParams:
     except (OSError, UnicodeDecodeError) as err:
         raise ValueError(f"{path}: cannot read soil file: {err}") from None
     soils = _read_soils(text, str(path))
-    if name is None:
-        if len(soils) != 1:
-            raise ValueError(f"{path}: holds soils {', '.join(soils)}; pick one with name=")
-        name = next(iter(soils))
-    if name not in soils:
-        raise ValueError(f"{path}: no soil {name!r}; it holds {', '.join(soils)}")
-    return _soil_table(soils[name], f"{path}: soil.{name}")
+    name, table = pick_table(soils, name, str(path), "soil")
+    return _soil_table(table, f"{path}: soil.{name}")
 
 
 class SoilContactLoad(AbstractLoad):

@@ -20,6 +20,8 @@ import jax
 import numpy as np
 from jaxtyping import ArrayLike
 
+from ._io import read_toml
+
 AXES = ("boom", "stick", "bucket")
 
 
@@ -221,18 +223,7 @@ def plant_from_dict(values: dict[str, Any], where: str = "plant parameters") -> 
 
 def read_axis_file(path: str | Path) -> tuple[PlantParams, dict[str, dict[str, str]]]:
     """Load an axis TOML file: returns the parameters and each field's unit/tag/source."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: axis file not found") from None
-    except IsADirectoryError:
-        raise ValueError(f"{path}: is a directory, expected an axis TOML file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: cannot read axis file: {err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not valid TOML: {err}") from None
-    return _from_toml(data, str(path))
+    return _from_toml(read_toml(path, "axis file"), str(path))
 
 
 def _from_toml(data: dict, where: str) -> tuple[PlantParams, dict[str, dict[str, str]]]:

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import functools
 import math
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -45,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
+from ._io import parse_toml, pick_table
 from ._loads import AbstractLoad, NoLoad, SoilContactLoad, SoilParams, load_soil, soil_names
 from ._params import AXES, PlantParams, load_axis
 from ._references import (
@@ -461,10 +461,7 @@ def task_distribution_from_dict(table: dict[str, Any], where: str = "task") -> T
 
 
 def _read_tables(text: str, where: str) -> dict[str, Any]:
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{where}: not valid TOML: {err}") from None
+    data = parse_toml(text, where)
     if not data:
         raise ValueError(f"{where}: no task distribution table")
     for name, table in data.items():
@@ -476,13 +473,8 @@ def _read_tables(text: str, where: str) -> dict[str, Any]:
 
 
 def _pick(data: dict[str, Any], name: str | None, where: str) -> TaskDistribution:
-    if name is None:
-        if len(data) != 1:
-            raise ValueError(f"{where}: holds {', '.join(data)}; pick one with name=")
-        name = next(iter(data))
-    if name not in data:
-        raise ValueError(f"{where}: no distribution {name!r}; it holds {', '.join(data)}")
-    return task_distribution_from_dict(data[name], f"{where}: {name}")
+    name, table = pick_table(data, name, where, "distribution")
+    return task_distribution_from_dict(table, f"{where}: {name}")
 
 
 def load_task_distribution(path_or_name: str | Path, name: str | None = None) -> TaskDistribution:

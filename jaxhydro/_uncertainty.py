@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from ._io import config_number, read_toml
 from ._params import (
     AXES,
     PLANT_FIELDS,
@@ -242,13 +243,7 @@ def uncertainty_from_dict(table: dict[str, Any], where: str = "uncertainty") -> 
         kwargs = dict(entry)
         for k in ("lo", "hi", "mean", "std"):
             if k in kwargs:
-                v = kwargs[k]
-                if isinstance(v, bool) or not isinstance(v, (int, float)):
-                    raise ValueError(f"{where}.{name}.{k}: must be a number, got {v!r}")
-                try:
-                    kwargs[k] = float(v)
-                except OverflowError:  # an integer beyond the float range
-                    raise ValueError(f"{where}.{name}.{k}: must be finite, got {v!r}") from None
+                kwargs[k] = config_number(kwargs[k], f"{where}.{name}.{k}")
         for k in ("distribution", "mode", "bounds", "note"):
             if k in kwargs and not isinstance(kwargs[k], str):
                 raise ValueError(f"{where}.{name}.{k}: must be a string, got {kwargs[k]!r}")
@@ -277,18 +272,7 @@ def load_uncertainty(path: str | Path) -> UncertaintyModel:
     """
     if isinstance(path, str) and path in AXES:
         return default_uncertainty(path)
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such uncertainty file") from None
-    except IsADirectoryError:
-        raise ValueError(f"{path}: is a directory, expected an uncertainty TOML file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: cannot read uncertainty file: {err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not valid TOML: {err}") from None
-    return _from_toml(data, str(path))
+    return _from_toml(read_toml(path, "uncertainty file"), str(path))
 
 
 def _from_toml(data: dict, where: str) -> UncertaintyModel:

@@ -572,7 +572,7 @@ def test_cli_error_paths_exit_2_with_one_line(tmp_path):
     )
     assert proc.returncode == 2
     last = proc.stderr.strip().splitlines()[-1]
-    assert "missing.toml: no such config file" in last
+    assert "missing.toml: config file not found" in last
 
 
 def test_tuning_over_sampled_digging_tasks_holds_out_tasks():

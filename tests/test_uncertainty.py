@@ -196,7 +196,7 @@ def test_toml_errors_name_the_field(tmp_path, text, field):
 
 
 def test_api_errors():
-    with pytest.raises(ValueError, match="no such uncertainty file"):
+    with pytest.raises(ValueError, match="uncertainty file not found"):
         jh.load_uncertainty("/nonexistent/u.toml")
     with pytest.raises(ValueError, match="given twice"):
         jh.UncertaintyModel((jh.Uncertain("mass", lo=0.5, hi=2), jh.Uncertain("mass")))

@@ -21,11 +21,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 from typing import Any
 
 import jaxhydro as jh
+from jaxhydro._io import read_toml
 
 from ._gains import DEFAULT_TRAINABLE, GainParametrisation
 
@@ -482,12 +482,7 @@ def config_from_dict(table: dict[str, Any], base: TuningConfig | None = None) ->
 def load_config(path: str | Path, base: TuningConfig | None = None) -> TuningConfig:
     """Read a TOML config file (module docstring)."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such config file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not valid TOML: {err}") from None
+    data = read_toml(path, "config file")
     if "tuning" not in data and "uncertainty" in data:
         # A plain uncertainty file (jaxhydro.load_uncertainty's format): the tuning box.
         jh.load_uncertainty(path)  # ValueError naming the file, quantity and field
