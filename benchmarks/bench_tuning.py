@@ -15,7 +15,8 @@ design). Each run is a subprocess (fresh JAX, the CLI's XLA options), sequential
 
 Output: ``DIR/tuning.md`` (default ``runs/bench/tuning/``) plus each run's folder under
 ``DIR``; ``--out FILE`` writes the table there too (``benchmarks/results/tuning.md`` for the
-README); ``--table-only`` rebuilds the table from the run folders already in ``DIR``.
+README); ``--table-only`` rebuilds the table from the run folders already in ``DIR`` (their
+exit codes and wall times from each folder's ``row.json``), e.g. after runs of further seeds.
 ``--quick``: one axis, one seed, a tiny configuration (seconds, for CI smoke tests;
 its numbers mean nothing).
 """
@@ -76,6 +77,8 @@ def run_one(axis: str, seed: int, folder: Path, config: Path | None, cmaes: bool
     rc, wall, err = _run([*base, "--out", str(folder / "adam"), "--overwrite"], timeout)
     row.update(adam_exit=rc, adam_wall_s=wall, adam_error=err)
     if rc not in (0, 3):
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "row.json").write_text(json.dumps(row, indent=2) + "\n")
         return row
     if cmaes:
         cma = [*base, "--method", "cmaes", "--out", str(folder / "cmaes"), "--overwrite"]
@@ -94,11 +97,17 @@ def run_one(axis: str, seed: int, folder: Path, config: Path | None, cmaes: bool
                 ],
                 timeout,
             )
+    # What only the run knows (exit codes, wall times), for --table-only later.
+    (folder / "row.json").write_text(json.dumps(row, indent=2) + "\n")
     return collect(row, folder)
 
 
 def collect(row: dict, folder: Path) -> dict:
-    """Read one axis/seed folder's outputs (Adam, and CMA-ES and the comparison if present)."""
+    """Read one axis/seed folder's outputs (Adam, and CMA-ES and the comparison if present;
+    ``row.json``: the exit codes and wall times of the run that wrote them)."""
+    if (folder / "row.json").exists():
+        saved = json.loads((folder / "row.json").read_text())
+        row = {**saved, **row}
     if not (folder / "adam" / "validation.json").exists():
         return row
     val = json.loads((folder / "adam" / "validation.json").read_text())

@@ -20,3 +20,13 @@ def test_bench_tuning_quick_writes_its_table(tmp_path):
     assert row["adam_exit"] in (0, 3) and row["cmaes_exit"] in (0, 3)
     assert row["trajectories"] > 0 and row["cmaes_trajectories"] > 0
     assert (tmp_path / "runs" / "bucket-0" / "comparison.png").exists()
+    # --table-only rebuilds the same table from the run folders (wall times from row.json).
+    again = tmp_path / "again.md"
+    table_args = ["--table-only", "--axes", "bucket", "--seeds", "0"]
+    assert (
+        bench_tuning.main([*table_args, "--dir", str(tmp_path / "runs"), "--out", str(again)]) == 0
+    )
+    (rebuilt,) = [r for r in again.read_text().splitlines() if r.startswith("| bucket |")]
+    assert rebuilt == rows[0]
+    wall_adam, wall_cmaes = (c.strip() for c in rebuilt.split("|")[-4:-2])
+    assert float(wall_adam) > 0 and float(wall_cmaes) > 0

@@ -248,6 +248,9 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path, capsys):
         for metric in ("rms_position_error_m", "rms_force_error_N", "saturation_fraction"):
             assert set(summary[metric]) >= {"mean", "p50", "p95", "p99", "max", "cvar90"}
     assert validation["before"] != validation["after"]
+    wall = validation["wall_s"]
+    assert set(wall) == {"optimiser", "validation", "worst_case_check", "report_checks"}
+    assert all(v >= 0 for v in wall.values()) and wall["report_checks"] >= wall["worst_case_check"]
     history = json.loads((full / "history.json").read_text())
     assert [r["step"] for r in history["validation"]] == [0, 2, 4]
     assert "update step traced 1 time(s)" in (full / "report.md").read_text()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import platform
+import time
 from pathlib import Path
 
 import jax
@@ -356,6 +357,7 @@ def write_outputs(
 
 def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, command: str):
     config = setup.config
+    t_outputs = time.perf_counter()
     theta0 = setup.param.init(setup.dtype)
     gains_before = setup.param.gains_dict(theta0)
     gains_after = setup.param.gains_dict(run.theta)
@@ -378,7 +380,9 @@ def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, 
         }
         for name, box in boxes.items()
     }
+    t_worst = time.perf_counter()
     worst = worst_case_check(setup, theta0, run.theta)
+    t_worst = time.perf_counter() - t_worst
     judged = verdict(run.before, run.after, limits, worst)
     cycles = limit_cycle_plants(setup, run.after_result, run.after)
     validation = {
@@ -399,6 +403,15 @@ def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, 
         "limits": limits,
         "sliding_condition": sliding,
         "limit_cycle_plants": cycles,
+        # Where the time went [s]: the optimiser (training, monitor, adversarial searches),
+        # the validation sweeps, the worst-case check, and the report's checks in all
+        # (trajectories, eq. 19, the worst-case check; the plots after it are not counted).
+        "wall_s": {
+            "optimiser": run.wall_s - run.history.get("validation_wall_s", 0.0),
+            "validation": run.history.get("validation_wall_s", 0.0),
+            "worst_case_check": t_worst,
+            "report_checks": time.perf_counter() - t_outputs,
+        },
     }
     atomic_write_json(out_dir / "validation.json", validation)
     atomic_write_json(out_dir / "history.json", run.history)
