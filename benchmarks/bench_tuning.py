@@ -13,10 +13,12 @@ pool-check rejections; trajectories Adam needed to reach CMA-ES's final validati
 the ratio to CMA-ES's; CVaR90 of CMA-ES; wall times; and the verdict (exit code 3 = worse than
 design). Each run is a subprocess (fresh JAX, the CLI's XLA options), sequential.
 
-Output: ``DIR/tuning.md`` (default ``runs/bench/tuning/``) plus each run's folder under
-``DIR``; ``--out FILE`` writes the table there too (``benchmarks/results/tuning.md`` for the
-README); ``--table-only`` rebuilds the table from the run folders already in ``DIR`` (their
-exit codes and wall times from each folder's ``row.json``), e.g. after runs of further seeds.
+Output: ``DIR/tuning.md`` and ``DIR/tuning.png`` (the learning curves of both methods
+against trajectories and wall time, one row per axis; default ``runs/bench/tuning/``) plus
+each run's folder under ``DIR``; ``--out FILE`` writes the table (and the figure, as ``FILE``
+with ``.png``) there too (``benchmarks/results/tuning.md`` for the README); ``--table-only``
+rebuilds the table from the run folders already in ``DIR`` (their exit codes and wall times
+from each folder's ``row.json``), e.g. after runs of further seeds.
 ``--quick``: one axis, one seed, a tiny configuration (seconds, for CI smoke tests;
 its numbers mean nothing).
 """
@@ -224,6 +226,45 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def figure(rows: list[dict], run_dir: Path, path: Path) -> Path | None:
+    """Validation CVaR90 (learning curve) against simulated trajectories and against the
+    optimiser's wall time, Adam and CMA-ES, one row of panels per axis (every seed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxhydro._io import atomic_savefig
+
+    axes_names = list(dict.fromkeys(r["axis"] for r in rows))
+    if not axes_names:
+        return None
+    fig, panels = plt.subplots(len(axes_names), 2, figsize=(11, 3.2 * len(axes_names)))
+    panels = [panels] if len(axes_names) == 1 else panels
+    for row_panels, axis in zip(panels, axes_names, strict=True):
+        for r in (r for r in rows if r["axis"] == axis):
+            for method, style in (("adam", "o-"), ("cmaes", "s--")):
+                hist_path = run_dir / f"{axis}-{r['seed']}" / method / "history.json"
+                if not hist_path.exists():
+                    continue
+                curve = json.loads(hist_path.read_text())["validation"]
+                cvar = [c["rms_position_cvar90_m"] * 1e3 for c in curve]
+                label = f"{'Adam' if method == 'adam' else 'CMA-ES'} seed {r['seed']}"
+                row_panels[0].semilogy([c["trajectories"] for c in curve], cvar, style, label=label)
+                row_panels[1].semilogy([c.get("wall_s", 0.0) for c in curve], cvar, style)
+        row_panels[0].set_ylabel(f"{axis}: CVaR90 [mm]")
+        row_panels[0].legend(fontsize=7)
+        for ax in row_panels:
+            ax.grid(True, which="both", alpha=0.3)
+    panels[-1][0].set_xlabel("simulated trajectories (all counted)")
+    panels[-1][1].set_xlabel("optimiser wall time [s] (validations excluded)")
+    fig.suptitle("Validation CVaR90 of the RMS position error (learning-curve plants)")
+    fig.tight_layout()
+    atomic_savefig(fig, path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.bench_tuning", description=__doc__)
     p.add_argument("--axes", default="boom,stick,bucket")
@@ -274,9 +315,11 @@ def main(argv=None) -> int:
     text = table(rows, seeds, command.strip(), load)
     (args.dir / "tuning.md").write_text(text)
     (args.dir / "tuning.json").write_text(json.dumps(rows, indent=2) + "\n")
+    figure(rows, args.dir, args.dir / "tuning.png")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
+        figure(rows, args.dir, args.out.with_suffix(".png"))
     print(text)
     failed = [r for r in rows if r.get("adam_exit") not in (0, 3)]
     return 1 if failed else 0

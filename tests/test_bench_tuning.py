@@ -20,6 +20,7 @@ def test_bench_tuning_quick_writes_its_table(tmp_path):
     assert row["adam_exit"] in (0, 3) and row["cmaes_exit"] in (0, 3)
     assert row["trajectories"] > 0 and row["cmaes_trajectories"] > 0
     assert (tmp_path / "runs" / "bucket-0" / "comparison.png").exists()
+    assert out.with_suffix(".png").stat().st_size > 0
     # --table-only rebuilds the same table from the run folders (wall times from row.json).
     again = tmp_path / "again.md"
     table_args = ["--table-only", "--axes", "bucket", "--seeds", "0"]
