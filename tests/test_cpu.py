@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -82,3 +83,47 @@ def test_rejects_bad_arguments():
         jh.configure_cpu(devices=0)
     with pytest.raises(ValueError, match="small_while_loop_bytes"):
         jh.configure_cpu(small_while_loop_bytes=-1)
+
+
+CLI_MODULES = (
+    "tuning.optimize",
+    "tuning.compare",
+    "experiments.worst_case",
+    "experiments.identify",
+    "experiments.identify_chain",
+    "experiments.digging",
+    "experiments.robustness",
+    "experiments.paper_simulation",
+    "benchmarks.bench_tuning",
+    "benchmarks.bench_sweep",
+    "benchmarks.bench_simulate",
+    "benchmarks.bench_throughput",
+    "benchmarks.bench_gradient",
+    "benchmarks.bench_gpu",
+)
+
+
+def test_importing_a_cli_does_not_start_jax():
+    """Every CLI sets its XLA CPU options (whole scans as one kernel, one host device per core)
+    in main(), which works only while JAX's backend has not started: importing the module (as
+    ``python -m`` does before main runs) must not start it. TuningConfig() at import time once
+    did, and the tuner ran at JAX's defaults on one device, about 3x slower per step."""
+    code = (
+        "import importlib, sys\n"
+        "from jax._src import xla_bridge as xb\n"
+        "started = []\n"
+        "for m in sys.argv[1:]:\n"
+        "    importlib.import_module(m)\n"
+        "    if xb._backends:\n"
+        "        started.append(m)\n"
+        "print(','.join(started))\n"
+    )
+    for module in CLI_MODULES:  # one process per module: each import on a fresh JAX
+        proc = subprocess.run(
+            [sys.executable, "-c", code, module],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=Path(__file__).resolve().parents[1],
+        )
+        assert proc.stdout.strip() == "", f"importing {module} started JAX's backend"

@@ -37,6 +37,7 @@ reasons; the outputs are written all the same); argparse errors exit with 2 as w
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shlex
 import sys
 import time
@@ -60,11 +61,13 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
         return f"{text} (default: {default})"
 
 
-_DEFAULT = TuningConfig()
+# The defaults from the dataclass fields, not from an instance: TuningConfig() validates
+# itself, which starts JAX's backend, and the XLA CPU options of main() must come first.
 _CONFIG_DEFAULTS = {
-    name: getattr(_DEFAULT, name)
-    for name in ("axis", "steps", "batch", "samples_val", "samples_train", "seed")
-    + ("method", "dtype", "task")
+    f.name: f.default
+    for f in dataclasses.fields(TuningConfig)
+    if f.name
+    in ("axis", "steps", "batch", "samples_val", "samples_train", "seed", "method", "dtype", "task")
 }
 
 
