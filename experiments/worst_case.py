@@ -77,13 +77,9 @@ def main(argv=None) -> int:
     nominal = jh.load_axis(args.axis)
     uncertainty = jh.default_uncertainty(args.axis)
     try:
-        if args.task in ("paper", "point_to_point", "digging"):
-            axis = args.axis if args.task == "digging" else None
-            tasks = (
-                None if args.task == "paper" else jh.default_task_distribution(args.task, axis=axis)
-            )
-        else:
-            tasks = jh.load_task_distribution(args.task)
+        tasks = None
+        if args.task != "paper":
+            tasks = jh.load_task_distribution(args.task, axis=args.axis)
     except (OSError, ValueError) as err:
         print(f"error: --task: {err}", file=sys.stderr)
         return 2

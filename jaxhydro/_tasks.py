@@ -477,8 +477,11 @@ def _pick(data: dict[str, Any], name: str | None, where: str) -> TaskDistributio
     return task_distribution_from_dict(table, f"{where}: {name}")
 
 
-def load_task_distribution(path_or_name: str | Path, name: str | None = None) -> TaskDistribution:
-    """Load a task distribution from TOML, or a shipped default by kind name.
+def load_task_distribution(
+    path_or_name: str | Path, name: str | None = None, *, axis: str | None = None
+) -> TaskDistribution:
+    """Load a task distribution from TOML, or a shipped default by kind name (``axis``: the
+    digging cycle's axis of the shipped ``"digging"`` default; ignored otherwise).
 
     A file holds one or more top-level tables, each a distribution (``kind`` defaults to the
     table's name when that is a kind); ``name`` picks one when there are several::
@@ -496,7 +499,8 @@ def load_task_distribution(path_or_name: str | Path, name: str | None = None) ->
     names the file, table and field of anything invalid.
     """
     if isinstance(path_or_name, str) and path_or_name in KINDS and name is None:
-        return default_task_distribution(path_or_name)
+        axis = axis if path_or_name == "digging" else None
+        return default_task_distribution(path_or_name, axis=axis)
     path = Path(path_or_name)
     try:
         text = path.read_text()

@@ -366,16 +366,12 @@ class TuningConfig:
         """The task distribution of the scenarios, or ``None`` for the paper's task."""
         if self.task == "paper":
             return None
-        if self.task in ("point_to_point", "digging"):
-            axis = self.axis if self.axis in jh.AXES else "bucket"
-            return jh.default_task_distribution(
-                self.task, axis=axis if self.task == "digging" else None
-            )
-        if not Path(self.task).is_file():
+        if self.task not in ("point_to_point", "digging") and not Path(self.task).is_file():
             raise ValueError(
                 f"unknown task {self.task!r}; choose paper, point_to_point, digging or a file"
             )
-        return jh.load_task_distribution(self.task)
+        axis = self.axis if self.axis in jh.AXES else "bucket"
+        return jh.load_task_distribution(self.task, axis=axis)
 
     def train_options(self) -> jh.SimulationOptions:
         # Substeps in a loop: the gradient program is ~10x faster to compile than with the
