@@ -75,7 +75,8 @@ def run_one(axis: str, seed: int, folder: Path, config: Path | None, cmaes: bool
     """Adam (default) and optionally CMA-ES for one axis and seed; returns a result row."""
     extra = ["--config", str(config)] if config is not None else []
     base = ["tuning.optimize", "--axis", axis, "--seed", str(seed), "--no-progress", *extra]
-    row: dict = {"axis": axis, "seed": seed}
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    row: dict = {"axis": axis, "seed": seed, "load_at_start": load}
     rc, wall, err = _run([*base, "--out", str(folder / "adam"), "--overwrite"], timeout)
     row.update(adam_exit=rc, adam_wall_s=wall, adam_error=err)
     if rc not in (0, 3):
@@ -170,12 +171,87 @@ def _stat(rows, key, fmt="{:.3g}"):
     return f"{fmt.format(med)} ({fmt.format(min(vals))}-{fmt.format(max(vals))})"
 
 
+# The targets of a default run (every axis, every seed): (label, test of a row, the value
+# shown for a run that misses). A run without the value (e.g. no CMA-ES) counts as missed.
+TARGETS = (
+    (
+        "held-out CVaR90 >= 3.5x lower than the design gains'",
+        lambda r: r["cvar_ratio"] >= 3.5,
+        lambda r: f"{r['cvar_ratio']:.2f}x",
+    ),
+    (
+        "held-out max not worse than the design gains'",
+        lambda r: r["max_after_mm"] <= r["max_before_mm"],
+        lambda r: f"{r['max_before_mm']:.3g} -> {r['max_after_mm']:.3g} mm",
+    ),
+    (
+        "worst-case-search error not worse than the design gains'",
+        lambda r: r["worst_after_mm"] <= r["worst_before_mm"],
+        lambda r: f"{r['worst_before_mm']:.3g} -> {r['worst_after_mm']:.3g} mm",
+    ),
+    (
+        "no held-out plant in a limit cycle (max > 5x CVaR90)",
+        lambda r: not r["limit_cycle"],
+        lambda r: f"max {r['max_after_mm']:.3g} mm",
+    ),
+    (
+        "pool-check rejections and undone steps <= 10 %",
+        lambda r: (
+            r["undone_steps"] + r["monitor_rejected"] <= 0.1 * (r["steps"] + r["monitor_checks"])
+        ),
+        lambda r: (
+            f"{r['undone_steps'] + r['monitor_rejected']} of {r['steps'] + r['monitor_checks']}"
+        ),
+    ),
+    (
+        "Adam reaches CMA-ES's final validation loss with >= 5x fewer trajectories",
+        lambda r: r["trajectory_ratio"] is not None and r["trajectory_ratio"] >= 5,
+        lambda r: f"{r['trajectory_ratio']:.1f}x" if r.get("trajectory_ratio") else "never",
+    ),
+    (
+        "Adam ends with CVaR90 <= CMA-ES's",
+        lambda r: r["cvar_after_mm"] <= r["cmaes_cvar_mm"],
+        lambda r: f"{r['cvar_after_mm']:.3g} vs {r['cmaes_cvar_mm']:.3g} mm",
+    ),
+    (
+        "default run (Adam, the whole command) < 5 min wall",
+        lambda r: r["adam_wall_s"] < 300,
+        lambda r: f"{r['adam_wall_s']:.0f} s",
+    ),
+)
+
+
+def targets(rows: list[dict]) -> list[str]:
+    """One line per target: how many runs meet it, and the value of each run that misses."""
+    lines = []
+    for label, ok, value in TARGETS:
+        missed = []
+        for r in rows:
+            try:
+                met = bool(ok(r))
+            except (KeyError, TypeError):
+                met, shown = False, "not measured"
+            else:
+                shown = "" if met else value(r)
+            if not met:
+                missed.append(f"{r['axis']} seed {r['seed']} ({shown})")
+        lines.append(
+            f"- {label}: {len(rows) - len(missed)} of {len(rows)} runs"
+            + (f"; missed by {', '.join(missed)}" if missed else "")
+        )
+    return lines
+
+
 def table(rows: list[dict], seeds: list[int], command: str, load: str) -> str:
+    loads = [r["load_at_start"] for r in rows if r.get("load_at_start")]
+    if loads:
+        load = f"{load} (at each run's start: {'; '.join(dict.fromkeys(loads))})"
     lines = [
         "# Tuning benchmark: default tuning per axis and seed",
         "",
         f"Command: `{command}`. Seeds {', '.join(map(str, seeds))}; median (min-max) across "
-        f"seeds. Machine: {os.cpu_count()} CPU cores, load average at the start {load}. "
+        f"seeds. Machine: {os.cpu_count()} CPU cores, load average when this table was "
+        f"built {load}. "
         "Validation: 4096 held-out plants, 20 s task. Trajectories: every simulated "
         "training-horizon run (minibatches or candidates, monitor, adversarial).",
         "",
@@ -206,6 +282,7 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str) -> str:
             f"{_stat(rs, 'cmaes_wall_s', '{:.0f}')} | "
             f"{sum(1 for r in rs if r.get('improved') is False)} of {len(rs)} |"
         )
+    lines += ["", "Targets (each run, i.e. every axis and seed):", "", *targets(rows)]
     lines += ["", "Per run:", ""]
     for r in rows:
         reached = r.get("adam_to_reach")

@@ -31,3 +31,52 @@ def test_bench_tuning_quick_writes_its_table(tmp_path):
     assert rebuilt == rows[0]
     wall_adam, wall_cmaes = (c.strip() for c in rebuilt.split("|")[-4:-2])
     assert float(wall_adam) > 0 and float(wall_cmaes) > 0
+
+
+def _row(axis, seed, **changes):
+    row = {
+        "axis": axis,
+        "seed": seed,
+        "cvar_before_mm": 6.0,
+        "cvar_after_mm": 0.3,
+        "cvar_ratio": 20.0,
+        "max_before_mm": 13.0,
+        "max_after_mm": 0.5,
+        "worst_before_mm": 3.0,
+        "worst_after_mm": 0.4,
+        "limit_cycle": False,
+        "undone_steps": 0,
+        "monitor_rejected": 1,
+        "steps": 120,
+        "monitor_checks": 12,
+        "trajectory_ratio": 6.0,
+        "cmaes_cvar_mm": 0.5,
+        "adam_wall_s": 290.0,
+    }
+    return {**row, **changes}
+
+
+def test_targets_name_each_run_that_misses_and_count_an_unmeasured_value_as_missed():
+    rows = [
+        _row("bucket", 0),
+        _row("boom", 0, trajectory_ratio=4.0, adam_wall_s=339.0),
+        _row("stick", 1, trajectory_ratio=None, undone_steps=14),
+    ]
+    del rows[0]["worst_after_mm"]
+    lines = dict(line[2:].split(": ", 1) for line in bench_tuning.targets(rows))
+    assert lines["held-out CVaR90 >= 3.5x lower than the design gains'"] == "3 of 3 runs"
+    assert lines["worst-case-search error not worse than the design gains'"] == (
+        "2 of 3 runs; missed by bucket seed 0 (not measured)"
+    )
+    assert lines["Adam reaches CMA-ES's final validation loss with >= 5x fewer trajectories"] == (
+        "1 of 3 runs; missed by boom seed 0 (4.0x), stick seed 1 (never)"
+    )
+    # 14 undone + 1 rejected of 132 checks is over 10 %; 1 of 132 is not.
+    assert lines["pool-check rejections and undone steps <= 10 %"] == (
+        "2 of 3 runs; missed by stick seed 1 (15 of 132)"
+    )
+    assert lines["default run (Adam, the whole command) < 5 min wall"] == (
+        "2 of 3 runs; missed by boom seed 0 (339 s)"
+    )
+    text = bench_tuning.table(rows, [0, 1], "cmd", "0.5, 0.5, 0.5")
+    assert "Targets (each run" in text and "missed by boom seed 0 (4.0x)" in text
