@@ -119,6 +119,9 @@ def collect(row: dict, folder: Path) -> dict:
     if cma_val.exists():
         row.setdefault("cmaes_exit", 0 if json.loads(cma_val.read_text())["improved"] else 3)
     hist = json.loads((folder / "adam" / "history.json").read_text())
+    curve = hist.get("validation", [])
+    if len(curve) > 1:  # trajectories between learning-curve points (the reach resolution)
+        row["curve_every_trajectories"] = curve[1]["trajectories"] - curve[0]["trajectories"]
     b, a = val["before"]["rms_position_error_m"], val["after"]["rms_position_error_m"]
     checks = hist.get("monitor", [])
     undone = sum(1 for r in hist["train"] if r.get("action") not in (None, "accepted"))
@@ -282,6 +285,18 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str) -> str:
             f"{_stat(rs, 'cmaes_wall_s', '{:.0f}')} | "
             f"{sum(1 for r in rs if r.get('improved') is False)} of {len(rs)} |"
         )
+    every = sorted(
+        {r["curve_every_trajectories"] for r in rows if r.get("curve_every_trajectories")}
+    )
+    total = sorted({r["cmaes_trajectories"] for r in rows if r.get("cmaes_trajectories")})
+    if len(every) == 1 and len(total) == 1:
+        steps = [f"{total[0] / (k * every[0]):.3g}" for k in range(1, 6)]
+        lines += [
+            "",
+            "Trajectories to reach are read off Adam's learning curve, a point every "
+            f"{every[0]} trajectories, so the ratios can only be {', '.join(steps)}, ...: "
+            f"{steps[2]} means reached at the third point, not at the second.",
+        ]
     lines += ["", "Targets (each run, i.e. every axis and seed):", "", *targets(rows)]
     lines += ["", "Per run:", ""]
     for r in rows:

@@ -78,5 +78,8 @@ def test_targets_name_each_run_that_misses_and_count_an_unmeasured_value_as_miss
     assert lines["default run (Adam, the whole command) < 5 min wall"] == (
         "2 of 3 runs; missed by boom seed 0 (339 s)"
     )
+    for r in rows:
+        r.update(curve_every_trajectories=160, cmaes_trajectories=1920)
     text = bench_tuning.table(rows, [0, 1], "cmd", "0.5, 0.5, 0.5")
     assert "Targets (each run" in text and "missed by boom seed 0 (4.0x)" in text
+    assert "a point every 160 trajectories, so the ratios can only be 12, 6, 4, 3, 2.4" in text
