@@ -1,7 +1,7 @@
 """Integrator accuracy against cost: ``python -m benchmarks.bench_integrators``.
 
 Open loop, held (zero-order-hold) valve commands of T = 2 ms, against an independent
-reference (``tests/_reference_model.py``: NumPy equations of model-notes.md with the end
+reference (``tests/_reference_model.py``: NumPy equations of docs/model.md with the end
 stops and the pressure gates, scipy DOP853 at rtol 1e-11 per control period):
 
 - cases (:data:`CASES`): a valve-step series, a drive into each end stop and resting there,

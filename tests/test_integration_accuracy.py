@@ -1,7 +1,7 @@
 """Integration accuracy where the physics is hardest (issue 8): gate, end stops, valve steps.
 
 The reference is independent of jaxhydro's model code: ``_reference_model.rhs_bounded``
-(NumPy, from model-notes.md, with the end stops and the pressure bounds) integrated by scipy
+(NumPy, from docs/model.md, with the end stops and the pressure bounds) integrated by scipy
 DOP853 at rtol 1e-11, one solve per held control period. Plants: each axis at its nominal
 values and at the "stiff" and "soft" corners of the default uncertainty box
 (``benchmarks.bench_integrators.CORNERS``), without and with a 5 ms spool lag.
