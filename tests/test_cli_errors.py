@@ -33,6 +33,12 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
     taken.mkdir()
     _write(taken / "summary.json", "{}")
     mass0 = _write(tmp / "mass0.toml", "[uncertainty.mass]\nlo = 0.0\nhi = 0.0\n")
+    run, calm = tmp / "run", tmp / "calm"  # tuning output folders, with and without cycles
+    for folder, plants in ((run, [{"index": 0}]), (calm, [])):
+        folder.mkdir()
+        _write(folder / "config.json", "{}")
+        _write(folder / "gains.json", json.dumps({"K": 1.0, "L2": 2.0}))
+        _write(folder / "validation.json", json.dumps({"limit_cycle_plants": {"plants": plants}}))
     return [
         (["experiments.robustness", "--config", str(mass0)], "uncertainty.mass.lo"),
         (["experiments.robustness", "--samples", "1000000000000"], "--samples"),
@@ -42,6 +48,10 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
         (["benchmarks.bench_sweep", "--sizes", "10**12"], "--sizes"),
         (["experiments.identify_chain", "--steps", "0"], "--steps"),
         (["experiments.identify_chain", "--out", str(taken)], "--overwrite"),
+        (["experiments.gain_swap", "--run", str(tmp / "none")], "not found"),
+        (["experiments.gain_swap", "--run", str(run), "--set", "X=1"], "--set"),
+        (["experiments.gain_swap", "--run", str(run), "--set", "L2=-1"], "must be > 0"),
+        (["experiments.gain_swap", "--run", str(calm)], "no limit-cycle plants"),
     ]
 
 

@@ -89,6 +89,7 @@ CLI_MODULES = (
     "tuning.optimize",
     "tuning.compare",
     "experiments.worst_case",
+    "experiments.gain_swap",
     "experiments.identify",
     "experiments.identify_chain",
     "experiments.digging",
