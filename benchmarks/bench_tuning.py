@@ -245,16 +245,19 @@ def targets(rows: list[dict]) -> list[str]:
     return lines
 
 
-def table(rows: list[dict], seeds: list[int], command: str, load: str) -> str:
+def table(rows: list[dict], seeds: list[int], command: str, load: str | None) -> str:
+    """The markdown table; ``load``: the load average when the runs started (``None`` for
+    ``--table-only``: then only the loads the runs' ``row.json`` recorded, if any)."""
     loads = [r["load_at_start"] for r in rows if r.get("load_at_start")]
+    parts = [] if load is None else [f"load average when this command started {load}"]
     if loads:
-        load = f"{load} (at each run's start: {'; '.join(dict.fromkeys(loads))})"
+        parts.append(f"load average at each run's start {'; '.join(dict.fromkeys(loads))}")
+    machine = "; ".join([f"{os.cpu_count()} CPU cores", *parts])
     lines = [
         "# Tuning benchmark: default tuning per axis and seed",
         "",
         f"Command: `{command}`. Seeds {', '.join(map(str, seeds))}; median (min-max) across "
-        f"seeds. Machine: {os.cpu_count()} CPU cores, load average when this table was "
-        f"built {load}. "
+        f"seeds. Machine: {machine}. "
         "Validation: 4096 held-out plants, 20 s task. Trajectories: every simulated "
         "training-horizon run (minibatches or candidates, monitor, adversarial).",
         "",
@@ -404,7 +407,7 @@ def main(argv=None) -> int:
     command = "python -m benchmarks.bench_tuning" + (
         " " + " ".join(argv) if argv else (" " + " ".join(sys.argv[1:]) if argv is None else "")
     )
-    text = table(rows, seeds, command.strip(), load)
+    text = table(rows, seeds, command.strip(), None if args.table_only else load)
     (args.dir / "tuning.md").write_text(text)
     (args.dir / "tuning.json").write_text(json.dumps(rows, indent=2) + "\n")
     figure(rows, args.dir, args.dir / "tuning.png")
