@@ -159,17 +159,9 @@ def _parse(argv):
     return args
 
 
-def _default_substeps() -> int:
-    """RK4 substeps per control period of the default options (what every call here runs)."""
-    import dataclasses
-
-    from jaxhydro._options import SimulationOptions
-
-    (field,) = [f for f in dataclasses.fields(SimulationOptions) if f.name == "substeps"]
-    return int(field.default)
-
-
 def main(argv=None) -> int:
+    from jaxhydro._options import SimulationOptions  # the default integrator every call runs
+
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parse(argv)
     if args.worker is not None:
@@ -264,7 +256,7 @@ def main(argv=None) -> int:
         "",
         f"Workload: `jax.jit(simulate)` of the {args.axis} axis, design-rule gains, "
         f"{args.duration:g} s = {steps} control steps, the default integrator (RK4 x "
-        f"{_default_substeps()} substeps), trajectory saved; "
+        f"{SimulationOptions().substeps} substeps), trajectory saved; "
         "`jax.grad` of rms_position_error_m with respect to all 8 gains (no trajectory). "
         "Wall = median after a first (compiling) call; compile = JAX's tracing + lowering + "
         "XLA compile time in that first call (jax.monitoring events).",
