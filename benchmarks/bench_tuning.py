@@ -1,7 +1,7 @@
 """The tuner's claims from one command: ``python -m benchmarks.bench_tuning``.
 
     python -m benchmarks.bench_tuning [--axes boom,stick,bucket] [--seeds 0,1,2,3,4]
-        [--out FILE.md] [--dir DIR] [--no-cmaes] [--quick]
+        [--out FILE.md] [--dir DIR] [--config FILE.toml] [--no-cmaes] [--quick]
 
 Runs the default tuning (``python -m tuning.optimize --axis A --seed S``, every other option
 at its default) for each axis and seed, and the CMA-ES baseline at the same number of
@@ -19,6 +19,8 @@ each run's folder under ``DIR``; ``--out FILE`` writes the table (and the figure
 with ``.png``) there too (``benchmarks/results/tuning.md`` for the README); ``--table-only``
 rebuilds the table from the run folders already in ``DIR`` (their exit codes and wall times
 from each folder's ``row.json``), e.g. after runs of further seeds.
+``--config FILE``: a [tuning] table passed to every run (both methods) as
+``tuning.optimize --config FILE``, to benchmark a candidate default before it becomes one.
 ``--quick``: one axis, one seed, a tiny configuration (seconds, for CI smoke tests;
 its numbers mean nothing).
 """
@@ -366,6 +368,7 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default="0,1,2,3,4")
     p.add_argument("--dir", type=Path, default=Path("runs/bench/tuning"))
     p.add_argument("--out", type=Path, help="also write the table here")
+    p.add_argument("--config", type=Path, help="[tuning] TOML passed to every run")
     p.add_argument("--no-cmaes", action="store_true", help="skip the CMA-ES baseline")
     p.add_argument("--quick", action="store_true", help="tiny smoke configuration")
     p.add_argument("--timeout", type=float, default=3600.0, help="per run [s]")
@@ -383,7 +386,13 @@ def main(argv=None) -> int:
     bad = [a for a in axes if a not in ("boom", "stick", "bucket")]
     if bad or not axes or not seeds:
         p.error(f"--axes: unknown or empty {bad or args.axes!r}")
-    config = None
+    config = args.config
+    if config is not None and not config.is_file():
+        p.error(f"--config: {config}: not found")
+    if config is not None and args.quick:
+        p.error("--config and --quick: choose one (--quick writes its own config)")
+    if config is not None:
+        config = config.resolve()
     args.dir.mkdir(parents=True, exist_ok=True)
     if args.quick:
         axes, seeds = axes[:1], seeds[:1]

@@ -15,6 +15,8 @@ function or module of the paper's equations:
 - observer (eqs. 23-25): :class:`ObserverState`, :func:`observer_vector_field`,
   :func:`observer_error_matrix`, :func:`observer_error_polynomial`,
   :func:`observer_spectral_radius`;
+- linear analysis: :func:`linearised_loop_matrix` (the whole loop at an off-nominal plant),
+  :func:`modal_damping` (its smallest damping ratio);
 - integration of one control period: :func:`integrate_period`, :class:`PeriodArgs`,
   :class:`RK4`, :class:`ETDRK4`, :data:`SOLVERS`, :func:`pressure_stiffness`; the loop's carry
   :class:`LoopState`;
@@ -36,6 +38,8 @@ from ._friction import total_friction as total_friction
 from ._integrate import PeriodArgs as PeriodArgs
 from ._integrate import integrate_period as integrate_period
 from ._integrate import pressure_stiffness as pressure_stiffness
+from ._linear import linearised_loop_matrix as linearised_loop_matrix
+from ._linear import modal_damping as modal_damping
 from ._metrics import MetricsAccumulator as MetricsAccumulator
 from ._observer import ObserverState as ObserverState
 from ._observer import observer_error_matrix as observer_error_matrix

@@ -129,6 +129,10 @@ class TuningConfig:
     # Position-loop damping edge of the barrier at the box's heaviest plant (0: no damping
     # margin); see StabilityBarrier in tuning/_objective.py.
     barrier_edge_damping: float = 0.25
+    # Modal-damping margin of the barrier: the linearised loop's smallest damping ratio at the
+    # box's heavy, fast-valve, soft-oil corner, onset at 0.3 x this, full weight at 0 (0: off);
+    # see StabilityBarrier. tuning/configs/modal_barrier.toml sets 0.1.
+    barrier_modal_scale: float = 0.0
     # Adversarial training: every adversarial_every steps (0: never), a worst-case search
     # (jaxhydro.worst_case) from adversarial_starts random plants of the pool, for
     # adversarial_steps ascent steps, adds its adversarial_keep worst plants to the pool.
@@ -246,6 +250,7 @@ class TuningConfig:
             "max_step",
             "barrier_weight",
             "barrier_edge_damping",
+            "barrier_modal_scale",
             "accept_factor",
             "accept_floor",
         ):

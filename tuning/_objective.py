@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 import jaxhydro as jh
+from jaxhydro import blocks as jhb
 
 from ._gains import GainParametrisation
 
@@ -109,6 +110,21 @@ class StabilityBarrier(eqx.Module):
       >= 1.3x, bulk modulus <= 0.77x, mass >= 1.65x) went into 1.7-3.8 mm limit cycles;
       the design rules give 1.87 (boom 0.72, stick 0.81). ``edge_damping = 0.25`` (0: off).
 
+    - modal damping at the box's heavy, fast-valve, soft-oil corner: ``q_M = 1 - zeta_M /
+      modal_scale``, ``zeta_M`` the smallest damping ratio of the linearised closed loop
+      (:func:`jaxhydro.blocks.linearised_loop_matrix`: position loop, first-order force loop,
+      observer with its friction estimate fed back by eq. 21) at the largest mass and valve
+      gain and the smallest bulk modulus and viscous friction of the uncertainty set. It sees
+      what ``q_D`` does not: the friction estimate reading a heavier mass's missing
+      acceleration as friction, which a fast observer (large L2) feeds back. Measured on the
+      bucket, 5 seeds x (Adam, CMA-ES), 4096 held-out plants each: the two runs with limit
+      cycles (1.7-3.8 mm on 2-5 plants at valve >= 1.25x, bulk <= 0.83x, mass >= 1.58x)
+      have zeta_M = -0.030 and 0.002, the one at 0.009 cycles at 2 mm on one of those
+      plants, the seven at 0.020-0.26 are clean; the design rules give 0.47 (boom 0.26,
+      stick 0.28), the tuned boom and stick runs 0.078-0.52; the weakest linear mode is at
+      10-11 Hz (tuning/README.md, "Modal damping"). ``modal_scale = 0.1`` puts the onset at
+      zeta_M = 0.03 and the full weight at the linear stability edge (0: off).
+
     The Routh bound of the over-cancelled damping is not used: CMA-ES's best bucket gains
     exceed it 2x and are stable on every validation plant (the bound is linear and assumes
     the largest C_gain with the stiffest chamber at once).
@@ -127,6 +143,26 @@ class StabilityBarrier(eqx.Module):
     edge_observer: float = eqx.field(static=True, default=1.5)
     mass_max: float = eqx.field(static=True, default=0.0)  # 0: the nominal mass
     edge_damping: float = eqx.field(static=True, default=0.25)
+    modal_scale: float = eqx.field(static=True, default=0.0)  # 0: no modal-damping margin
+    hydraulic_stiffness: float = eqx.field(static=True, default=0.0)  # nominal, mid-stroke
+    valve_max: float = eqx.field(static=True, default=1.0)  # corner ratios to nominal
+    bulk_min: float = eqx.field(static=True, default=1.0)
+    viscous_min: float = eqx.field(static=True, default=1.0)
+
+    def modal_damping(self, gains):
+        """zeta_M: smallest damping ratio of the linearised loop at the barrier's corner."""
+        m_max = self.mass_max if self.mass_max > 0 else self.mass
+        matrix = jhb.linearised_loop_matrix(
+            gains,
+            mass=self.mass,
+            viscous_friction=self.viscous_friction,
+            hydraulic_stiffness=self.hydraulic_stiffness,
+            mass_ratio=m_max / self.mass,
+            valve_ratio=self.valve_max,
+            bulk_ratio=self.bulk_min,
+            viscous_ratio=self.viscous_min,
+        )
+        return jhb.modal_damping(matrix)
 
     def ratios(self, gains) -> dict:
         lam = gains.K / gains.phi
@@ -138,6 +174,8 @@ class StabilityBarrier(eqx.Module):
             m_max = self.mass_max if self.mass_max > 0 else self.mass
             zeta = (gains.k_v + self.viscous_friction) / (2.0 * jnp.sqrt(gains.k_p * m_max))
             out["damping"] = self.edge_damping / zeta
+        if self.modal_scale > 0:
+            out["modal"] = 1.0 - self.modal_damping(gains) / self.modal_scale
         return out
 
     def __call__(self, gains):
@@ -314,9 +352,9 @@ def forward_value_and_grad(fun, params):
 def make_barrier(nominal: jh.PlantParams, uncertainty: jh.UncertaintyModel, options, **kwargs):
     """The :class:`StabilityBarrier` of an axis and uncertainty set (design-rule quantities)."""
 
-    def ratio(name):
+    def ratio(name, end="hi"):
         if name in uncertainty.names and uncertainty[name].mode == "relative":
-            return uncertainty[name].hi
+            return float(getattr(uncertainty[name], end))
         return 1.0
 
     r_max = max(ratio("valve_flow_gain") * ratio("bulk_modulus"), 1.0)
@@ -326,6 +364,10 @@ def make_barrier(nominal: jh.PlantParams, uncertainty: jh.UncertaintyModel, opti
         mass=float(nominal.mass),
         mass_max=float(nominal.mass) * max(ratio("mass"), 1.0),
         viscous_friction=float(nominal.viscous_friction),
+        hydraulic_stiffness=float(jhb.hydraulic_stiffness(nominal, 0.5 * nominal.stroke)),
+        valve_max=max(ratio("valve_flow_gain"), 1.0),
+        bulk_min=min(ratio("bulk_modulus", "lo"), 1.0),
+        viscous_min=min(ratio("viscous_friction", "lo"), 1.0),
         **kwargs,
     )
 

@@ -97,6 +97,7 @@ def make_setup(config: TuningConfig) -> Setup:
             weight=config.barrier_weight,
             onset=config.barrier_onset,
             edge_damping=float(config.barrier_edge_damping),
+            modal_scale=float(config.barrier_modal_scale),
         )
     objective = Objective(
         param,
