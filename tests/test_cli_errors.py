@@ -52,6 +52,7 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
         (["experiments.gain_swap", "--run", str(run), "--set", "X=1"], "--set"),
         (["experiments.gain_swap", "--run", str(run), "--set", "L2=-1"], "must be > 0"),
         (["experiments.gain_swap", "--run", str(calm)], "no limit-cycle plants"),
+        (["experiments.modal_damping", "--dir", str(tmp)], "no <axis>-<seed>/<method>/"),
     ]
 
 

@@ -1,18 +1,19 @@
-"""python -m experiments.gain_swap: the rebuilt plants are the tuning run's own."""
+"""python -m experiments.gain_swap: the rebuilt plants are the tuning run's own; and
+python -m experiments.modal_damping on the same run."""
 
 import json
 
 import numpy as np
 
 from benchmarks.bench_tuning import QUICK
-from experiments import gain_swap
+from experiments import gain_swap, modal_damping
 from tuning import optimize
 
 
 def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsys):
     config = tmp_path / "quick.toml"
     config.write_text("[tuning]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in QUICK.items()))
-    run = tmp_path / "run"
+    run = tmp_path / "bucket-0" / "adam"  # bench_tuning's layout
     argv = ["--axis", "bucket", "--config", str(config), "--out", str(run), "--no-progress"]
     assert optimize.main(argv) in (0, 3)
     # Every validation plant as a "limit-cycle plant": the tool's rerun of the whole set must
@@ -38,3 +39,40 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
     }
     assert not np.allclose(swapped["rms_position_error_m"], record["tuned"]["rms_position_error_m"])
     assert "| tuned, L2 = 1000 |" in out.read_text()
+
+    # modal_damping: the run's tuned gains at the run's own box corner, beside its results
+    out = tmp_path / "modal.md"
+    assert modal_damping.main(["--dir", str(tmp_path), "--out", str(out)]) == 0
+    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
+    assert [(r["axis"], r["method"]) for r in rows] == [("bucket", "adam"), ("bucket", "design")]
+    import jaxhydro as jh
+    from jaxhydro import blocks as jhb
+    from tuning._config import config_from_dict
+    from tuning._objective import make_barrier
+
+    cfg = config_from_dict(
+        {k: v for k, v in json.loads((run / "config.json").read_text()).items() if v is not None}
+    )
+    barrier = make_barrier(
+        jh.load_axis("bucket"), cfg.uncertainty_model(), cfg.train_options(), modal_scale=0.1
+    )
+    tuned = jh.gains_from_dict(record["tuned"]["gains"])
+    np.testing.assert_allclose(rows[0]["zeta_m"], float(barrier.modal_damping(tuned)), rtol=1e-9)
+    assert rows[0]["zeta_m"] != rows[1]["zeta_m"]
+    assert rows[0]["cvar90_m"] == validation["after"]["rms_position_error_m"]["cvar90"]
+    zeta_design = float(
+        jhb.modal_damping(
+            jhb.linearised_loop_matrix(
+                jh.design_gains(jh.load_axis("bucket")),
+                mass=barrier.mass,
+                viscous_friction=barrier.viscous_friction,
+                hydraulic_stiffness=barrier.hydraulic_stiffness,
+                mass_ratio=2.0,
+                valve_ratio=1.4,
+                bulk_ratio=0.5,
+                viscous_ratio=0.5,
+            )
+        )
+    )
+    np.testing.assert_allclose(rows[1]["zeta_m"], zeta_design, rtol=1e-9)
+    assert "| bucket | adam seed 0 |" in out.read_text()
