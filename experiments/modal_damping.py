@@ -53,20 +53,7 @@ def corner_damping(barrier, gains) -> tuple[float, float]:
     """``(zeta_M, frequency [Hz])`` of the weakest mode at the barrier's corner."""
     import numpy as np
 
-    from jaxhydro import blocks as jhb
-
-    m_max = barrier.mass_max if barrier.mass_max > 0 else barrier.mass
-    matrix = jhb.linearised_loop_matrix(
-        gains,
-        mass=barrier.mass,
-        viscous_friction=barrier.viscous_friction,
-        hydraulic_stiffness=barrier.hydraulic_stiffness,
-        mass_ratio=m_max / barrier.mass,
-        valve_ratio=barrier.valve_max,
-        bulk_ratio=barrier.bulk_min,
-        viscous_ratio=barrier.viscous_min,
-    )
-    s = np.linalg.eigvals(np.asarray(matrix))
+    s = np.linalg.eigvals(np.asarray(barrier.corner_matrix(gains)))
     i = int(np.argmin(-s.real / np.abs(s)))
     return float(-s[i].real / abs(s[i])), float(abs(s[i]) / (2 * math.pi))
 

@@ -443,6 +443,20 @@ def test_too_many_failures_stop_the_run(tiny_config, tmp_path):
         tuning.run_adam(broken, tmp_path, progress=False)
 
 
+def test_benchmarked_modal_barrier_config_is_the_default():
+    """The 5-seed table was run with tuning/configs/modal_barrier.toml before its value became
+    the default; a default run must be that run."""
+    from pathlib import Path
+
+    from tuning._config import TuningConfig, load_config
+
+    path = Path(__file__).resolve().parents[1] / "tuning" / "configs" / "modal_barrier.toml"
+    assert load_config(path, TuningConfig()) == TuningConfig()
+    assert TuningConfig().barrier_modal_scale > 0
+    setup_barrier = tuning.make_setup(tuning.config_from_dict(TINY)).objective.barrier
+    assert setup_barrier.modal_scale == TuningConfig().barrier_modal_scale
+
+
 def test_config_errors_name_the_field(tmp_path):
     with pytest.raises(ValueError, match="unknown field"):
         tuning.config_from_dict({"stepz": 3})

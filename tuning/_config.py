@@ -131,8 +131,10 @@ class TuningConfig:
     barrier_edge_damping: float = 0.25
     # Modal-damping margin of the barrier: the linearised loop's smallest damping ratio at the
     # box's heavy, fast-valve, soft-oil corner, onset at 0.3 x this, full weight at 0 (0: off);
-    # see StabilityBarrier. tuning/configs/modal_barrier.toml sets 0.1.
-    barrier_modal_scale: float = 0.0
+    # see StabilityBarrier. Without it 1 of 15 benchmark runs (bucket seed 3) and CMA-ES's
+    # bucket seed 4 ended with held-out plants in a limit cycle; with it none of the 30
+    # (tuning/README.md, "Modal damping").
+    barrier_modal_scale: float = 0.1
     # Adversarial training: every adversarial_every steps (0: never), a worst-case search
     # (jaxhydro.worst_case) from adversarial_starts random plants of the pool, for
     # adversarial_steps ascent steps, adds its adversarial_keep worst plants to the pool.

@@ -149,10 +149,10 @@ class StabilityBarrier(eqx.Module):
     bulk_min: float = eqx.field(static=True, default=1.0)
     viscous_min: float = eqx.field(static=True, default=1.0)
 
-    def modal_damping(self, gains):
-        """zeta_M: smallest damping ratio of the linearised loop at the barrier's corner."""
+    def corner_matrix(self, gains):
+        """The linearised loop (jaxhydro.blocks.linearised_loop_matrix) at the barrier's corner."""
         m_max = self.mass_max if self.mass_max > 0 else self.mass
-        matrix = jhb.linearised_loop_matrix(
+        return jhb.linearised_loop_matrix(
             gains,
             mass=self.mass,
             viscous_friction=self.viscous_friction,
@@ -162,7 +162,10 @@ class StabilityBarrier(eqx.Module):
             bulk_ratio=self.bulk_min,
             viscous_ratio=self.viscous_min,
         )
-        return jhb.modal_damping(matrix)
+
+    def modal_damping(self, gains):
+        """zeta_M: smallest damping ratio of the linearised loop at the barrier's corner."""
+        return jhb.modal_damping(self.corner_matrix(gains))
 
     def ratios(self, gains) -> dict:
         lam = gains.K / gains.phi
