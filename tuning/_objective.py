@@ -149,15 +149,19 @@ class StabilityBarrier(eqx.Module):
     bulk_min: float = eqx.field(static=True, default=1.0)
     viscous_min: float = eqx.field(static=True, default=1.0)
 
+    @property
+    def heaviest_mass(self) -> float:
+        """The uncertainty set's largest mass [kg] (``mass_max``, or the nominal when 0)."""
+        return self.mass_max if self.mass_max > 0 else self.mass
+
     def corner_matrix(self, gains):
         """The linearised loop (jaxhydro.blocks.linearised_loop_matrix) at the barrier's corner."""
-        m_max = self.mass_max if self.mass_max > 0 else self.mass
         return jhb.linearised_loop_matrix(
             gains,
             mass=self.mass,
             viscous_friction=self.viscous_friction,
             hydraulic_stiffness=self.hydraulic_stiffness,
-            mass_ratio=m_max / self.mass,
+            mass_ratio=self.heaviest_mass / self.mass,
             valve_ratio=self.valve_max,
             bulk_ratio=self.bulk_min,
             viscous_ratio=self.viscous_min,
@@ -174,8 +178,9 @@ class StabilityBarrier(eqx.Module):
         q_obs = self.edge_observer * omega_p / (gains.L1 + self.viscous_friction / self.mass)
         out = {"force_loop": q_force, "observer": q_obs}
         if self.edge_damping > 0:
-            m_max = self.mass_max if self.mass_max > 0 else self.mass
-            zeta = (gains.k_v + self.viscous_friction) / (2.0 * jnp.sqrt(gains.k_p * m_max))
+            zeta = (gains.k_v + self.viscous_friction) / (
+                2.0 * jnp.sqrt(gains.k_p * self.heaviest_mass)
+            )
             out["damping"] = self.edge_damping / zeta
         if self.modal_scale > 0:
             out["modal"] = 1.0 - self.modal_damping(gains) / self.modal_scale
