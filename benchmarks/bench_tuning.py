@@ -19,6 +19,9 @@ each run's folder under ``DIR``; ``--out FILE`` writes the table (and the figure
 with ``.png``) there too (``benchmarks/results/tuning.md`` for the README); ``--table-only``
 rebuilds the table from the run folders already in ``DIR`` (their exit codes and wall times
 from each folder's ``row.json``), e.g. after runs of further seeds.
+``--cmaes-from DIR``: take each CMA-ES run from an earlier benchmark folder where its saved
+configuration is the one this command would run (after a change to the Adam side only);
+the table says which were reused.
 ``--config FILE``: a [tuning] table passed to every run (both methods) as
 ``tuning.optimize --config FILE``, to benchmark a candidate default before it becomes one.
 ``--quick``: one axis, one seed, a tiny configuration (seconds, for CI smoke tests;
@@ -30,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -73,8 +77,49 @@ def _run(args: list[str], timeout: float) -> tuple[int, float, str]:
     return proc.returncode, time.perf_counter() - t0, " ".join(tail)
 
 
-def run_one(axis: str, seed: int, folder: Path, config: Path | None, cmaes: bool, timeout: float):
-    """Adam (default) and optionally CMA-ES for one axis and seed; returns a result row."""
+# Tuner options that only the Adam run reads (tuning/_run.py: make_optimizer, run_adam):
+# a CMA-ES run saved before one of them existed ran exactly as it would now.
+ADAM_ONLY_FIELDS = frozenset({"adam_b1", "val_steps"})
+
+
+def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> str | None:
+    """Why the CMA-ES run ``source/AXIS-SEED/cmaes`` can not stand for this command's, or
+    ``None`` if it can: it finished, and its ``config.json`` is the configuration this command
+    would run (every field it holds equal; a field it lacks must be one of
+    :data:`ADAM_ONLY_FIELDS`, added to the tuner since)."""
+    from tuning._config import TuningConfig, load_config
+
+    run = source / f"{axis}-{seed}" / "cmaes"
+    if not (run / "validation.json").exists() or not (run / "config.json").exists():
+        return f"{run}: no finished CMA-ES run"
+    base = load_config(config) if config is not None else TuningConfig()
+    want = json.loads(json.dumps(base.replace(axis=axis, seed=seed, method="cmaes").to_dict()))
+    have = json.loads((run / "config.json").read_text())
+    for key in sorted(set(want) | set(have)):
+        if key not in want:
+            return f"{run}: field {key!r} is no longer a tuner option"
+        if key not in have:
+            if key not in ADAM_ONLY_FIELDS:
+                return f"{run}: its configuration lacks {key!r}, which the CMA-ES run reads"
+        elif have[key] != want[key]:
+            return f"{run}: {key} = {have[key]!r}, this command runs {want[key]!r}"
+    return None
+
+
+def run_one(
+    axis: str,
+    seed: int,
+    folder: Path,
+    config: Path | None,
+    cmaes: bool,
+    timeout: float,
+    cmaes_from: Path | None = None,
+):
+    """Adam (default) and optionally CMA-ES for one axis and seed; returns a result row.
+
+    ``cmaes_from``: take the CMA-ES run from this earlier benchmark folder where it is
+    reusable (:func:`reusable_cmaes`; its exit code and wall time come along), else run it.
+    """
     extra = ["--config", str(config)] if config is not None else []
     base = ["tuning.optimize", "--axis", axis, "--seed", str(seed), "--no-progress", *extra]
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
@@ -86,9 +131,25 @@ def run_one(axis: str, seed: int, folder: Path, config: Path | None, cmaes: bool
         (folder / "row.json").write_text(json.dumps(row, indent=2) + "\n")
         return row
     if cmaes:
-        cma = [*base, "--method", "cmaes", "--out", str(folder / "cmaes"), "--overwrite"]
-        rc, wall, err = _run(cma, timeout)
-        row.update(cmaes_exit=rc, cmaes_wall_s=wall, cmaes_error=err)
+        why = None if cmaes_from is None else reusable_cmaes(axis, seed, config, cmaes_from)
+        if cmaes_from is not None and why is None:
+            source = cmaes_from / f"{axis}-{seed}"
+            shutil.rmtree(folder / "cmaes", ignore_errors=True)
+            shutil.copytree(source / "cmaes", folder / "cmaes")
+            old = json.loads((source / "row.json").read_text())
+            rc = old.get("cmaes_exit", 0)
+            row.update(
+                cmaes_exit=rc,
+                cmaes_wall_s=old.get("cmaes_wall_s"),
+                cmaes_error=old.get("cmaes_error", ""),
+                cmaes_reused_from=str(source / "cmaes"),
+            )
+        else:
+            if why is not None:
+                print(f"running CMA-ES: {why}", file=sys.stderr, flush=True)
+            cma = [*base, "--method", "cmaes", "--out", str(folder / "cmaes"), "--overwrite"]
+            rc, wall, err = _run(cma, timeout)
+            row.update(cmaes_exit=rc, cmaes_wall_s=wall, cmaes_error=err)
         if rc in (0, 3):
             _run(
                 [
@@ -122,8 +183,8 @@ def collect(row: dict, folder: Path) -> dict:
         row.setdefault("cmaes_exit", 0 if json.loads(cma_val.read_text())["improved"] else 3)
     hist = json.loads((folder / "adam" / "history.json").read_text())
     curve = hist.get("validation", [])
-    if len(curve) > 1:  # trajectories between learning-curve points (the reach resolution)
-        row["curve_every_trajectories"] = curve[1]["trajectories"] - curve[0]["trajectories"]
+    if len(curve) > 1:  # the learning curve's points (the reach resolution)
+        row["curve_points"] = [r["trajectories"] for r in curve[1:]]
     b, a = val["before"]["rms_position_error_m"], val["after"]["rms_position_error_m"]
     checks = hist.get("monitor", [])
     undone = sum(1 for r in hist["train"] if r.get("action") not in (None, "accepted"))
@@ -290,17 +351,30 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str | None) ->
             f"{_stat(rs, 'cmaes_wall_s', '{:.0f}')} | "
             f"{sum(1 for r in rs if r.get('improved') is False)} of {len(rs)} |"
         )
-    every = sorted(
-        {r["curve_every_trajectories"] for r in rows if r.get("curve_every_trajectories")}
-    )
+    points = {tuple(r["curve_points"]) for r in rows if r.get("curve_points")}
     total = sorted({r["cmaes_trajectories"] for r in rows if r.get("cmaes_trajectories")})
-    if len(every) == 1 and len(total) == 1:
-        steps = [f"{total[0] / (k * every[0]):.3g}" for k in range(1, 6)]
+    if len(points) == 1 and len(total) == 1:
+        (pts,) = points
+        ratios = [f"{total[0] / t:.3g}" for t in pts[:6]]
+        third = ""
+        if len(ratios) > 2:
+            third = f": {ratios[2]} means reached at the third point, not at the second"
         lines += [
             "",
-            "Trajectories to reach are read off Adam's learning curve, a point every "
-            f"{every[0]} trajectories, so the ratios can only be {', '.join(steps)}, ...: "
-            f"{steps[2]} means reached at the third point, not at the second.",
+            "Trajectories to reach are read off Adam's learning curve, with points at "
+            f"{', '.join(map(str, pts))} trajectories, so the ratios to CMA-ES's {total[0]} "
+            f"can only be {', '.join(ratios)}, ...{third}.",
+        ]
+    reused = [r for r in rows if r.get("cmaes_reused_from")]
+    if reused:
+        where = sorted({str(Path(r["cmaes_reused_from"]).parent.parent) for r in reused})
+        lines += [
+            "",
+            f"CMA-ES runs of {len(reused)} of {len(rows)} axis-seed pairs are reused from "
+            f"{', '.join(where)} (`--cmaes-from`): each saved configuration is this "
+            "command's in every field it holds, and lacks only options that the Adam run "
+            "alone reads, so they are the runs this command would make; their wall times "
+            "are those of the earlier benchmark.",
         ]
     lines += ["", "Targets (each run, i.e. every axis and seed):", "", *targets(rows)]
     lines += ["", "Per run:", ""]
@@ -370,6 +444,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, help="also write the table here")
     p.add_argument("--config", type=Path, help="[tuning] TOML passed to every run")
     p.add_argument("--no-cmaes", action="store_true", help="skip the CMA-ES baseline")
+    p.add_argument(
+        "--cmaes-from",
+        type=Path,
+        help="reuse the CMA-ES runs of this earlier --dir where their configuration is this "
+        "command's (Adam-only changes); the others run",
+    )
     p.add_argument("--quick", action="store_true", help="tiny smoke configuration")
     p.add_argument("--timeout", type=float, default=3600.0, help="per run [s]")
     p.add_argument(
@@ -389,6 +469,8 @@ def main(argv=None) -> int:
     config = args.config
     if config is not None and not config.is_file():
         p.error(f"--config: {config}: not found")
+    if args.cmaes_from is not None and (args.no_cmaes or not args.cmaes_from.is_dir()):
+        p.error("--cmaes-from: needs an existing benchmark folder, and CMA-ES runs (no --no-cmaes)")
     if config is not None and args.quick:
         p.error("--config and --quick: choose one (--quick writes its own config)")
     if config is not None:
@@ -410,7 +492,15 @@ def main(argv=None) -> int:
                     continue
                 row = collect({"axis": axis, "seed": seed}, folder)
             else:
-                row = run_one(axis, seed, folder, config, not args.no_cmaes, args.timeout)
+                row = run_one(
+                    axis,
+                    seed,
+                    folder,
+                    config,
+                    not args.no_cmaes,
+                    args.timeout,
+                    cmaes_from=args.cmaes_from,
+                )
             rows.append(row)
             print(json.dumps(row), flush=True)
     command = "python -m benchmarks.bench_tuning" + (

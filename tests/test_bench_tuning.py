@@ -32,6 +32,35 @@ def test_bench_tuning_quick_writes_its_table(tmp_path):
     wall_adam, wall_cmaes = (c.strip() for c in rebuilt.split("|")[-4:-2])
     assert float(wall_adam) > 0 and float(wall_cmaes) > 0
 
+    # --cmaes-from: a second benchmark reruns Adam and takes the CMA-ES run that has its
+    # configuration (wall time and exit code along), and says so in its table.
+    second = tmp_path / "second"
+    args2 = ["--quick", "--axes", "bucket", "--dir", str(second)]
+    assert bench_tuning.main([*args2, "--cmaes-from", str(tmp_path / "runs")]) == 0
+    (row2,) = json.loads((second / "tuning.json").read_text())
+    assert row2["cmaes_reused_from"] == str(tmp_path / "runs" / "bucket-0" / "cmaes")
+    assert row2["cmaes_wall_s"] == row["cmaes_wall_s"]
+    first_cma = (tmp_path / "runs" / "bucket-0" / "cmaes" / "gains.json").read_text()
+    assert (second / "bucket-0" / "cmaes" / "gains.json").read_text() == first_cma
+    assert "reused from" in (second / "tuning.md").read_text()
+    assert (second / "bucket-0" / "comparison.json").exists()
+    # A saved configuration that differs in one field is not reused, and the reason names it.
+    config = second / "quick.toml"
+    assert bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
+    saved = tmp_path / "runs" / "bucket-0" / "cmaes" / "config.json"
+    fields = json.loads(saved.read_text())
+    saved.write_text(json.dumps({**fields, "cmaes_popsize": fields["cmaes_popsize"] + 2}))
+    why = bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs")
+    assert why is not None and "cmaes_popsize" in why
+    del fields["adam_b1"], fields["val_steps"]  # Adam-only options added since: same run
+    saved.write_text(json.dumps(fields))
+    assert bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
+    del fields["cmaes_batch"]  # one the CMA-ES run reads: not the same run
+    saved.write_text(json.dumps(fields))
+    why = bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs")
+    assert why is not None and "cmaes_batch" in why
+    assert bench_tuning.reusable_cmaes("bucket", 1, config, tmp_path / "runs") is not None
+
 
 def _row(axis, seed, **changes):
     row = {
@@ -79,7 +108,10 @@ def test_targets_name_each_run_that_misses_and_count_an_unmeasured_value_as_miss
         "2 of 3 runs; missed by boom seed 0 (339 s)"
     )
     for r in rows:
-        r.update(curve_every_trajectories=160, cmaes_trajectories=1920)
+        r.update(curve_points=[80, 160, 240, 320, 400, 480, 640], cmaes_trajectories=1920)
     text = bench_tuning.table(rows, [0, 1], "cmd", "0.5, 0.5, 0.5")
     assert "Targets (each run" in text and "missed by boom seed 0 (4.0x)" in text
-    assert "a point every 160 trajectories, so the ratios can only be 12, 6, 4, 3, 2.4" in text
+    assert (
+        "points at 80, 160, 240, 320, 400, 480, 640 trajectories, so the ratios to CMA-ES's "
+        "1920 can only be 24, 12, 8, 6, 4.8, 4, ..." in text
+    )

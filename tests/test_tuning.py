@@ -26,6 +26,7 @@ TINY = {
     "val_duration_s": 0.5,
     "val_metric_start_s": 0.1,
     "val_every": 2,
+    "val_steps": [],  # every val_every steps
     "checkpoint_every": 1,
     "report_sliding_samples": 1,
     "cmaes_popsize": 4,
@@ -457,6 +458,20 @@ def test_benchmarked_modal_barrier_config_is_the_default():
     assert setup_barrier.modal_scale == TuningConfig().barrier_modal_scale
 
 
+def test_learning_curve_steps_dense_early_then_sparse():
+    """The default curve: every 5 steps to 40, then every 20, as many points as every 10
+    steps; val_steps = () falls back to val_every; the last step is never a curve point."""
+    config = tuning.TuningConfig()
+    points = [k for k in range(config.steps + 1) if config.validates_at(k)]
+    assert points == [5, 10, 15, 20, 25, 30, 35, 40, 60, 80, 100]
+    every = len([k for k in range(1, config.steps) if k % config.val_every == 0])
+    assert len(points) == every
+    plain = config.replace(val_steps=())
+    assert [k for k in range(121) if plain.validates_at(k)] == list(range(10, 120, 10))
+    short = config.replace(steps=20)
+    assert [k for k in range(21) if short.validates_at(k)] == [5, 10, 15]
+
+
 def test_config_errors_name_the_field(tmp_path):
     with pytest.raises(ValueError, match="unknown field"):
         tuning.config_from_dict({"stepz": 3})
@@ -477,6 +492,10 @@ def test_config_errors_name_the_field(tmp_path):
         ({"loss": {"cvar_weight": "x"}}, "tuning.loss.cvar_weight: must be a number"),
         ({"samples_val": 10**12}, "samples_val 1000000000000 .* GiB of memory"),
         ({"val_duration_s": 1e9}, "val_duration_s 1e\\+09 s needs about"),
+        ({"val_steps": [10, 5]}, "tuning.val_steps: must be increasing"),
+        ({"val_steps": [0, 5]}, "tuning.val_steps: must be increasing integers >= 1"),
+        ({"val_steps": 5}, "tuning.val_steps: must be a list"),
+        ({"adam_b1": 1.0}, "tuning.adam_b1: must be a number in \\[0, 1\\)"),
         (
             {"uncertainty": {"mass": {"mode": "relative", "lo": 0.0, "hi": 0.0}}},
             "tuning.uncertainty.mass.lo",
@@ -496,6 +515,7 @@ def test_config_errors_name_the_field(tmp_path):
         st.sampled_from(
             ["steps", "batch", "learning_rate", "dtype", "trainable", "bounds", "loss", "seed"]
             + ["samples_val", "train_duration_s", "method", "axis", "outlier_factor", "bogus"]
+            + ["val_steps", "adam_b1"]
         ),
         st.one_of(
             st.integers(-5, 10**13),

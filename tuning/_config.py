@@ -95,6 +95,11 @@ class TuningConfig:
     # reads (trajectories to reach a loss); the headline numbers come from the whole set.
     # 512 plants every 10 steps cost a fifth of 4096 every 20 (tuning/README.md, "Wall time").
     val_every: int = 10
+    # The Adam run's curve points (steps; 0 and the last step are always validated): dense
+    # early, where the loss falls fastest, sparse later, as many as every val_every steps
+    # would give; () = every val_every steps. CMA-ES validates every val_every x batch
+    # trajectories.
+    val_steps: tuple[int, ...] = (5, 10, 15, 20, 25, 30, 35, 40, 60, 80, 100)
     val_curve_samples: int = 512
     checkpoint_every: int = 10
     # Pool monitor (run_adam): robust loss of the whole training pool every monitor_every
@@ -108,6 +113,7 @@ class TuningConfig:
     warmup_steps: int = 5
     final_lr_fraction: float = 0.1  # cosine decay to this fraction of the peak
     clip_norm: float = 1.0  # global-norm gradient clipping before Adam
+    adam_b1: float = 0.9  # Adam's first-moment (momentum) decay, in [0, 1)
     # Per-plant gradient outliers: each plant's gradient is scaled to at most this many times
     # the batch's median per-plant gradient norm (0: off); see tuning/_objective.py.
     outlier_factor: float = 5.0
@@ -167,7 +173,7 @@ class TuningConfig:
 
         # Lists (as a user writes them) become tuples: the config is hashable (make_setup's
         # cache) and compares equal however it was built.
-        for name in ("trainable", "bounds", "loss"):
+        for name in ("trainable", "bounds", "loss", "val_steps"):
             value = getattr(self, name)
             if isinstance(value, list):
                 value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
@@ -227,6 +233,13 @@ class TuningConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 bad(name, f"must be an integer >= 0, got {v!r}")
+        vs = self.val_steps
+        if not (
+            isinstance(vs, tuple)
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in vs)
+            and all(a < b for a, b in zip(vs, vs[1:], strict=False))
+        ):
+            bad("val_steps", f"must be increasing integers >= 1 (steps), got {vs!r}")
         if self.val_seed_offset == 0:
             bad("val_seed_offset", "must be nonzero (validation needs another seed)")
         if isinstance(self.train_substeps, bool) or not (
@@ -247,6 +260,9 @@ class TuningConfig:
                 bad(name, f"must be a finite number > 0, got {v!r}")
         if not self.reject_factor >= 1:
             bad("reject_factor", f"must be >= 1, got {self.reject_factor!r}")
+        b1 = self.adam_b1
+        if isinstance(b1, bool) or not (isinstance(b1, (int, float)) and 0 <= b1 < 1):
+            bad("adam_b1", f"must be a number in [0, 1), got {b1!r}")
         for name in (
             "outlier_factor",
             "max_step",
@@ -380,6 +396,13 @@ class TuningConfig:
         axis = self.axis if self.axis in jh.AXES else "bucket"
         return jh.load_task_distribution(self.task, axis=axis)
 
+    def validates_at(self, step: int) -> bool:
+        """Whether the Adam run takes a learning-curve point after ``step`` steps (besides
+        step 0 and the last step, which are always validated on the whole set)."""
+        if not 1 <= step < self.steps:
+            return False
+        return step in self.val_steps if self.val_steps else step % self.val_every == 0
+
     def train_options(self) -> jh.SimulationOptions:
         # Substeps in a loop: the gradient program is ~10x faster to compile than with the
         # RK4 substeps unrolled (same arithmetic; SimulationOptions.unroll_substeps).
@@ -443,7 +466,11 @@ def config_from_dict(table: dict[str, Any], base: TuningConfig | None = None) ->
         )
     changes: dict[str, Any] = {}
     for key, value in table.items():
-        if key == "trainable":
+        if key == "val_steps":
+            if not isinstance(value, list):
+                raise ValueError("tuning.val_steps: must be a list of steps")
+            changes[key] = tuple(value)
+        elif key == "trainable":
             if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
                 raise ValueError("tuning.trainable: must be a list of gain names")
             changes[key] = tuple(value)

@@ -39,6 +39,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.flatten_util import ravel_pytree
 
 import jaxhydro as jh
@@ -202,6 +203,10 @@ class Objective(eqx.Module):
     loss_config: jh.LossConfig = eqx.field(static=True)
     outlier_factor: float = eqx.field(static=True, default=0.0)  # 0: no outlier clipping
     barrier: StabilityBarrier | None = None
+    # Split the per-sample gradients of a batch over all host devices (``shard_map``) when
+    # there are several and they divide the batch; each device computes exactly what the
+    # single-device vmap computes for its block (the results are the same).
+    sharded: bool = eqx.field(static=True, default=False)
 
     @property
     def scored_time(self) -> float:
@@ -259,20 +264,26 @@ class Objective(eqx.Module):
 
     def per_sample_grads(self, trainable, fixed, scenarios):
         """``(costs, grads)``: per-sample costs and their gradients (leading axis N)."""
-        config, options, model = self.loss_config, self.options, self.model
+        config, options, param = self.loss_config, self.options, self.param
         scored = self.scored_time
 
-        def per_sample(train, plant, p0, key, task=None):
-            gains = self.param.gains(eqx.combine(train, fixed))
+        # Everything array-valued is an argument (nothing traced is closed over), so that
+        # the sharded form below passes it to every device as a replicated input.
+        def per_sample(train, fixed, model, plant, p0, key, task=None):
+            gains = param.gains(eqx.combine(train, fixed))
             result = simulate_one(plant, gains, model, options, p0, key, task)
             costs = jh.sample_costs(result.metrics, result.status, config, scored_time=scored)
             return costs.total, costs
 
         args = _scenario_axes(scenarios)
         batched = jax.vmap(
-            jax.value_and_grad(per_sample, has_aux=True), in_axes=(None,) + (0,) * len(args)
+            jax.value_and_grad(per_sample, has_aux=True),
+            in_axes=(None, None, None) + (0,) * len(args),
         )
-        (_, costs), grads = batched(trainable, *args)
+        devices = jax.devices()
+        if self.sharded and len(devices) > 1 and scenarios.size % len(devices) == 0:
+            batched = _shard_over_batch(batched, devices, len(args))
+        (_, costs), grads = batched(trainable, fixed, self.model, *args)
         return costs, grads
 
     def _reverse_masked(self, trainable, fixed, scenarios):
@@ -308,6 +319,23 @@ class Objective(eqx.Module):
             loss = loss + value
             grad = jax.tree.map(jnp.add, grad, g_barrier)
         return loss, grad, info, costs
+
+
+def _shard_over_batch(fn, devices, n_batched: int):
+    """``fn(train, fixed, model, *batched)`` split over ``devices`` along the batch axis
+    (``shard_map``): the first three arguments replicated, the outputs batched."""
+    from jax.sharding import Mesh, PartitionSpec
+
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    batch, shared = PartitionSpec("batch"), PartitionSpec()
+    return jax.shard_map(
+        fn,
+        mesh=mesh,
+        in_specs=(shared, shared, shared) + (batch,) * n_batched,
+        out_specs=batch,
+        # The scan's carry starts from replicated values and becomes per-device in the loop.
+        check_vma=False,
+    )
 
 
 def clip_outliers(grads, valid, factor: float):

@@ -455,8 +455,12 @@ def _write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comm
         f"- Validation: {config.samples_val} held-out plants (seed "
         f"{config.seed + config.val_seed_offset}), the full {config.val_duration_s:g} s task, "
         "the same samples before and after; the learning curve on the first "
-        f"{config.val_curve_samples or config.samples_val} of them every {config.val_every} "
-        "steps.",
+        f"{config.val_curve_samples or config.samples_val} of them "
+        + (
+            f"after steps {', '.join(str(k) for k in config.val_steps if k < config.steps)}."
+            if config.val_steps and method == "adam"
+            else f"every {config.val_every} steps."
+        ),
         _monitor_line(run, config),
         f"- Wall time of the run: {run.wall_s:.0f} s on {platform.machine()} "
         f"({jax.devices()[0].platform}); update step traced {run.trace_count} time(s).",

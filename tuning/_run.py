@@ -106,6 +106,7 @@ def make_setup(config: TuningConfig) -> Setup:
         config.loss_config(),
         outlier_factor=float(config.outlier_factor),
         barrier=barrier,
+        sharded=len(jax.devices()) > 1,
     )
     return Setup(
         config, nominal, param, objective, pool, val, config.val_options(), uncertainty, dtype
@@ -279,7 +280,8 @@ def make_optimizer(config: TuningConfig):
         decay_steps=max(config.steps, config.warmup_steps + 1),
         end_value=config.learning_rate * config.final_lr_fraction,
     )
-    return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule)), schedule
+    adam = optax.adam(schedule, b1=config.adam_b1)
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), adam), schedule
 
 
 def uses_paired_test(setup: Setup) -> bool:
@@ -342,6 +344,22 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
         return trainable, opt_state, stats
 
     return update
+
+
+def replicate(setup: Setup, tree):
+    """``tree``'s arrays replicated over all host devices when the objective is sharded
+    (:attr:`Objective.sharded`), else ``tree`` unchanged."""
+    if not setup.objective.sharded or len(jax.devices()) < 2:
+        return tree
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    replicated = NamedSharding(Mesh(np.asarray(jax.devices()), ("batch",)), PartitionSpec())
+    return jax.tree.map(lambda x: jax.device_put(x, replicated) if eqx.is_array(x) else x, tree)
+
+
+def unreplicate(tree):
+    """``tree``'s arrays as plain single-device arrays (the inverse of :func:`replicate`)."""
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)) if eqx.is_array(x) else x, tree)
 
 
 def _counted_update(setup, optimizer):
@@ -573,6 +591,12 @@ def run_adam(
         prev = (arrays[5], arrays[6])
         step, history, before = payload["step"], payload["history"], payload["before"]
         monitor, counts, accept = payload["monitor"], payload["counts"], payload["accept"]
+    # The sharded update returns arrays replicated over the host devices; its inputs start
+    # out that way too, so that the second call sees the same shardings (no recompile).
+    trainable, fixed, opt_state, best, prev, extra = replicate(
+        setup, (trainable, fixed, opt_state, best, prev, extra)
+    )
+    pool = replicate(setup, setup.pool)
     # counter.count: how often the update step was traced (compiled) in this process for this
     # setup, over every run that reused it; 1 means it compiled once.
     counter, update = cached(setup, "adam_update", lambda: _counted_update(setup, optimizer))
@@ -627,7 +651,7 @@ def run_adam(
         nonlocal extra
         rnd = len(history["adversarial"])
         found, values, spent = adversarial_search(setup, eqx.combine(trainable, fixed), rnd)
-        extra = found
+        extra = replicate(setup, found)
         counts["adversarial"] += spent
         history["adversarial"].append(
             {"step": step, "costs": [float(v) for v in values], "trajectories": spent}
@@ -647,7 +671,7 @@ def run_adam(
                 trainable,
                 fixed,
                 opt_state,
-                setup.pool,
+                pool,
                 jnp.asarray(step),
                 jnp.asarray(monitor["lr_scale"], setup.dtype),
                 extra,
@@ -710,7 +734,7 @@ def run_adam(
             history["train"].append(record)
             bar.update(1)
             bar.set_postfix(loss=f"{record['loss']:.4g}", failed=int(info["failed"]))
-            if step % config.val_every == 0 and step < config.steps:
+            if config.validates_at(step):
                 _validate_into(
                     setup,
                     eqx.combine(trainable, fixed),
@@ -725,7 +749,8 @@ def run_adam(
             if stop_after is not None and done_here >= stop_after and step < config.steps:
                 return None
         final = best[0] if config.monitor_every else trainable
-        theta = eqx.combine(final, fixed)
+        # Back to plain (uncommitted) arrays: later checks then run on one device as usual.
+        theta = unreplicate(eqx.combine(final, fixed))
         after, after_result = _validate_into(
             setup, theta, step, total(), history, bar, _wall(t_start), full=True
         )

@@ -12,9 +12,9 @@ comparison counts every simulated trajectory of both methods (training minibatch
 candidates, pool-monitor and adversarial evaluations), reports both final results side by side
 and the number of trajectories Adam needed
 to first reach (at a validation) the validation loss CMA-ES ended with: the ratio of the
-CMA-ES budget to that number measures what the gradient is worth. With validations every
-``val_every`` steps the Adam count is rounded up to a validation point, so the ratio is a
-lower bound. The learning curves (and so the trajectories to reach) are on the first
+CMA-ES budget to that number measures what the gradient is worth. The Adam count is
+rounded up to a validation point (the curve's steps: ``val_steps``), so the ratio is a lower
+bound. The learning curves (and so the trajectories to reach) are on the first
 ``val_curve_samples`` validation plants, the same plants for both runs; the final results in
 the table are on the whole validation set (``validation.json``). Writes
 ``comparison.md``/``.json``/``.png`` (validation CVaR90 against trajectories and against wall
@@ -29,6 +29,13 @@ from pathlib import Path
 
 from ._io import atomic_write_text
 from ._run import trajectories_to_reach, validation_record
+
+
+def _previous_point(run: dict, reached: int) -> str:
+    """The curve point before the one at ``reached`` trajectories (how coarse the count is)."""
+    points = [r["trajectories"] for r in run["history"]["validation"]]
+    before = [t for t in points if t < reached]
+    return f"{before[-1]} trajectories" if before else "the start"
 
 
 def _load(folder: Path) -> dict:
@@ -134,8 +141,7 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
             f"the curve's {curve_n} plants) after "
             f"**{reached}** trajectories (at a validation point), against CMA-ES's {cma_budget}: "
             f"**{cma_budget / reached:.1f}x fewer** simulated trajectories (a lower bound: "
-            "validations are every "
-            f"{adam['config']['val_every']} steps)."
+            f"the previous validation point was at {_previous_point(adam, reached)})."
         )
     else:
         lines.append(

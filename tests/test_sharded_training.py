@@ -1,0 +1,85 @@
+"""The tuner's training step split over two host devices (subprocess: the device count is
+fixed when JAX starts): the same per-plant costs and gradients as on one device, and a run
+whose update step compiles once."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SCRIPT = textwrap.dedent(
+    """
+    import dataclasses, json, sys, tempfile
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    import tuning
+    from tuning._run import minibatch
+
+    config = tuning.config_from_dict(
+        {"steps": 3, "batch": 4, "samples_train": 8, "samples_val": 4,
+         "train_duration_s": 0.4, "train_metric_start_s": 0.1, "val_duration_s": 0.5,
+         "val_metric_start_s": 0.1, "val_steps": [], "report_sliding_samples": 1,
+         "check_worst_case_starts": 2, "check_worst_case_steps": 1}
+    )
+    setup = tuning.make_setup(config)
+    sharded = setup.objective
+    single = dataclasses.replace(sharded, sharded=False)
+    trainable, fixed = setup.param.partition(setup.param.init(setup.dtype))
+    batch = minibatch(setup.pool, jax.random.key(3), 0, 4)
+    out = {"devices": len(jax.devices()), "objective_sharded": sharded.sharded}
+    for name, objective in (("sharded", sharded), ("single", single)):
+        loss, grad, info, costs = objective.value_grad_and_costs(trainable, fixed, batch)
+        out[name] = {
+            "loss": float(loss),
+            "grad": [float(g) for g in jax.tree.leaves(grad)],
+            "costs": np.asarray(costs.total).tolist(),
+        }
+    # A whole run: the update step is traced once, and the result is plain arrays.
+    run = tuning.run_adam(setup, tempfile.mkdtemp(), progress=False)
+    out["trace_count"] = run.trace_count
+    # Compiled executables of the update step: one (a second would mean the inputs of
+    # the second step came with other shardings than the first's).
+    from tuning._run import _CACHE
+    (update,) = [v[1][1] for k, v in _CACHE.items() if k[0] == "adam_update"]
+    out["compiled"] = update._cache_size()
+    out["theta_devices"] = sorted({len(x.sharding.device_set) for x in jax.tree.leaves(run.theta)})
+    json.dump(out, sys.stdout)
+    """
+)
+
+
+def test_sharded_gradient_equals_single_device_and_the_step_compiles_once():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    ).strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout)
+    assert out["devices"] == 2 and out["objective_sharded"] is True
+    a, b = out["sharded"], out["single"]
+    # Each device runs the single-device program on its block: the same numbers up to the
+    # last bits of XLA's reductions.
+    np.testing.assert_allclose(a["costs"], b["costs"], rtol=1e-12)
+    np.testing.assert_allclose(a["grad"], b["grad"], rtol=1e-9, atol=1e-12)
+    assert a["loss"] == np.float64(b["loss"]) or abs(a["loss"] - b["loss"]) <= 1e-12 * abs(
+        b["loss"]
+    )
+    assert np.linalg.norm(b["grad"]) > 0
+    assert out["trace_count"] == 1 and out["compiled"] == 1
+    assert out["theta_devices"] == [1]
