@@ -36,6 +36,18 @@ def test_bench_throughput_quick_against_the_yardstick(tmp_path):
     assert re.search(r"RK4 x default substeps", text)
 
 
+def test_bench_train_step_quick_times_both_variants(tmp_path):
+    from benchmarks import bench_train_step
+
+    out = tmp_path / "step.md"
+    args = ["--quick", "--axes", "bucket", "--steps", "1", "--rounds", "1", "--out", str(out)]
+    assert bench_train_step.main(args) == 0  # 1: losses differ or a step compiled twice
+    ((axis, devices, one, split, ratio, *_),) = _rows(out.read_text())
+    assert axis == "bucket" and int(devices) >= 1
+    assert float(one) > 0 and float(split) > 0
+    assert abs(float(ratio) - float(one) / float(split)) < 0.03 * float(ratio) + 0.01
+
+
 def test_bench_scripts_reject_bad_arguments(tmp_path):
     assert (
         bench_throughput.main(["--quick", "--dtypes", "float16", "--out", str(tmp_path / "a")]) == 2

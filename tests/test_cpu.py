@@ -102,6 +102,7 @@ CLI_MODULES = (
     "benchmarks.bench_throughput",
     "benchmarks.bench_gradient",
     "benchmarks.bench_gpu",
+    "benchmarks.bench_train_step",
 )
 
 

@@ -2,16 +2,10 @@
 fixed when JAX starts): the same per-plant costs and gradients as on one device, and a run
 whose update step compiles once."""
 
-import json
-import os
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
+from _host_devices import run_json
 
 SCRIPT = textwrap.dedent(
     """
@@ -56,21 +50,7 @@ SCRIPT = textwrap.dedent(
 
 
 def test_sharded_gradient_equals_single_device_and_the_step_compiles_once():
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (
-        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    ).strip()
-    env["JAX_PLATFORMS"] = "cpu"
-    proc = subprocess.run(
-        [sys.executable, "-c", SCRIPT],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=ROOT,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout)
+    out = run_json(SCRIPT, devices=2, timeout=600)
     assert out["devices"] == 2 and out["objective_sharded"] is True
     a, b = out["sharded"], out["single"]
     # Each device runs the single-device program on its block: the same numbers up to the

@@ -2,21 +2,17 @@
 summary statistics, sharding over two host devices (subprocess) and the robustness CLI."""
 
 import json
-import os
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _host_devices import run_json
 
 import jaxhydro as jh
 
-ROOT = Path(__file__).resolve().parents[1]
 NOMINAL = jh.load_axis("bucket")
 GAINS = jh.design_gains(NOMINAL)
 # 0.4 s horizon (200 control periods): long enough for the initial-pressure transient and
@@ -212,21 +208,7 @@ SHARDED_SCRIPT = textwrap.dedent(
 
 
 def test_sharded_equals_single_device():
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (
-        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    ).strip()
-    env["JAX_PLATFORMS"] = "cpu"
-    proc = subprocess.run(
-        [sys.executable, "-c", SHARDED_SCRIPT],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=ROOT,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout)
+    out = run_json(SHARDED_SCRIPT, devices=2, timeout=300)
     assert out["devices"] == 2
     assert out["single_devices"] == [1] and out["sharded_devices"] == [2]
     assert out["status"][0] == out["status"][1] == [0] * 7
