@@ -39,7 +39,6 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.flatten_util import ravel_pytree
 
 import jaxhydro as jh
@@ -280,9 +279,9 @@ class Objective(eqx.Module):
             jax.value_and_grad(per_sample, has_aux=True),
             in_axes=(None, None, None) + (0,) * len(args),
         )
-        devices = jax.devices()
-        if self.sharded and len(devices) > 1 and scenarios.size % len(devices) == 0:
-            batched = _shard_over_batch(batched, devices, len(args))
+        devices = len(jax.devices())
+        if self.sharded and devices > 1 and scenarios.size % devices == 0:
+            batched = _shard_over_batch(batched, len(args))
         (_, costs), grads = batched(trainable, fixed, self.model, *args)
         return costs, grads
 
@@ -321,16 +320,18 @@ class Objective(eqx.Module):
         return loss, grad, info, costs
 
 
-def _shard_over_batch(fn, devices, n_batched: int):
-    """``fn(train, fixed, model, *batched)`` split over ``devices`` along the batch axis
-    (``shard_map``): the first three arguments replicated, the outputs batched."""
-    from jax.sharding import Mesh, PartitionSpec
+def _shard_over_batch(fn, n_batched: int):
+    """``fn(train, fixed, model, *batched)`` split over all host devices along the batch axis
+    (``shard_map`` on the sweep's mesh): the first three arguments replicated, the outputs
+    batched."""
+    from jax.sharding import PartitionSpec
 
-    mesh = Mesh(np.asarray(devices), ("batch",))
-    batch, shared = PartitionSpec("batch"), PartitionSpec()
+    from jaxhydro._sweep import _BATCH_AXIS, _batch_mesh
+
+    batch, shared = PartitionSpec(_BATCH_AXIS), PartitionSpec()
     return jax.shard_map(
         fn,
-        mesh=mesh,
+        mesh=_batch_mesh(),
         in_specs=(shared, shared, shared) + (batch,) * n_batched,
         out_specs=batch,
         # The scan's carry starts from replicated values and becomes per-device in the loop.

@@ -351,9 +351,11 @@ def replicate(setup: Setup, tree):
     (:attr:`Objective.sharded`), else ``tree`` unchanged."""
     if not setup.objective.sharded or len(jax.devices()) < 2:
         return tree
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    from jax.sharding import NamedSharding, PartitionSpec
 
-    replicated = NamedSharding(Mesh(np.asarray(jax.devices()), ("batch",)), PartitionSpec())
+    from jaxhydro._sweep import _batch_mesh
+
+    replicated = NamedSharding(_batch_mesh(), PartitionSpec())
     return jax.tree.map(lambda x: jax.device_put(x, replicated) if eqx.is_array(x) else x, tree)
 
 
