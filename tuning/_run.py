@@ -106,7 +106,9 @@ def make_setup(config: TuningConfig) -> Setup:
         config.loss_config(),
         outlier_factor=float(config.outlier_factor),
         barrier=barrier,
-        sharded=len(jax.devices()) > 1,
+        # Split the minibatch over the host devices only where they divide it (the same
+        # decision for the gradients and for replicate(): no half-sharded run).
+        sharded=len(jax.devices()) > 1 and config.batch % len(jax.devices()) == 0,
     )
     return Setup(
         config, nominal, param, objective, pool, val, config.val_options(), uncertainty, dtype
