@@ -60,7 +60,23 @@ QUICK = {
 }
 
 
+# The runs' persistent compilation cache (jaxhydro._cache), set by main(): None = the CLI's
+# default; else a dict of environment variables for every run.
+_CACHE_ENV: dict | None = None
+
+
+def cache_entries(cache_dir: Path | None) -> int | None:
+    """Entries in the runs' compilation cache (``None``: no cache)."""
+    if cache_dir is None:
+        return None
+    return sum(1 for p in cache_dir.glob("*-cache")) if cache_dir.is_dir() else 0
+
+
 def _run(args: list[str], timeout: float) -> tuple[int, float, str]:
+    env = dict(os.environ)
+    if _CACHE_ENV is not None:
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        env.update(_CACHE_ENV)
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(
@@ -70,6 +86,7 @@ def _run(args: list[str], timeout: float) -> tuple[int, float, str]:
             text=True,
             timeout=timeout,
             check=False,
+            env=env,
         )
     except subprocess.TimeoutExpired:
         return 124, time.perf_counter() - t0, f"timed out after {timeout:.0f} s"
@@ -114,6 +131,7 @@ def run_one(
     cmaes: bool,
     timeout: float,
     cmaes_from: Path | None = None,
+    cache_dir: Path | None = None,
 ):
     """Adam (default) and optionally CMA-ES for one axis and seed; returns a result row.
 
@@ -124,6 +142,8 @@ def run_one(
     base = ["tuning.optimize", "--axis", axis, "--seed", str(seed), "--no-progress", *extra]
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     row: dict = {"axis": axis, "seed": seed, "load_at_start": load}
+    # Compiled programs the Adam run finds on disk (0: it compiles everything; None: no cache).
+    row["cache_entries_at_start"] = cache_entries(cache_dir)
     rc, wall, err = _run([*base, "--out", str(folder / "adam"), "--overwrite"], timeout)
     row.update(adam_exit=rc, adam_wall_s=wall, adam_error=err)
     if rc not in (0, 3):
@@ -282,9 +302,37 @@ TARGETS = (
     (
         "default run (Adam, the whole command) < 5 min wall",
         lambda r: r["adam_wall_s"] < 300,
-        lambda r: f"{r['adam_wall_s']:.0f} s",
+        lambda r: f"{r['adam_wall_s']:.0f} s{_cache_note(r)}",
     ),
 )
+
+
+def _cache_note(row: dict) -> str:
+    """How the run started: with an empty compilation cache (cold), or programs on disk."""
+    n = row.get("cache_entries_at_start")
+    if n is None:
+        return ""
+    return ", cold cache" if n == 0 else f", warm cache ({n} entries)"
+
+
+def wall_by_cache(rows: list[dict]) -> str | None:
+    """The Adam wall times of the runs that started with an empty and with a warm cache."""
+    cold = [r["adam_wall_s"] for r in rows if r.get("cache_entries_at_start") == 0]
+    warm = [r["adam_wall_s"] for r in rows if (r.get("cache_entries_at_start") or 0) > 0]
+    if not cold and not warm:
+        return None
+    parts = []
+    for name, walls in (("cold cache (compiles everything)", cold), ("warm cache", warm)):
+        if walls:
+            under = sum(1 for w in walls if w < 300)
+            parts.append(
+                f"{name}: {len(walls)} run(s), {min(walls):.0f}-{max(walls):.0f} s, "
+                f"{under} under 5 min"
+            )
+    return (
+        "Adam wall time by the state of the persistent compilation cache (jaxhydro._cache; "
+        "one cache for every run of this command, emptied at its start): " + "; ".join(parts)
+    )
 
 
 def targets(rows: list[dict]) -> list[str]:
@@ -377,12 +425,20 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str | None) ->
             "are those of the earlier benchmark.",
         ]
     lines += ["", "Targets (each run, i.e. every axis and seed):", "", *targets(rows)]
+    by_cache = wall_by_cache(rows)
+    if by_cache is not None:
+        lines += ["", by_cache + "."]
     lines += ["", "Per run:", ""]
     for r in rows:
         reached = r.get("adam_to_reach")
         lines.append(
             f"- {r['axis']} seed {r['seed']}: exit {r.get('adam_exit')}"
             + (f" ({r['adam_error']})" if r.get("adam_error") else "")
+            + (
+                f", Adam {r['adam_wall_s']:.0f} s{_cache_note(r)}"
+                if r.get("adam_wall_s") is not None
+                else ""
+            )
             + (
                 f", CVaR90 {r['cvar_before_mm']:.3g} -> {r['cvar_after_mm']:.3g} mm "
                 f"({r['cvar_ratio']:.2f}x), max {r['max_before_mm']:.3g} -> "
@@ -451,6 +507,14 @@ def main(argv=None) -> int:
         "command's (Adam-only changes); the others run",
     )
     p.add_argument("--quick", action="store_true", help="tiny smoke configuration")
+    p.add_argument(
+        "--compile-cache",
+        choices=("shared", "off"),
+        default="shared",
+        help="shared (default): one persistent compilation cache, DIR/xla-cache, emptied at "
+        "the start, for every run (the first run of each program compiles it, as on a fresh "
+        "machine; the table says which runs started warm); off: every run compiles everything",
+    )
     p.add_argument("--timeout", type=float, default=3600.0, help="per run [s]")
     p.add_argument(
         "--table-only",
@@ -482,6 +546,14 @@ def main(argv=None) -> int:
         config.write_text(
             "[tuning]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in QUICK.items())
         )
+    global _CACHE_ENV
+    cache_dir = None
+    if args.compile_cache == "off":
+        _CACHE_ENV = {"JAXHYDRO_COMPILATION_CACHE": "0"}
+    elif not args.table_only:
+        cache_dir = (args.dir / "xla-cache").resolve()
+        shutil.rmtree(cache_dir, ignore_errors=True)
+        _CACHE_ENV = {"JAXHYDRO_CACHE_DIR": str(cache_dir), "JAXHYDRO_COMPILATION_CACHE": "1"}
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     rows = []
     for axis in axes:
@@ -500,6 +572,7 @@ def main(argv=None) -> int:
                     not args.no_cmaes,
                     args.timeout,
                     cmaes_from=args.cmaes_from,
+                    cache_dir=cache_dir,
                 )
             rows.append(row)
             print(json.dumps(row), flush=True)

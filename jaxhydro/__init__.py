@@ -8,6 +8,7 @@ and friction laws, the equations of the controller and observer) are in
 from importlib.metadata import PackageNotFoundError, version
 
 from . import blocks as blocks
+from ._cache import configure_compilation_cache as configure_compilation_cache
 from ._closed_loop import STATUS_LARGE_ERROR as STATUS_LARGE_ERROR
 from ._closed_loop import STATUS_LEFT_STROKE as STATUS_LEFT_STROKE
 from ._closed_loop import STATUS_NONFINITE as STATUS_NONFINITE

@@ -20,6 +20,10 @@ def test_bench_tuning_quick_writes_its_table(tmp_path):
     assert row["adam_exit"] in (0, 3) and row["cmaes_exit"] in (0, 3)
     assert row["trajectories"] > 0 and row["cmaes_trajectories"] > 0
     assert (tmp_path / "runs" / "bucket-0" / "comparison.png").exists()
+    # The benchmark's own compilation cache starts empty: the first run is a cold start.
+    assert row["cache_entries_at_start"] == 0
+    assert (tmp_path / "runs" / "xla-cache").is_dir()
+    assert "cold cache (compiles everything): 1 run(s)" in text
     assert out.with_suffix(".png").stat().st_size > 0
     # --table-only rebuilds the same table from the run folders (wall times from row.json).
     again = tmp_path / "again.md"
@@ -115,3 +119,19 @@ def test_targets_name_each_run_that_misses_and_count_an_unmeasured_value_as_miss
         "points at 80, 160, 240, 320, 400, 480, 640 trajectories, so the ratios to CMA-ES's "
         "1920 can only be 24, 12, 8, 6, 4.8, 4, ..." in text
     )
+
+
+def test_wall_times_are_split_by_the_compilation_cache_state():
+    rows = [
+        _row("boom", 0, adam_wall_s=310.0, cache_entries_at_start=0),
+        _row("boom", 1, adam_wall_s=250.0, cache_entries_at_start=7),
+        _row("boom", 2, adam_wall_s=305.0, cache_entries_at_start=7),
+    ]
+    text = bench_tuning.wall_by_cache(rows)
+    assert "cold cache (compiles everything): 1 run(s), 310-310 s, 0 under 5 min" in text
+    assert "warm cache: 2 run(s), 250-305 s, 1 under 5 min" in text
+    assert bench_tuning.wall_by_cache([_row("boom", 0)]) is None  # no cache recorded
+    lines = bench_tuning.targets(rows)
+    (wall,) = [x for x in lines if "5 min" in x]
+    assert "boom seed 0 (310 s, cold cache)" in wall
+    assert "boom seed 2 (305 s, warm cache (7 entries))" in wall

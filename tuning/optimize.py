@@ -110,6 +110,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="task of the scenarios: paper, point_to_point, digging or a task TOML",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not use the persistent XLA compilation cache (default: on, in "
+        "$JAXHYDRO_CACHE_DIR or ~/.cache/jaxhydro/xla; later runs skip ~45-60 s of compiling)",
+    )
     # Stops after N steps of this invocation, as an interruption would (tests of --resume).
     p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
     return p
@@ -156,6 +162,9 @@ def main(argv=None) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         jh.configure_cpu(devices="auto")
+    # Compiled programs depend on shapes and settings, not on the plants or the seed: a later
+    # run (another seed, --resume) loads them from disk (jaxhydro._cache).
+    jh.configure_compilation_cache(enable=not args.no_compile_cache)
     # float64 must be available for --dtype float64 and for sampling (float32 runs sample in
     # float64 and cast, so both see the same plants).
     jax.config.update("jax_enable_x64", True)

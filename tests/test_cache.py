@@ -1,0 +1,114 @@
+"""The persistent compilation cache of the CLIs (jaxhydro._cache)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import jaxhydro as jh
+from jaxhydro import _cache
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# One short closed-loop run, jitted; prints its metrics' exact bits, the cache hits and the
+# cache directory's entries. Run in a fresh process (the cache is process-wide JAX state).
+_SCRIPT = r"""
+import json, sys
+import jax
+import numpy as np
+hits = []
+jax.monitoring.register_event_listener(
+    lambda name, **kw: hits.append(name) if name == "/jax/compilation_cache/cache_hits" else None
+)
+import jaxhydro as jh
+info = jh.configure_compilation_cache(sys.argv[1], min_compile_time_s=0.0)
+jax.config.update("jax_enable_x64", True)
+plant = jh.load_axis("bucket")
+gains = jh.design_gains(plant)
+opts = jh.SimulationOptions(duration=0.2, metric_start=0.05)
+run = jax.jit(lambda g: jh.simulate(plant, g, options=opts, save_trajectory=False).metrics)
+m = run(gains)
+bits = [np.asarray(x).tobytes().hex() for x in jax.tree.leaves(m)]
+print(json.dumps({"info": info, "bits": bits, "hits": len(hits)}))
+"""
+
+
+def _run(cache_dir, env_extra=None):
+    env = dict(os.environ)
+    env.pop("JAXHYDRO_COMPILATION_CACHE", None)  # conftest turns it off for the other tests
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env.update(env_extra or {})
+    proc = subprocess.run(
+        [sys.executable, "-c", _SCRIPT, str(cache_dir)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout)
+
+
+def test_second_run_loads_from_the_cache_with_identical_results(tmp_path):
+    cache = tmp_path / "xla"
+    first = _run(cache)
+    assert first["info"] == {"enabled": True, "dir": str(cache), "source": "jaxhydro default"}
+    entries = sorted(p.name for p in cache.iterdir())
+    assert entries, "nothing was written to the cache"
+    second = _run(cache)
+    # Programs compiled in the first run came from disk (the first run may already hit
+    # entries it wrote itself, where two calls lower to the same program).
+    assert second["hits"] > first["hits"]
+    assert second["bits"] == first["bits"]  # bit for bit
+    assert sorted(p.name for p in cache.iterdir()) == entries  # nothing new to compile
+
+
+def test_disabled_by_environment_writes_nothing(tmp_path):
+    cache = tmp_path / "xla"
+    out = _run(cache, {"JAXHYDRO_COMPILATION_CACHE": "0"})
+    assert out["info"]["enabled"] is False
+    assert "JAXHYDRO_COMPILATION_CACHE" in out["info"]["source"]
+    assert not cache.exists()
+
+
+def test_user_jax_cache_dir_is_kept(tmp_path):
+    mine = tmp_path / "mine"
+    out = _run(tmp_path / "xla", {"JAX_COMPILATION_CACHE_DIR": str(mine)})
+    assert out["info"]["dir"] == str(mine)
+    assert out["info"]["source"].startswith("user")
+    assert not (tmp_path / "xla").exists()
+
+
+def test_enable_false_and_environment_switch(monkeypatch, tmp_path):
+    # Neither touches the JAX configuration, so they can run in this process.
+    assert jh.configure_compilation_cache(tmp_path / "a", enable=False)["enabled"] is False
+    monkeypatch.setenv("JAXHYDRO_COMPILATION_CACHE", "off")
+    assert jh.configure_compilation_cache(tmp_path / "b")["enabled"] is False
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_uncreatable_directory_warns_and_disables(monkeypatch, tmp_path):
+    monkeypatch.delenv("JAXHYDRO_COMPILATION_CACHE", raising=False)
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with pytest.warns(RuntimeWarning, match="compilation cache disabled"):
+        info = jh.configure_compilation_cache(blocker / "xla")
+    assert info["enabled"] is False
+
+
+def test_default_directory(monkeypatch, tmp_path):
+    monkeypatch.setenv("JAXHYDRO_CACHE_DIR", str(tmp_path / "c"))
+    assert _cache.default_cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("JAXHYDRO_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert _cache.default_cache_dir() == tmp_path / "xdg" / "jaxhydro" / "xla"
+
+
+@pytest.mark.parametrize("kwargs", [{"min_compile_time_s": -1.0}, {"max_bytes": 0}])
+def test_bad_arguments(kwargs, tmp_path):
+    with pytest.raises(ValueError, match=next(iter(kwargs))):
+        jh.configure_compilation_cache(tmp_path, **kwargs)
