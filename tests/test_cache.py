@@ -112,3 +112,41 @@ def test_default_directory(monkeypatch, tmp_path):
 def test_bad_arguments(kwargs, tmp_path):
     with pytest.raises(ValueError, match=next(iter(kwargs))):
         jh.configure_compilation_cache(tmp_path, **kwargs)
+
+
+def test_tuning_cli_has_the_switch():
+    from tuning.optimize import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["--axis", "bucket", "--no-compile-cache"]).no_compile_cache
+    assert not parser.parse_args(["--axis", "bucket"]).no_compile_cache
+    assert "--no-compile-cache" in parser.format_help()
+
+
+def test_training_programs_are_the_same_for_every_seed():
+    # A seed-dependent constant in the compiled step (the minibatch key closed over) would
+    # give every seed its own cache entry: a later run would compile everything again.
+    import jax
+    import jax.numpy as jnp
+
+    import tuning
+    from tests.test_tuning import TINY
+    from tuning._run import make_optimizer, make_population_loss, make_update
+
+    texts = []
+    for seed in (0, 1):
+        setup = tuning.make_setup(tuning.config_from_dict(dict(TINY, seed=seed)))
+        theta = setup.param.init(setup.dtype)
+        trainable, fixed = setup.param.partition(theta)
+        optimizer, _ = make_optimizer(setup.config)
+        with jax.numpy_dtype_promotion("standard"):
+            state = optimizer.init(trainable)
+        update = make_update(setup, optimizer)
+        step, scale = jnp.asarray(0), jnp.asarray(1.0, setup.dtype)
+        args = (trainable, fixed, state, setup.pool, step, scale, None, update.key)
+        pop = make_population_loss(setup)
+        vectors = jnp.zeros((2, len(setup.param.trainable)), setup.dtype)
+        pop_args = (vectors, setup.pool, jnp.asarray(0), pop.key)
+        texts.append((update.jitted.lower(*args).as_text(), pop.jitted.lower(*pop_args).as_text()))
+    assert texts[0][0] == texts[1][0]
+    assert texts[0][1] == texts[1][1]

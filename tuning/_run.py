@@ -310,11 +310,17 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
     pool monitor halves it after a rejected step).
     """
     config, param, objective = setup.config, setup.param, setup.objective
+    # The minibatch key is an argument, not a constant of the program: the compiled step is
+    # then the same for every seed, and a later run loads it from the persistent compilation
+    # cache (jaxhydro._cache) instead of compiling it again.
     key = jax.random.key(config.seed)
     paired = uses_paired_test(setup)
 
-    @jax.jit
     def update(trainable, fixed, opt_state, pool, step, lr_scale, extra=None):
+        return _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, key)
+
+    @jax.jit
+    def _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, key):
         if counter is not None:
             counter.count += 1  # Python side effect: runs only while tracing
         batch = minibatch(pool, key, step, config.batch, extra, overlap=paired)
@@ -345,6 +351,8 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
         }
         return trainable, opt_state, stats
 
+    update._cache_size = _update._cache_size  # compiled executables (compile-once tests)
+    update.jitted, update.key = _update, key  # the program and its key argument
     return update
 
 
@@ -815,8 +823,11 @@ def make_population_loss(setup: Setup):
     config, param, objective = setup.config, setup.param, setup.objective
     key = jax.random.fold_in(jax.random.key(config.seed), 0x434D41)  # "CMA"
 
-    @jax.jit
     def population_loss(vectors, pool, generation):
+        return _population_loss(vectors, pool, generation, key)
+
+    @jax.jit  # the key an argument: one program for every seed (see make_update)
+    def _population_loss(vectors, pool, generation, key):
         batch = minibatch(pool, key, generation, config.cmaes_batch)
 
         def one(v):
@@ -825,6 +836,8 @@ def make_population_loss(setup: Setup):
 
         return jax.vmap(one)(vectors)
 
+    population_loss._cache_size = _population_loss._cache_size
+    population_loss.jitted, population_loss.key = _population_loss, key
     return population_loss
 
 
