@@ -227,6 +227,8 @@ def collect(row: dict, folder: Path) -> dict:
         steps=len(hist["train"]),
         trajectories=val["after"].get("trajectories", {}).get("total"),
     )
+    if isinstance(val.get("wall_s"), dict):  # where the Adam run's time went [s]
+        row["adam_wall_parts_s"] = {k: float(v) for k, v in val["wall_s"].items()}
     if wc.get("searched"):
         row.update(
             worst_before_mm=wc["before"]["worst_rms_position_error_m"] * 1e3,
@@ -305,6 +307,16 @@ TARGETS = (
         lambda r: f"{r['adam_wall_s']:.0f} s{_cache_note(r)}",
     ),
 )
+
+
+def _wall_parts(parts: dict) -> str:
+    """The Adam run's ``validation.json`` ``wall_s``: optimiser, validation sweeps, checks."""
+    names = (
+        ("optimiser", "optimiser"),
+        ("validation", "validation sweeps"),
+        ("report_checks", "report checks incl. worst case"),
+    )
+    return ", ".join(f"{label} {parts[k]:.0f} s" for k, label in names if k in parts)
 
 
 def _cache_note(row: dict) -> str:
@@ -436,6 +448,11 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str | None) ->
             + (f" ({r['adam_error']})" if r.get("adam_error") else "")
             + (
                 f", Adam {r['adam_wall_s']:.0f} s{_cache_note(r)}"
+                + (
+                    f" ({_wall_parts(r['adam_wall_parts_s'])})"
+                    if r.get("adam_wall_parts_s")
+                    else ""
+                )
                 if r.get("adam_wall_s") is not None
                 else ""
             )

@@ -135,3 +135,15 @@ def test_wall_times_are_split_by_the_compilation_cache_state():
     (wall,) = [x for x in lines if "5 min" in x]
     assert "boom seed 0 (310 s, cold cache)" in wall
     assert "boom seed 2 (305 s, warm cache (7 entries))" in wall
+
+
+def test_wall_parts_name_where_the_time_went():
+    parts = {
+        "optimiser": 95.4,
+        "validation": 160.1,
+        "worst_case_check": 35.0,
+        "report_checks": 40.7,
+    }
+    assert bench_tuning._wall_parts(parts) == (
+        "optimiser 95 s, validation sweeps 160 s, report checks incl. worst case 41 s"
+    )

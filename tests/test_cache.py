@@ -1,17 +1,12 @@
 """The persistent compilation cache of the CLIs (jaxhydro._cache)."""
 
-import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+from _host_devices import run_json
 
 import jaxhydro as jh
 from jaxhydro import _cache
-
-ROOT = Path(__file__).resolve().parents[1]
 
 # One short closed-loop run, jitted; prints its metrics' exact bits, the cache hits and the
 # cache directory's entries. Run in a fresh process (the cache is process-wide JAX state).
@@ -41,16 +36,7 @@ def _run(cache_dir, env_extra=None):
     env.pop("JAXHYDRO_COMPILATION_CACHE", None)  # conftest turns it off for the other tests
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env.update(env_extra or {})
-    proc = subprocess.run(
-        [sys.executable, "-c", _SCRIPT, str(cache_dir)],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=ROOT,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(proc.stdout)
+    return run_json(_SCRIPT, devices=1, args=(cache_dir,), env=env)
 
 
 def test_second_run_loads_from_the_cache_with_identical_results(tmp_path):
@@ -128,9 +114,9 @@ def test_training_programs_are_the_same_for_every_seed():
     # give every seed its own cache entry: a later run would compile everything again.
     import jax
     import jax.numpy as jnp
+    from test_tuning import TINY
 
     import tuning
-    from tests.test_tuning import TINY
     from tuning._run import make_optimizer, make_population_loss, make_update
 
     texts = []
