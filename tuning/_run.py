@@ -351,9 +351,15 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
         }
         return trainable, opt_state, stats
 
-    update._cache_size = _update._cache_size  # compiled executables (compile-once tests)
-    update.jitted, update.key = _update, key  # the program and its key argument
-    return update
+    return _key_bound(update, _update, key)
+
+
+def _key_bound(wrapper, jitted, key):
+    """``wrapper`` (which calls ``jitted`` with ``key`` as its last argument) with the
+    compiled program exposed: ``_cache_size`` (compile-once tests), ``jitted`` and ``key``."""
+    wrapper._cache_size = jitted._cache_size
+    wrapper.jitted, wrapper.key = jitted, key
+    return wrapper
 
 
 def replicate(setup: Setup, tree):
@@ -836,9 +842,7 @@ def make_population_loss(setup: Setup):
 
         return jax.vmap(one)(vectors)
 
-    population_loss._cache_size = _population_loss._cache_size
-    population_loss.jitted, population_loss.key = _population_loss, key
-    return population_loss
+    return _key_bound(population_loss, _population_loss, key)
 
 
 def run_cmaes(
