@@ -1,11 +1,13 @@
 """Smoke test of python -m benchmarks.bench_tuning --quick (numbers not checked)."""
 
 import json
+import shutil
+from pathlib import Path
 
 from benchmarks import bench_tuning
 
 
-def test_bench_tuning_quick_writes_its_table(tmp_path):
+def test_bench_tuning_quick_writes_its_table(tmp_path, monkeypatch):
     out = tmp_path / "tuning.md"
     args = ["--quick", "--axes", "bucket", "--dir", str(tmp_path / "runs"), "--out", str(out)]
     rc = bench_tuning.main(args)
@@ -38,9 +40,24 @@ def test_bench_tuning_quick_writes_its_table(tmp_path):
 
     # --cmaes-from: a second benchmark reruns Adam and takes the CMA-ES run that has its
     # configuration (wall time and exit code along), and says so in its table.
+    # Its Adam run is the first benchmark's, copied (the real run is tested above; a second
+    # one would only compile everything again): the CMA-ES reuse is what is tested here.
     second = tmp_path / "second"
     args2 = ["--quick", "--axes", "bucket", "--dir", str(second)]
+    real_run, calls = bench_tuning._run, []
+
+    def copy_adam(args, timeout):
+        calls.append(args)
+        if args[0] == "tuning.optimize" and "--method" not in args:
+            out = Path(args[args.index("--out") + 1])
+            shutil.copytree(tmp_path / "runs" / "bucket-0" / "adam", out)
+            return 0, 1.0, ""
+        return real_run(args, timeout)
+
+    monkeypatch.setattr(bench_tuning, "_run", copy_adam)
     assert bench_tuning.main([*args2, "--cmaes-from", str(tmp_path / "runs")]) == 0
+    # Adam, then only the comparison: no CMA-ES run.
+    assert [a[0] for a in calls] == ["tuning.optimize", "tuning.compare"]
     (row2,) = json.loads((second / "tuning.json").read_text())
     assert row2["cmaes_reused_from"] == str(tmp_path / "runs" / "bucket-0" / "cmaes")
     assert row2["cmaes_wall_s"] == row["cmaes_wall_s"]

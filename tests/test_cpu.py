@@ -111,22 +111,24 @@ def test_importing_a_cli_does_not_start_jax():
     in main(), which works only while JAX's backend has not started: importing the module (as
     ``python -m`` does before main runs) must not start it. TuningConfig() at import time once
     did, and the tuner ran at JAX's defaults on one device, about 3x slower per step."""
+    # One process for all: a module that starts the backend when imported does so at its
+    # first import, so the check after each top-level import catches it (and names the
+    # top-level module whose import it was), as one fresh process per module would.
     code = (
         "import importlib, sys\n"
         "from jax._src import xla_bridge as xb\n"
-        "started = []\n"
         "for m in sys.argv[1:]:\n"
         "    importlib.import_module(m)\n"
         "    if xb._backends:\n"
-        "        started.append(m)\n"
-        "print(','.join(started))\n"
+        "        print(m)\n"
+        "        break\n"
     )
-    for module in CLI_MODULES:  # one process per module: each import on a fresh JAX
-        proc = subprocess.run(
-            [sys.executable, "-c", code, module],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=Path(__file__).resolve().parents[1],
-        )
-        assert proc.stdout.strip() == "", f"importing {module} started JAX's backend"
+    proc = subprocess.run(
+        [sys.executable, "-c", code, *CLI_MODULES],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    started = proc.stdout.strip()
+    assert started == "", f"importing {started} started JAX's backend"
