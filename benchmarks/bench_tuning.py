@@ -96,7 +96,7 @@ def _run(args: list[str], timeout: float) -> tuple[int, float, str]:
 
 # Tuner options that only the Adam run reads (tuning/_run.py: make_optimizer, run_adam):
 # a CMA-ES run saved before one of them existed ran exactly as it would now.
-ADAM_ONLY_FIELDS = frozenset({"adam_b1", "val_steps"})
+ADAM_ONLY_FIELDS = frozenset({"adam_b1", "adam_b2", "barrier_projection", "val_steps"})
 
 
 def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> str | None:

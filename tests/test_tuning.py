@@ -496,6 +496,8 @@ def test_config_errors_name_the_field(tmp_path):
         ({"val_steps": [0, 5]}, "tuning.val_steps: must be increasing integers >= 1"),
         ({"val_steps": 5}, "tuning.val_steps: must be a list"),
         ({"adam_b1": 1.0}, "tuning.adam_b1: must be a number in \\[0, 1\\)"),
+        ({"adam_b2": -0.1}, "tuning.adam_b2: must be a number in \\[0, 1\\)"),
+        ({"barrier_projection": 1}, "tuning.barrier_projection: expected bool"),
         (
             {"uncertainty": {"mass": {"mode": "relative", "lo": 0.0, "hi": 0.0}}},
             "tuning.uncertainty.mass.lo",
@@ -515,7 +517,7 @@ def test_config_errors_name_the_field(tmp_path):
         st.sampled_from(
             ["steps", "batch", "learning_rate", "dtype", "trainable", "bounds", "loss", "seed"]
             + ["samples_val", "train_duration_s", "method", "axis", "outlier_factor", "bogus"]
-            + ["val_steps", "adam_b1"]
+            + ["val_steps", "adam_b1", "adam_b2"]
         ),
         st.one_of(
             st.integers(-5, 10**13),

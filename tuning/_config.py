@@ -114,6 +114,10 @@ class TuningConfig:
     final_lr_fraction: float = 0.1  # cosine decay to this fraction of the peak
     clip_norm: float = 1.0  # global-norm gradient clipping before Adam
     adam_b1: float = 0.9  # Adam's first-moment (momentum) decay, in [0, 1)
+    # Adam's second-moment decay, in [0, 1). 0.9 measured on every axis and seed: lower
+    # held-out CVaR90 and max, the 5x reach of CMA-ES's loss in 9 of 15 runs instead of 10
+    # (benchmarks/results/tuning_adam_b2_0.9.md): not the default yet.
+    adam_b2: float = 0.999
     # Per-plant gradient outliers: each plant's gradient is scaled to at most this many times
     # the batch's median per-plant gradient norm (0: off); see tuning/_objective.py.
     outlier_factor: float = 5.0
@@ -132,6 +136,14 @@ class TuningConfig:
     # Stability barrier on the design rules' margins (0: off); see StabilityBarrier.
     barrier_weight: float = 10.0
     barrier_onset: float = 0.7
+    # Adam only: after each step, move the gains to the closest point where no barrier ratio
+    # exceeds the onset (Objective.project_onto_barrier) instead of letting the penalty push
+    # them back. Off: measured on the boom (seeds 0, 3, 4) it removed the penalty's gradient
+    # spike at steps 13-19, but the gains then stayed on the onset, where light, soft-oil
+    # held-out plants failed at 3, 6 and 0 of the 11 curve points, and the runs ended at a
+    # validation CVaR90 of 0.24-0.28 mm against 0.17-0.19 mm (tuning/README.md, "Barrier
+    # projection").
+    barrier_projection: bool = False
     # Position-loop damping edge of the barrier at the box's heaviest plant (0: no damping
     # margin); see StabilityBarrier in tuning/_objective.py.
     barrier_edge_damping: float = 0.25
@@ -260,9 +272,12 @@ class TuningConfig:
                 bad(name, f"must be a finite number > 0, got {v!r}")
         if not self.reject_factor >= 1:
             bad("reject_factor", f"must be >= 1, got {self.reject_factor!r}")
-        b1 = self.adam_b1
-        if isinstance(b1, bool) or not (isinstance(b1, (int, float)) and 0 <= b1 < 1):
-            bad("adam_b1", f"must be a number in [0, 1), got {b1!r}")
+        if not isinstance(self.barrier_projection, bool):
+            bad("barrier_projection", f"must be true or false, got {self.barrier_projection!r}")
+        for name in ("adam_b1", "adam_b2"):
+            b = getattr(self, name)
+            if isinstance(b, bool) or not (isinstance(b, (int, float)) and 0 <= b < 1):
+                bad(name, f"must be a number in [0, 1), got {b!r}")
         for name in (
             "outlier_factor",
             "max_step",

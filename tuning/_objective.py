@@ -34,6 +34,7 @@ away from the stability edge instead of stepping over it and being pulled back.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import equinox as eqx
@@ -232,6 +233,50 @@ class Objective(eqx.Module):
         )
         return loss + self.penalty(theta), info
 
+    def barrier_ratios(self, trainable, fixed):
+        """The barrier's margin ratios (:meth:`StabilityBarrier.ratios`, in name order) of the
+        gains of ``(trainable, fixed)``, as one vector."""
+        ratios = self.barrier.ratios(self.param.gains(eqx.combine(trainable, fixed)))
+        return jnp.stack([ratios[k] for k in sorted(ratios)])
+
+    def project_onto_barrier(self, trainable, fixed, reference, iterations: int = 6):
+        """``trainable`` moved back to where no barrier ratio exceeds its onset (or its value
+        at ``reference``, the point before the step, where that was already above).
+
+        The closest point in log-gain space, by sequential linearisation: with ``x`` the
+        point, each of ``iterations`` steps linearises the ratios at the current ``v``
+        (``q(v) + J (y - v)``, ``J`` their Jacobian at ``v``) and moves to the closest point
+        to ``x`` under the linearised limits, a quadratic programme with one inequality per
+        ratio solved exactly by its KKT conditions over every subset of active ratios (at most
+        2^4). The fixed point is the projection's KKT point: a ratio log-linear in the gains
+        (the force loop's ``K/phi``) is met on its plane's normal exactly, several curved ones
+        where an independent constrained solver meets them (tests/test_barrier_projection.py).
+        Then the gain box (:meth:`GainParametrisation.project`). A point that exceeds nothing
+        is returned unchanged (bit for bit).
+
+        With ``barrier_projection`` the Adam run applies it after each step: the optimiser
+        then slides along the barrier's onset instead of running into the penalty, whose
+        steep gradient (weight per ratio over ``1 - onset``) carries Adam's momentum and
+        second-moment estimate off for several steps. Off by default: measured, the gains
+        that stay on the onset are not safe for every plant (tuning/README.md, "Barrier
+        projection").
+        """
+        if self.barrier is None:
+            return trainable
+        vector, unflatten = ravel_pytree(trainable)
+
+        def q(v):
+            return self.barrier_ratios(unflatten(v), fixed)
+
+        onset = jnp.asarray(self.barrier.onset, vector.dtype)
+        limit = jnp.maximum(onset, q(ravel_pytree(reference)[0]))
+        v = vector
+        for _ in range(iterations):
+            jac = jax.jacrev(q)(v)
+            v = vector - jac.T @ _least_distance_multipliers(jac, q(v) - limit + jac @ (vector - v))
+        moved = jnp.any(q(vector) > limit)
+        return self.param.project(unflatten(jnp.where(moved, v, vector)))
+
     def split_loss(self, trainable, fixed, scenarios: jh.Scenarios):
         return self.loss(eqx.combine(trainable, fixed), scenarios)
 
@@ -318,6 +363,29 @@ class Objective(eqx.Module):
             loss = loss + value
             grad = jax.tree.map(jnp.add, grad, g_barrier)
         return loss, grad, info, costs
+
+
+def _least_distance_multipliers(jac, excess):
+    """Multipliers ``lam >= 0`` of ``min ||d||^2 subject to excess + jac d <= 0`` (``d = -jac^T
+    lam``): the KKT conditions checked on every subset of active rows (a few: one per barrier
+    ratio), the valid subset with the shortest ``d`` taken (no rows active if none is exceeded)."""
+    n = excess.shape[0]
+    gram = jac @ jac.T
+    ridge = 1e-12 * (jnp.trace(gram) + 1.0)
+    best_lam, best_norm = jnp.zeros_like(excess), jnp.asarray(jnp.inf, excess.dtype)
+    for subset in itertools.product((False, True), repeat=n):
+        mask = jnp.asarray(subset)
+        g = jnp.where(mask[:, None] & mask[None, :], gram, 0.0)
+        g = g + jnp.diag(jnp.where(mask, ridge, 1.0))
+        lam = jnp.where(mask, jnp.linalg.solve(g, jnp.where(mask, excess, 0.0)), 0.0)
+        slack = excess - gram @ lam  # the linearised ratios' excess after the move
+        tol = 1e-9 * (1.0 + jnp.max(jnp.abs(excess)))
+        valid = jnp.all(lam >= -tol) & jnp.all(jnp.where(mask, True, slack <= tol))
+        norm = jnp.where(valid, lam @ gram @ lam, jnp.inf)
+        better = norm < best_norm
+        best_lam = jnp.where(better, lam, best_lam)
+        best_norm = jnp.where(better, norm, best_norm)
+    return best_lam
 
 
 def _shard_over_batch(fn, n_batched: int):

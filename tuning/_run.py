@@ -282,7 +282,7 @@ def make_optimizer(config: TuningConfig):
         decay_steps=max(config.steps, config.warmup_steps + 1),
         end_value=config.learning_rate * config.final_lr_fraction,
     )
-    adam = optax.adam(schedule, b1=config.adam_b1)
+    adam = optax.adam(schedule, b1=config.adam_b1, b2=config.adam_b2)
     return optax.chain(optax.clip_by_global_norm(config.clip_norm), adam), schedule
 
 
@@ -341,7 +341,10 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
             updates = jax.tree.map(
                 lambda u: jnp.clip(u, -config.max_step, config.max_step), updates
             )
+        before = trainable
         trainable = param.project(optax.apply_updates(trainable, updates))
+        if config.barrier_projection:
+            trainable = objective.project_onto_barrier(trainable, fixed, before)
         stats = {
             "loss": loss,
             "grad_norm": optax.tree.norm(grad),

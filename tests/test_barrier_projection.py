@@ -1,0 +1,159 @@
+"""Adam's barrier projection (tuning/_objective.py, Objective.project_onto_barrier): an exact
+Euclidean projection where the margin is log-linear (the force loop's K/phi), the same point
+as an independent constrained solver (scipy SLSQP) where several margins are violated, the
+identity where none is, and a training step that stays at the onset where, without it, the
+same step goes past."""
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+from scipy.optimize import minimize
+
+import tuning
+from tuning._run import make_optimizer, make_setup, make_update
+
+NAMES = ("damping", "force_loop", "modal", "observer")  # barrier_ratios' order (sorted)
+
+
+@pytest.fixture(scope="module")
+def boom():
+    config = tuning.config_from_dict(
+        {
+            "axis": "boom",
+            "samples_train": 8,
+            "samples_val": 4,
+            "batch": 4,
+            "train_duration_s": 0.4,
+            "train_metric_start_s": 0.1,
+            "val_duration_s": 0.5,
+            "val_metric_start_s": 0.1,
+        }
+    )
+    setup = make_setup(config)
+    return setup, *setup.param.partition(setup.param.init(setup.dtype))
+
+
+def _moved(trainable, **log_ratios):
+    return eqx.tree_at(
+        lambda t: [getattr(t, k) for k in log_ratios],
+        trainable,
+        [getattr(trainable, k) + v for k, v in log_ratios.items()],
+    )
+
+
+def test_force_loop_alone_is_projected_exactly_onto_its_plane(boom):
+    setup, design, fixed = boom
+    obj = setup.objective
+    onset = obj.barrier.onset
+    q0 = dict(zip(NAMES, np.asarray(obj.barrier_ratios(design, fixed)), strict=True))
+    # K/phi up until q_F = 0.8: past the onset, every other ratio still inside.
+    lift = math.log(0.8 / q0["force_loop"])
+    point = _moved(design, K=0.5 * lift, phi=-0.5 * lift)
+    q = dict(zip(NAMES, np.asarray(obj.barrier_ratios(point, fixed)), strict=True))
+    assert q["force_loop"] == pytest.approx(0.8, rel=1e-12)
+    assert all(q[k] < onset for k in NAMES if k != "force_loop")
+    out = obj.project_onto_barrier(point, fixed, design)
+    # q_F = c exp(theta_K - theta_phi): the feasible set is a half-space in log-gains, and its
+    # projection moves K and phi by -/+ log(0.8 / onset) / 2, nothing else.
+    # (To 1e-10: the Gram matrix carries a 1e-12 relative ridge.)
+    delta = math.log(0.8 / onset)
+    np.testing.assert_allclose(float(out.K), float(point.K) - delta / 2, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(float(out.phi), float(point.phi) + delta / 2, rtol=0, atol=1e-10)
+    for name in ("k_p", "k_v", "L1", "L2", "M"):
+        assert float(getattr(out, name)) == float(getattr(point, name))
+    q_out = np.asarray(obj.barrier_ratios(out, fixed))
+    assert q_out[NAMES.index("force_loop")] == pytest.approx(onset, rel=1e-10)
+
+
+def test_inside_the_onset_the_projection_is_the_identity(boom):
+    setup, design, fixed = boom
+    point = _moved(design, K=0.3, k_p=0.2, L1=-0.2)
+    assert np.all(np.asarray(setup.objective.barrier_ratios(point, fixed)) < 0.7)
+    out = jax.jit(lambda a: setup.objective.project_onto_barrier(a, fixed, design))(point)
+    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(point), strict=True):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+
+
+def test_several_violated_margins_meet_an_independent_constrained_solver(boom):
+    """Force loop, damping and modal margins past the onset at once (K/phi up, k_p up, k_v and
+    L1 down: the direction the boom's runs take); the Gauss-Newton projection and SLSQP's
+    least-distance point under q <= onset agree."""
+    setup, design, fixed = boom
+    obj = setup.objective
+    onset = obj.barrier.onset
+    point = _moved(design, K=1.2, phi=-0.45, k_p=0.75, k_v=-0.55, L1=-0.45)
+    q = np.asarray(obj.barrier_ratios(point, fixed))
+    assert np.sum(q > onset) >= 3
+    # A move of 0.6 in log-gains (the training steps' are ~0.05, which the default 6
+    # iterations resolve): iterated to its fixed point.
+    out = obj.project_onto_barrier(point, fixed, design, iterations=20)
+    q_out = np.asarray(obj.barrier_ratios(out, fixed))
+    assert np.all(q_out <= onset + 1e-9)
+    assert np.any(q_out >= onset - 1e-9)  # on the boundary, not deep inside
+
+    x0, unflatten = ravel_pytree(point)
+    ratios = jax.jit(lambda v: obj.barrier_ratios(unflatten(v), fixed))
+    jac = jax.jit(jax.jacrev(lambda v: obj.barrier_ratios(unflatten(v), fixed)))
+    x0 = np.asarray(x0)
+    ref = minimize(
+        lambda x: float(np.sum((x - x0) ** 2)),
+        x0,
+        jac=lambda x: 2 * (x - x0),
+        constraints=[
+            {
+                "type": "ineq",
+                "fun": lambda x: onset - np.asarray(ratios(jnp.asarray(x))),
+                "jac": lambda x: -np.asarray(jac(jnp.asarray(x))),
+            }
+        ],
+        method="SLSQP",
+        options={"ftol": 1e-14, "maxiter": 200},
+    )
+    assert ref.success, ref.message
+    got = np.asarray(ravel_pytree(out)[0])
+    dist_got, dist_ref = np.linalg.norm(got - x0), np.linalg.norm(ref.x - x0)
+    # Not every exceeded ratio ends on its limit (here the damping margin is met by the
+    # moves the others need): the least distance, not the least squares of the excesses.
+    assert np.sum(np.abs(q_out - onset) < 1e-9) < np.sum(q > onset)
+    # KKT at the result: the move is minus a non-negative combination of the active ratios'
+    # gradients there.
+    active = np.abs(q_out - onset) < 1e-9
+    grads = np.asarray(jac(jnp.asarray(got)))[active]
+    move = got - x0
+    lam, *_ = np.linalg.lstsq(grads.T, -move, rcond=None)
+    assert np.all(lam > 0)
+    assert np.linalg.norm(grads.T @ lam + move) <= 1e-8 * np.linalg.norm(move)
+    # SLSQP stops on its objective, the squared distance, so its point is less sharp than
+    # its distance: the same distance to 1e-8, the same point to 1e-4 of it.
+    np.testing.assert_allclose(dist_got, dist_ref, rtol=1e-8)
+    np.testing.assert_allclose(got, ref.x, atol=1e-4 * dist_ref)
+
+
+def test_a_training_step_stays_at_the_onset_and_goes_past_without_the_projection(boom):
+    setup, design, fixed = boom
+    obj = setup.objective
+    # Start just inside the force loop's onset, with a step size that crosses it.
+    q0 = float(obj.barrier_ratios(design, fixed)[NAMES.index("force_loop")])
+    lift = math.log(0.69 / q0)
+    start = _moved(design, K=0.5 * lift, phi=-0.5 * lift)
+    results = {}
+    for projection in (True, False):
+        config = dataclasses.replace(
+            setup.config, barrier_projection=projection, learning_rate=0.2, warmup_steps=0
+        )
+        s = dataclasses.replace(setup, config=config)
+        optimizer, _ = make_optimizer(config)
+        update = make_update(s, optimizer)
+        state = optimizer.init(start)
+        one = jnp.asarray(1.0, s.dtype)
+        new, _, _ = update(start, fixed, state, s.pool, jnp.asarray(0), one)
+        results[projection] = np.asarray(obj.barrier_ratios(new, fixed))
+    onset = obj.barrier.onset
+    assert np.max(results[False]) > onset + 0.01  # the plain step goes past the onset
+    assert np.all(results[True] <= onset + 1e-9)
