@@ -270,11 +270,14 @@ class Objective(eqx.Module):
 
         onset = jnp.asarray(self.barrier.onset, vector.dtype)
         limit = jnp.maximum(onset, q(ravel_pytree(reference)[0]))
-        v = vector
-        for _ in range(iterations):
+        q_point = q(vector)
+        v, q_v = vector, q_point
+        for i in range(iterations):
             jac = jax.jacrev(q)(v)
-            v = vector - jac.T @ _least_distance_multipliers(jac, q(v) - limit + jac @ (vector - v))
-        moved = jnp.any(q(vector) > limit)
+            v = vector - jac.T @ _least_distance_multipliers(jac, q_v - limit + jac @ (vector - v))
+            if i + 1 < iterations:
+                q_v = q(v)
+        moved = jnp.any(q_point > limit)
         return self.param.project(unflatten(jnp.where(moved, v, vector)))
 
     def split_loss(self, trainable, fixed, scenarios: jh.Scenarios):
@@ -372,6 +375,7 @@ def _least_distance_multipliers(jac, excess):
     n = excess.shape[0]
     gram = jac @ jac.T
     ridge = 1e-12 * (jnp.trace(gram) + 1.0)
+    tol = 1e-9 * (1.0 + jnp.max(jnp.abs(excess)))
     best_lam, best_norm = jnp.zeros_like(excess), jnp.asarray(jnp.inf, excess.dtype)
     for subset in itertools.product((False, True), repeat=n):
         mask = jnp.asarray(subset)
@@ -379,7 +383,6 @@ def _least_distance_multipliers(jac, excess):
         g = g + jnp.diag(jnp.where(mask, ridge, 1.0))
         lam = jnp.where(mask, jnp.linalg.solve(g, jnp.where(mask, excess, 0.0)), 0.0)
         slack = excess - gram @ lam  # the linearised ratios' excess after the move
-        tol = 1e-9 * (1.0 + jnp.max(jnp.abs(excess)))
         valid = jnp.all(lam >= -tol) & jnp.all(jnp.where(mask, True, slack <= tol))
         norm = jnp.where(valid, lam @ gram @ lam, jnp.inf)
         better = norm < best_norm
