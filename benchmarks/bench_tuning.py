@@ -98,12 +98,17 @@ def _run(args: list[str], timeout: float) -> tuple[int, float, str]:
 # a CMA-ES run saved before one of them existed ran exactly as it would now.
 ADAM_ONLY_FIELDS = frozenset({"adam_b1", "adam_b2", "barrier_projection", "val_steps"})
 
+# Options added to the tuner since, with the value that runs exactly as before they existed:
+# a CMA-ES run saved without one ran as this command does when it asks for that value.
+NEUTRAL_DEFAULTS = {"barrier_light_modal_scale": 0.0}
+
 
 def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> str | None:
     """Why the CMA-ES run ``source/AXIS-SEED/cmaes`` can not stand for this command's, or
     ``None`` if it can: it finished, and its ``config.json`` is the configuration this command
     would run (every field it holds equal; a field it lacks must be one of
-    :data:`ADAM_ONLY_FIELDS`, added to the tuner since)."""
+    :data:`ADAM_ONLY_FIELDS`, or asked for at its value of :data:`NEUTRAL_DEFAULTS`: added to
+    the tuner since)."""
     from tuning._config import TuningConfig, load_config
 
     run = source / f"{axis}-{seed}" / "cmaes"
@@ -116,6 +121,8 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
         if key not in want:
             return f"{run}: field {key!r} is no longer a tuner option"
         if key not in have:
+            if key in NEUTRAL_DEFAULTS and want[key] == NEUTRAL_DEFAULTS[key]:
+                continue
             if key not in ADAM_ONLY_FIELDS:
                 return f"{run}: its configuration lacks {key!r}, which the CMA-ES run reads"
         elif have[key] != want[key]:

@@ -74,8 +74,13 @@ def test_bench_tuning_quick_writes_its_table(tmp_path, monkeypatch):
     why = bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs")
     assert why is not None and "cmaes_popsize" in why
     del fields["adam_b1"], fields["val_steps"]  # Adam-only options added since: same run
+    del fields["barrier_light_modal_scale"]  # added since, asked for at its neutral value
     saved.write_text(json.dumps(fields))
     assert bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
+    light = second / "light.toml"  # ... but not at another value: CMA-ES reads the barrier
+    light.write_text(config.read_text().rstrip() + "\nbarrier_light_modal_scale = 0.25\n")
+    why = bench_tuning.reusable_cmaes("bucket", 0, light, tmp_path / "runs")
+    assert why is not None and "barrier_light_modal_scale" in why
     del fields["cmaes_batch"]  # one the CMA-ES run reads: not the same run
     saved.write_text(json.dumps(fields))
     why = bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs")

@@ -153,6 +153,10 @@ class TuningConfig:
     # bucket seed 4 ended with held-out plants in a limit cycle; with it none of the 30
     # (tuning/README.md, "Modal damping").
     barrier_modal_scale: float = 0.1
+    # Second modal-damping margin, at the box's light, slow-valve, soft-oil corner: onset at
+    # 0.3 x this (0: off, the default). Measured as a candidate (tuning/README.md, "Light
+    # corner"); see StabilityBarrier.
+    barrier_light_modal_scale: float = 0.0
     # Adversarial training: every adversarial_every steps (0: never), a worst-case search
     # (jaxhydro.worst_case) from adversarial_starts random plants of the pool, for
     # adversarial_steps ascent steps, adds its adversarial_keep worst plants to the pool.
@@ -284,6 +288,7 @@ class TuningConfig:
             "barrier_weight",
             "barrier_edge_damping",
             "barrier_modal_scale",
+            "barrier_light_modal_scale",
             "accept_factor",
             "accept_floor",
         ):

@@ -126,6 +126,16 @@ class StabilityBarrier(eqx.Module):
       10-11 Hz (tuning/README.md, "Modal damping"). ``modal_scale = 0.1`` puts the onset at
       zeta_M = 0.03 and the full weight at the linear stability edge (0: off).
 
+    - modal damping at the box's light, slow-valve, soft-oil corner: ``q_L = 1 - zeta_L /
+      light_modal_scale``, ``zeta_L`` as ``zeta_M`` at the smallest mass, valve gain, bulk
+      modulus and viscous friction of the uncertainty set. Measured on the boom (seeds 0 and
+      3, tuning/README.md, "Light corner"): held-out plants with 0.51-0.55x the mass and
+      0.54-0.57x the bulk modulus latched into the end stops, fully saturated, while Adam's
+      first steps carried L2 up (restoring L2 alone restored them), and their own linearised
+      loops' damping fell below ~0.1, the corner's to 0.035-0.04; the final gains of those
+      runs have 0.17 there. ``light_modal_scale = 0.25`` puts the onset at zeta_L = 0.075
+      (0: off, the default).
+
     The Routh bound of the over-cancelled damping is not used: CMA-ES's best bucket gains
     exceed it 2x and are stable on every validation plant (the bound is linear and assumes
     the largest C_gain with the stiffest chamber at once).
@@ -145,6 +155,9 @@ class StabilityBarrier(eqx.Module):
     mass_max: float = eqx.field(static=True, default=0.0)  # 0: the nominal mass
     edge_damping: float = eqx.field(static=True, default=0.25)
     modal_scale: float = eqx.field(static=True, default=0.0)  # 0: no modal-damping margin
+    light_modal_scale: float = eqx.field(static=True, default=0.0)  # 0: no light-corner margin
+    mass_min: float = eqx.field(static=True, default=0.0)  # 0: the nominal mass
+    valve_min: float = eqx.field(static=True, default=1.0)  # corner ratio to nominal
     hydraulic_stiffness: float = eqx.field(static=True, default=0.0)  # nominal, mid-stroke
     valve_max: float = eqx.field(static=True, default=1.0)  # corner ratios to nominal
     bulk_min: float = eqx.field(static=True, default=1.0)
@@ -155,22 +168,32 @@ class StabilityBarrier(eqx.Module):
         """The uncertainty set's largest mass [kg] (``mass_max``, or the nominal when 0)."""
         return self.mass_max if self.mass_max > 0 else self.mass
 
-    def corner_matrix(self, gains):
-        """The linearised loop (jaxhydro.blocks.linearised_loop_matrix) at the barrier's corner."""
+    @property
+    def lightest_mass(self) -> float:
+        """The uncertainty set's smallest mass [kg] (``mass_min``, or the nominal when 0)."""
+        return self.mass_min if self.mass_min > 0 else self.mass
+
+    def corner_matrix(self, gains, corner: str = "heavy"):
+        """The linearised loop (jaxhydro.blocks.linearised_loop_matrix) at one of the barrier's
+        corners: ``"heavy"`` (largest mass and valve gain) or ``"light"`` (smallest mass and
+        valve gain), both at the smallest bulk modulus and viscous friction."""
+        if corner not in ("heavy", "light"):
+            raise ValueError(f"corner: {corner!r} is not 'heavy' or 'light'")
+        heavy = corner == "heavy"
         return jhb.linearised_loop_matrix(
             gains,
             mass=self.mass,
             viscous_friction=self.viscous_friction,
             hydraulic_stiffness=self.hydraulic_stiffness,
-            mass_ratio=self.heaviest_mass / self.mass,
-            valve_ratio=self.valve_max,
+            mass_ratio=(self.heaviest_mass if heavy else self.lightest_mass) / self.mass,
+            valve_ratio=self.valve_max if heavy else self.valve_min,
             bulk_ratio=self.bulk_min,
             viscous_ratio=self.viscous_min,
         )
 
-    def modal_damping(self, gains):
-        """zeta_M: smallest damping ratio of the linearised loop at the barrier's corner."""
-        return jhb.modal_damping(self.corner_matrix(gains))
+    def modal_damping(self, gains, corner: str = "heavy"):
+        """Smallest damping ratio of the linearised loop at a corner (zeta_M, or zeta_L)."""
+        return jhb.modal_damping(self.corner_matrix(gains, corner))
 
     def ratios(self, gains) -> dict:
         lam = gains.K / gains.phi
@@ -185,6 +208,8 @@ class StabilityBarrier(eqx.Module):
             out["damping"] = self.edge_damping / zeta
         if self.modal_scale > 0:
             out["modal"] = 1.0 - self.modal_damping(gains) / self.modal_scale
+        if self.light_modal_scale > 0:
+            out["modal_light"] = 1.0 - self.modal_damping(gains, "light") / self.light_modal_scale
         return out
 
     def __call__(self, gains):
@@ -471,6 +496,8 @@ def make_barrier(nominal: jh.PlantParams, uncertainty: jh.UncertaintyModel, opti
         c_gain_ratio_max=float(r_max),
         mass=float(nominal.mass),
         mass_max=float(nominal.mass) * max(ratio("mass"), 1.0),
+        mass_min=float(nominal.mass) * min(ratio("mass", "lo"), 1.0),
+        valve_min=min(ratio("valve_flow_gain", "lo"), 1.0),
         viscous_friction=float(nominal.viscous_friction),
         hydraulic_stiffness=float(jhb.hydraulic_stiffness(nominal, 0.5 * nominal.stroke)),
         valve_max=max(ratio("valve_flow_gain"), 1.0),

@@ -98,6 +98,7 @@ def make_setup(config: TuningConfig) -> Setup:
             onset=config.barrier_onset,
             edge_damping=float(config.barrier_edge_damping),
             modal_scale=float(config.barrier_modal_scale),
+            light_modal_scale=float(config.barrier_light_modal_scale),
         )
     objective = Objective(
         param,
