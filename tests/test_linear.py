@@ -156,3 +156,63 @@ def test_barrier_modal_margin():
     cycling = _gains()
     grad = jax.grad(lambda l2: barrier(eqx.tree_at(lambda g: g.L2, cycling, l2)))(cycling.L2)
     assert float(grad) > 0
+
+
+# Boom gains of a default tuning run (seed 0) at steps 11 and 12 and at its end: at step 12 two
+# light (0.55x mass), soft-oil (0.54x bulk modulus) held-out plants latched into the end stops
+# (tuning/README.md, "Light corner"); the same plants were fine at steps 11 and 120.
+BOOM_STEP_11 = dict(K=2901520.0, phi=7351.89, k_p=2685050.0, k_v=106646.0, L1=64.951, L2=3472.95)
+BOOM_STEP_12 = dict(K=3014170.0, phi=7076.45, k_p=2792770.0, k_v=101780.0, L1=61.7184, L2=3560.42)
+BOOM_STEP_120 = dict(K=2934380.0, phi=7217.33, k_p=5875120.0, k_v=130969.0, L1=98.0044, L2=2630.1)
+
+
+def test_barrier_light_corner_margin():
+    from tuning._objective import make_barrier
+
+    plant = jh.load_axis("boom")
+    unc = jh.default_uncertainty()
+    opts = jh.SimulationOptions()
+    off = make_barrier(plant, unc, opts, modal_scale=0.1)
+    barrier = make_barrier(plant, unc, opts, modal_scale=0.1, light_modal_scale=0.25)
+    design = jh.design_gains(plant)
+    assert "modal_light" not in off.ratios(design)  # off unless asked for
+    # the corner comes from the box: lightest mass, smallest valve gain, softest oil, least w
+    assert barrier.lightest_mass == pytest.approx(unc["mass"].lo * float(plant.mass))
+    assert barrier.valve_min == pytest.approx(unc["valve_flow_gain"].lo)
+    light = dict(
+        mass_ratio=unc["mass"].lo,
+        valve_ratio=unc["valve_flow_gain"].lo,
+        bulk_ratio=unc["bulk_modulus"].lo,
+        viscous_ratio=unc["viscous_friction"].lo,
+    )
+    nominal = dict(
+        mass=float(plant.mass),
+        viscous_friction=float(plant.viscous_friction),
+        hydraulic_stiffness=float(jhb.hydraulic_stiffness(plant, 0.5 * plant.stroke)),
+    )
+
+    def gains(values):
+        return eqx.tree_at(
+            lambda g: [getattr(g, k) for k in values],
+            design,
+            [jnp.asarray(v, jnp.float64) for v in values.values()],
+        )
+
+    ratios = {}
+    for name, values in (("11", BOOM_STEP_11), ("12", BOOM_STEP_12), ("120", BOOM_STEP_120)):
+        g = gains(values)
+        zeta = float(jhb.modal_damping(jhb.linearised_loop_matrix(g, **nominal, **light)))
+        q = barrier.ratios(g)
+        assert float(q["modal_light"]) == pytest.approx(1 - zeta / 0.25, rel=1e-9)
+        # the heavy corner's margin is the same with and without the light one
+        assert float(q["modal"]) == pytest.approx(float(off.ratios(g)["modal"]), rel=1e-12)
+        ratios[name] = float(q["modal_light"])
+    assert float(barrier.ratios(design)["modal_light"]) < 0.7  # the design rules are inside
+    # The margin is past its onset (0.7) at the gains where the light plants latched up, and
+    # more so than a step before, where they did not; the end of the run is far inside.
+    assert ratios["120"] < 0.7 < ratios["11"] < ratios["12"]
+    assert float(barrier(gains(BOOM_STEP_12))) > float(off(gains(BOOM_STEP_12)))
+    # raising L2 (the measured cause: restoring L2 alone restored the plants) raises it
+    g12 = gains(BOOM_STEP_12)
+    grad = jax.grad(lambda l2: barrier(eqx.tree_at(lambda g: g.L2, g12, l2)))(g12.L2)
+    assert float(grad) > 0

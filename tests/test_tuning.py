@@ -498,6 +498,7 @@ def test_config_errors_name_the_field(tmp_path):
         ({"adam_b1": 1.0}, "tuning.adam_b1: must be a number in \\[0, 1\\)"),
         ({"adam_b2": -0.1}, "tuning.adam_b2: must be a number in \\[0, 1\\)"),
         ({"barrier_projection": 1}, "tuning.barrier_projection: expected bool"),
+        ({"barrier_light_modal_scale": -0.25}, "tuning.barrier_light_modal_scale: must be a"),
         (
             {"uncertainty": {"mass": {"mode": "relative", "lo": 0.0, "hi": 0.0}}},
             "tuning.uncertainty.mass.lo",
@@ -517,7 +518,7 @@ def test_config_errors_name_the_field(tmp_path):
         st.sampled_from(
             ["steps", "batch", "learning_rate", "dtype", "trainable", "bounds", "loss", "seed"]
             + ["samples_val", "train_duration_s", "method", "axis", "outlier_factor", "bogus"]
-            + ["val_steps", "adam_b1", "adam_b2"]
+            + ["val_steps", "adam_b1", "adam_b2", "barrier_light_modal_scale"]
         ),
         st.one_of(
             st.integers(-5, 10**13),
