@@ -39,6 +39,10 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
         _write(folder / "config.json", "{}")
         _write(folder / "gains.json", json.dumps({"K": 1.0, "L2": 2.0}))
         _write(folder / "validation.json", json.dumps({"limit_cycle_plants": {"plants": plants}}))
+    steps = [{"step": 1, "gain_K": 1.0}]
+    curve = {"train": steps, "validation": [{"step": 1, "failed": 0}]}
+    _write(run / "history.json", json.dumps(curve))
+    _write(calm / "history.json", json.dumps({"train": [], "validation": []}))
     return [
         (["experiments.robustness", "--config", str(mass0)], "uncertainty.mass.lo"),
         (["experiments.robustness", "--samples", "1000000000000"], "--samples"),
@@ -49,6 +53,11 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
         (["experiments.identify_chain", "--steps", "0"], "--steps"),
         (["experiments.identify_chain", "--out", str(taken)], "--overwrite"),
         (["experiments.gain_swap", "--run", str(tmp / "none")], "not found"),
+        (["experiments.curve_failures", "--run", str(tmp / "none")], "not found"),
+        (["experiments.curve_failures", "--run", str(run)], "no curve point with failed"),
+        (["experiments.curve_failures", "--run", str(run), "--steps", "7"], "no training step 7"),
+        (["experiments.curve_failures", "--run", str(run), "--steps", "1,x"], "--steps"),
+        (["experiments.curve_failures", "--run", str(calm)], "no training steps"),
         (["experiments.gain_swap", "--run", str(run), "--set", "X=1"], "--set"),
         (["experiments.gain_swap", "--run", str(run), "--set", "L2=-1"], "must be > 0"),
         (["experiments.gain_swap", "--run", str(calm)], "no limit-cycle plants"),

@@ -90,6 +90,7 @@ CLI_MODULES = (
     "tuning.compare",
     "experiments.worst_case",
     "experiments.gain_swap",
+    "experiments.curve_failures",
     "experiments.modal_damping",
     "experiments.identify",
     "experiments.identify_chain",

@@ -6,7 +6,7 @@ import json
 import numpy as np
 
 from benchmarks.bench_tuning import QUICK
-from experiments import gain_swap, modal_damping
+from experiments import curve_failures, gain_swap, modal_damping
 from tuning import optimize
 
 
@@ -39,6 +39,36 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
     }
     assert not np.allclose(swapped["rms_position_error_m"], record["tuned"]["rms_position_error_m"])
     assert "| tuned, L2 = 1000 |" in out.read_text()
+
+    # curve_failures: plants 0 and 1 rerun with the gains of the last step (the tuned gains:
+    # no monitor) and of step 0 (the design rules) are gain_swap's reruns of the same plants.
+    history = json.loads((run / "history.json").read_text())
+    last = history["train"][-1]["step"]
+    out = tmp_path / "failures.md"
+    argv = ["--run", str(run), "--steps", str(last), "--reference", "0", "--plants", "0,1"]
+    assert curve_failures.main([*argv, "--out", str(out)]) == 0
+    failures = json.loads(out.with_suffix(".json").read_text())
+    assert [p["index"] for p in failures["plants"]] == [0, 1]
+    swap = failures["swap"]
+    np.testing.assert_allclose(
+        swap[f"step {last}"]["rms_position_error_m"],
+        record["tuned"]["rms_position_error_m"][:2],
+        rtol=1e-12,
+    )
+    np.testing.assert_allclose(
+        swap["step 0 (reference)"]["rms_position_error_m"],
+        record["design rules"]["rms_position_error_m"][:2],
+        rtol=1e-12,
+    )
+    # every gain that differs gives two swap rows; a swap changes the result
+    changed = [k for k in record["tuned"]["gains"] if f"step {last}, {k} of step 0" in swap]
+    assert changed and len(swap) == 2 + 2 * len(changed)
+    assert any(
+        swap[f"step {last}, {k} of step 0"]["rms_position_error_m"]
+        != swap[f"step {last}"]["rms_position_error_m"]
+        for k in changed
+    )
+    assert "| step 0 (reference) |" in out.read_text()
 
     # modal_damping: the run's tuned gains at the run's own box corner, beside its results
     out = tmp_path / "modal.md"
@@ -75,4 +105,24 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
         )
     )
     np.testing.assert_allclose(rows[1]["zeta_m"], zeta_design, rtol=1e-9)
+    # curve_failures' heavy corner is modal_damping's corner, for the same gains
+    damping = failures["damping"]
+    np.testing.assert_allclose(damping[str(last)]["heavy corner"], rows[0]["zeta_m"], rtol=1e-9)
+    np.testing.assert_allclose(damping["0"]["heavy corner"], rows[1]["zeta_m"], rtol=1e-9)
+    # the light corner: the box's lightest mass, smallest valve gain, softest oil, least w
+    zeta_light = float(
+        jhb.modal_damping(
+            jhb.linearised_loop_matrix(
+                jh.design_gains(jh.load_axis("bucket")),
+                mass=barrier.mass,
+                viscous_friction=barrier.viscous_friction,
+                hydraulic_stiffness=barrier.hydraulic_stiffness,
+                mass_ratio=0.5,
+                valve_ratio=0.6,
+                bulk_ratio=0.5,
+                viscous_ratio=0.5,
+            )
+        )
+    )
+    np.testing.assert_allclose(damping["0"]["light corner"], zeta_light, rtol=1e-9)
     assert "| bucket | adam seed 0 |" in out.read_text()
