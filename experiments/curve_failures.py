@@ -33,9 +33,9 @@ have, or no failing plant to report (one line on stderr).
 from __future__ import annotations
 
 import argparse
-import json
-import warnings
 from pathlib import Path
+
+from ._runs import read_run_json, run_setup
 
 RATIOS = ("mass", "valve_flow_gain", "bulk_modulus", "leakage", "viscous_friction")
 
@@ -51,17 +51,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plants", help="comma-separated curve-plant indices (default: the failing)")
     p.add_argument("--out", type=Path, help="also write the tables here")
     return p
-
-
-def _read_json(parser, folder: Path, name: str) -> dict:
-    path = folder / name
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        parser.error(f"{path}: not found (expected a tuning.optimize output folder)")
-    except (OSError, json.JSONDecodeError) as err:
-        parser.error(f"{path}: unreadable ({err})")
-    raise AssertionError  # parser.error exits
 
 
 def _ints(parser, flag: str, text: str | None) -> list[int] | None:
@@ -87,8 +76,8 @@ def step_gains(history: dict, step: int) -> dict[str, float] | None:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    config_dict = _read_json(parser, args.run, "config.json")
-    history = _read_json(parser, args.run, "history.json")
+    config_dict = read_run_json(parser, args.run, "config.json")
+    history = read_run_json(parser, args.run, "history.json")
     if not history.get("train"):
         parser.error(f"{args.run / 'history.json'}: no training steps (not an Adam run?)")
     curve = history.get("validation", [])
@@ -106,27 +95,17 @@ def main(argv=None) -> int:
             parser.error(f"--steps/--reference: the run has no training step {s}")
     chosen = _ints(parser, "--plants", args.plants)
 
-    import jaxhydro as jh
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        jh.configure_cpu(devices="auto")
+    config, setup = run_setup(parser, args.run, config_dict)
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    jax.config.update("jax_enable_x64", True)
+    import jaxhydro as jh
     from jaxhydro import blocks as jhb
     from jaxhydro._closed_loop import status_message
-    from tuning._config import config_from_dict
     from tuning._objective import make_barrier
-    from tuning._run import curve_size, make_setup
+    from tuning._run import curve_size
 
-    try:
-        config = config_from_dict({k: v for k, v in config_dict.items() if v is not None})
-    except ValueError as err:
-        parser.error(f"{args.run / 'config.json'}: {err}")
-    setup = make_setup(config)
     n = curve_size(setup)
     if chosen is not None and max(chosen) >= n:
         parser.error(f"--plants: the curve has plants 0-{n - 1}, got {max(chosen)}")

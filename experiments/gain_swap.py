@@ -26,9 +26,9 @@ limit-cycle plants (one line on stderr).
 from __future__ import annotations
 
 import argparse
-import json
-import warnings
 from pathlib import Path
+
+from ._runs import read_run_json, run_setup
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,17 +47,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare", type=Path, action="append", default=[], help="another run's folder")
     p.add_argument("--out", type=Path, help="also write the table here")
     return p
-
-
-def _read_json(parser, folder: Path, name: str) -> dict:
-    path = folder / name
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        parser.error(f"{path}: not found (expected a tuning.optimize output folder)")
-    except (OSError, json.JSONDecodeError) as err:
-        parser.error(f"{path}: unreadable ({err})")
-    raise AssertionError  # parser.error exits
 
 
 def _parse_sets(parser, items: list[str], gains: dict) -> dict[str, float]:
@@ -85,32 +74,21 @@ def rms_m(result) -> list[float]:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    config_dict = _read_json(parser, args.run, "config.json")
-    tuned = _read_json(parser, args.run, "gains.json")
-    validation = _read_json(parser, args.run, "validation.json")
+    config_dict = read_run_json(parser, args.run, "config.json")
+    tuned = read_run_json(parser, args.run, "gains.json")
+    validation = read_run_json(parser, args.run, "validation.json")
     sets = _parse_sets(parser, args.set, tuned)
     plants = validation.get("limit_cycle_plants", {}).get("plants", [])
     if not plants:
         parser.error(f"{args.run / 'validation.json'}: no limit-cycle plants to rerun")
-    others = {str(d): _read_json(parser, d, "gains.json") for d in args.compare}
+    others = {str(d): read_run_json(parser, d, "gains.json") for d in args.compare}
 
-    import jaxhydro as jh
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        jh.configure_cpu(devices="auto")
+    config, setup = run_setup(parser, args.run, config_dict)
     import jax
     import jax.numpy as jnp
 
-    jax.config.update("jax_enable_x64", True)
-    from tuning._config import config_from_dict
-    from tuning._run import make_setup
+    import jaxhydro as jh
 
-    try:
-        config = config_from_dict({k: v for k, v in config_dict.items() if v is not None})
-    except ValueError as err:
-        parser.error(f"{args.run / 'config.json'}: {err}")
-    setup = make_setup(config)
     index = [int(p["index"]) for p in plants]
     scenarios = setup.val.take(jnp.asarray(index))
     variants = {

@@ -50,16 +50,9 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
     failures = json.loads(out.with_suffix(".json").read_text())
     assert [p["index"] for p in failures["plants"]] == [0, 1]
     swap = failures["swap"]
-    np.testing.assert_allclose(
-        swap[f"step {last}"]["rms_position_error_m"],
-        record["tuned"]["rms_position_error_m"][:2],
-        rtol=1e-12,
-    )
-    np.testing.assert_allclose(
-        swap["step 0 (reference)"]["rms_position_error_m"],
-        record["design rules"]["rms_position_error_m"][:2],
-        rtol=1e-12,
-    )
+    for label, other in ((f"step {last}", "tuned"), ("step 0 (reference)", "design rules")):
+        rms = swap[label]["rms_position_error_m"]
+        np.testing.assert_allclose(rms, record[other]["rms_position_error_m"][:2], rtol=1e-12)
     # every gain that differs gives two swap rows; a swap changes the result
     changed = [k for k in record["tuned"]["gains"] if f"step {last}, {k} of step 0" in swap]
     assert changed and len(swap) == 2 + 2 * len(changed)
@@ -90,39 +83,27 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
     np.testing.assert_allclose(rows[0]["zeta_m"], float(barrier.modal_damping(tuned)), rtol=1e-9)
     assert rows[0]["zeta_m"] != rows[1]["zeta_m"]
     assert rows[0]["cvar90_m"] == validation["after"]["rms_position_error_m"]["cvar90"]
-    zeta_design = float(
-        jhb.modal_damping(
-            jhb.linearised_loop_matrix(
-                jh.design_gains(jh.load_axis("bucket")),
-                mass=barrier.mass,
-                viscous_friction=barrier.viscous_friction,
-                hydraulic_stiffness=barrier.hydraulic_stiffness,
-                mass_ratio=2.0,
-                valve_ratio=1.4,
-                bulk_ratio=0.5,
-                viscous_ratio=0.5,
-            )
+
+    def design_damping(mass_ratio, valve_ratio):
+        """The design gains' linear damping at a corner of the default box (soft oil, least w)."""
+        jac = jhb.linearised_loop_matrix(
+            jh.design_gains(jh.load_axis("bucket")),
+            mass=barrier.mass,
+            viscous_friction=barrier.viscous_friction,
+            hydraulic_stiffness=barrier.hydraulic_stiffness,
+            mass_ratio=mass_ratio,
+            valve_ratio=valve_ratio,
+            bulk_ratio=0.5,
+            viscous_ratio=0.5,
         )
-    )
+        return float(jhb.modal_damping(jac))
+
+    zeta_design = design_damping(2.0, 1.4)
     np.testing.assert_allclose(rows[1]["zeta_m"], zeta_design, rtol=1e-9)
     # curve_failures' heavy corner is modal_damping's corner, for the same gains
     damping = failures["damping"]
     np.testing.assert_allclose(damping[str(last)]["heavy corner"], rows[0]["zeta_m"], rtol=1e-9)
     np.testing.assert_allclose(damping["0"]["heavy corner"], rows[1]["zeta_m"], rtol=1e-9)
     # the light corner: the box's lightest mass, smallest valve gain, softest oil, least w
-    zeta_light = float(
-        jhb.modal_damping(
-            jhb.linearised_loop_matrix(
-                jh.design_gains(jh.load_axis("bucket")),
-                mass=barrier.mass,
-                viscous_friction=barrier.viscous_friction,
-                hydraulic_stiffness=barrier.hydraulic_stiffness,
-                mass_ratio=0.5,
-                valve_ratio=0.6,
-                bulk_ratio=0.5,
-                viscous_ratio=0.5,
-            )
-        )
-    )
-    np.testing.assert_allclose(damping["0"]["light corner"], zeta_light, rtol=1e-9)
+    np.testing.assert_allclose(damping["0"]["light corner"], design_damping(0.5, 0.6), rtol=1e-9)
     assert "| bucket | adam seed 0 |" in out.read_text()
