@@ -176,6 +176,8 @@ def test_barrier_light_corner_margin():
     barrier = make_barrier(plant, unc, opts, modal_scale=0.1, light_modal_scale=0.25)
     design = jh.design_gains(plant)
     assert "modal_light" not in off.ratios(design)  # off unless asked for
+    with pytest.raises(ValueError, match="corner: 'middle'"):
+        barrier.corner_matrix(design, "middle")
     # the corner comes from the box: lightest mass, smallest valve gain, softest oil, least w
     assert barrier.lightest_mass == pytest.approx(unc["mass"].lo * float(plant.mass))
     assert barrier.valve_min == pytest.approx(unc["valve_flow_gain"].lo)
