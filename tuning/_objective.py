@@ -133,7 +133,7 @@ class StabilityBarrier(eqx.Module):
       0.54-0.57x the bulk modulus latched into the end stops, fully saturated, while Adam's
       first steps carried L2 up (restoring L2 alone restored them), and their own linearised
       loops' damping fell below ~0.1, the corner's to 0.035-0.04; the final gains of those
-      runs have 0.17 there. ``light_modal_scale = 0.25`` puts the onset at zeta_L = 0.075
+      runs have 0.17-0.19 there. ``light_modal_scale = 0.25`` puts the onset at zeta_L = 0.075
       (0: off, the default).
 
     The Routh bound of the over-cancelled damping is not used: CMA-ES's best bucket gains
