@@ -96,7 +96,9 @@ def _run(args: list[str], timeout: float) -> tuple[int, float, str]:
 
 # Tuner options that only the Adam run reads (tuning/_run.py: make_optimizer, run_adam):
 # a CMA-ES run saved before one of them existed ran exactly as it would now.
-ADAM_ONLY_FIELDS = frozenset({"adam_b1", "adam_b2", "barrier_projection", "val_steps"})
+ADAM_ONLY_FIELDS = frozenset(
+    {"adam_b1", "adam_b2", "barrier_projection", "barrier_step", "val_steps"}
+)
 
 # Options added to the tuner since, with the value that runs exactly as before they existed:
 # a CMA-ES run saved without one ran as this command does when it asks for that value.

@@ -18,7 +18,7 @@ from scipy.optimize import minimize
 import tuning
 from tuning._run import make_optimizer, make_setup, make_update
 
-NAMES = ("damping", "force_loop", "modal", "observer")  # barrier_ratios' order (sorted)
+NAMES = ("damping", "force_loop", "modal", "modal_light", "observer")  # barrier_ratios, sorted
 
 
 @pytest.fixture(scope="module")
@@ -157,3 +157,54 @@ def test_a_training_step_stays_at_the_onset_and_goes_past_without_the_projection
     onset = obj.barrier.onset
     assert np.max(results[False]) > onset + 0.01  # the plain step goes past the onset
     assert np.all(results[True] <= onset + 1e-9)
+
+
+def test_barrier_step_moves_that_fraction_back_and_keeps_the_penalty_out_of_adam(boom):
+    """``barrier_step = a``: from past the force loop's onset (log-linear in the gains), one
+    step with a negligible learning rate leaves ``log q_F`` at ``(1 - a) log q0 + a log
+    onset`` (the straight line to the plane's projection); with a = 1 at the onset; and
+    Adam's moments see the tracking gradient alone (the full gradient minus the penalty's,
+    computed here on its own)."""
+    setup, design, fixed = boom
+    obj = setup.objective
+    onset = obj.barrier.onset
+    q0 = float(obj.barrier_ratios(design, fixed)[NAMES.index("force_loop")])
+    lift = math.log(0.8 / q0)
+    start = _moved(design, K=0.5 * lift, phi=-0.5 * lift)
+    one = jnp.asarray(1.0, setup.dtype)
+    got = {}
+    for a in (0.0, 0.5, 1.0):
+        config = dataclasses.replace(
+            setup.config, barrier_step=a, learning_rate=1e-12, warmup_steps=0
+        )
+        s = dataclasses.replace(setup, config=config)
+        optimizer, _ = make_optimizer(config)
+        state = optimizer.init(start)
+        new, state, _ = make_update(s, optimizer)(start, fixed, state, s.pool, jnp.asarray(0), one)
+        got[a] = (float(obj.barrier_ratios(new, fixed)[NAMES.index("force_loop")]), state)
+    assert got[0.0][0] == pytest.approx(0.8, rel=1e-9)  # the plain step: nowhere in one step
+    assert got[0.5][0] == pytest.approx(math.sqrt(0.8 * onset), rel=1e-9)
+    assert got[1.0][0] == pytest.approx(onset, rel=1e-9)
+    # Adam's first moment after one step is (1 - b1) x the clipped gradient it was given.
+    from tuning._run import minibatch
+
+    batch = minibatch(
+        setup.pool,
+        make_update(setup, make_optimizer(setup.config)[0]).key,
+        0,
+        setup.config.batch,
+        None,
+        overlap=True,
+    )
+    _, grad, _ = obj.value_and_grad(start, fixed, batch)
+    g_pen = jax.grad(lambda t: obj.penalty(eqx.combine(t, fixed)))(start)
+    assert float(jnp.linalg.norm(ravel_pytree(g_pen)[0])) > 1.0  # a steep penalty here
+    for a, tracking in ((0.0, False), (0.5, True)):
+        g = jax.tree.map(jnp.subtract, grad, g_pen) if tracking else grad
+        scale = min(1.0, setup.config.clip_norm / float(jnp.linalg.norm(ravel_pytree(g)[0])))
+        clipped = jax.tree.map(lambda x, c=scale: x * c, g)
+        mu = got[a][1][1][0].mu
+        expect = jax.tree.map(lambda x: (1 - setup.config.adam_b1) * x, clipped)
+        np.testing.assert_allclose(
+            ravel_pytree(mu)[0], ravel_pytree(expect)[0], rtol=1e-9, atol=1e-15
+        )

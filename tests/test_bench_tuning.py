@@ -5,6 +5,7 @@ import shutil
 from pathlib import Path
 
 from benchmarks import bench_tuning
+from tuning._config import TuningConfig
 
 
 def test_bench_tuning_quick_writes_its_table(tmp_path, monkeypatch):
@@ -74,16 +75,22 @@ def test_bench_tuning_quick_writes_its_table(tmp_path, monkeypatch):
     why = bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs")
     assert why is not None and "cmaes_popsize" in why
     del fields["adam_b1"], fields["val_steps"]  # Adam-only options added since: same run
-    del fields["barrier_light_modal_scale"]  # added since, asked for at its neutral value
+    del fields["barrier_light_modal_scale"]  # added since: reused when asked at its neutral value
     saved.write_text(json.dumps(fields))
-    assert bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
-    light = second / "light.toml"  # ... but not at another value: CMA-ES reads the barrier
+    neutral = second / "neutral.toml"
+    neutral.write_text(config.read_text().rstrip() + "\nbarrier_light_modal_scale = 0.0\n")
+    assert bench_tuning.reusable_cmaes("bucket", 0, neutral, tmp_path / "runs") is None
+    # ... but not at another value (the default, 0.25): CMA-ES's loss has the barrier.
+    assert TuningConfig().barrier_light_modal_scale != 0.0
+    why = bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs")
+    assert why is not None and "barrier_light_modal_scale" in why
+    light = second / "light.toml"
     light.write_text(config.read_text().rstrip() + "\nbarrier_light_modal_scale = 0.25\n")
     why = bench_tuning.reusable_cmaes("bucket", 0, light, tmp_path / "runs")
     assert why is not None and "barrier_light_modal_scale" in why
     del fields["cmaes_batch"]  # one the CMA-ES run reads: not the same run
     saved.write_text(json.dumps(fields))
-    why = bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs")
+    why = bench_tuning.reusable_cmaes("bucket", 0, neutral, tmp_path / "runs")
     assert why is not None and "cmaes_batch" in why
     assert bench_tuning.reusable_cmaes("bucket", 1, config, tmp_path / "runs") is not None
 

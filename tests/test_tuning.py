@@ -458,6 +458,22 @@ def test_benchmarked_modal_barrier_config_is_the_default():
     assert setup_barrier.modal_scale == TuningConfig().barrier_modal_scale
 
 
+def test_benchmarked_light_corner_config_is_the_default():
+    """The benchmark table (benchmarks/results/tuning.md) was run with
+    tuning/configs/light_corner.toml before its value became the default; a default run must
+    be that run, and the default setup's barrier must have the light-corner margin on."""
+    from pathlib import Path
+
+    from tuning._config import TuningConfig, load_config
+
+    path = Path(__file__).resolve().parents[1] / "tuning" / "configs" / "light_corner.toml"
+    assert load_config(path, TuningConfig()) == TuningConfig()
+    assert load_config(path) == TuningConfig()
+    assert TuningConfig().barrier_light_modal_scale > 0
+    setup_barrier = tuning.make_setup(tuning.config_from_dict(TINY)).objective.barrier
+    assert setup_barrier.light_modal_scale == TuningConfig().barrier_light_modal_scale
+
+
 def test_learning_curve_steps_dense_early_then_sparse():
     """The default curve: every 5 steps to 40, then every 20, as many points as every 10
     steps; val_steps = () falls back to val_every; the last step is never a curve point."""
@@ -499,6 +515,8 @@ def test_config_errors_name_the_field(tmp_path):
         ({"adam_b2": -0.1}, "tuning.adam_b2: must be a number in \\[0, 1\\)"),
         ({"barrier_projection": 1}, "tuning.barrier_projection: expected bool"),
         ({"barrier_light_modal_scale": -0.25}, "tuning.barrier_light_modal_scale: must be a"),
+        ({"barrier_step": 1.5}, "tuning.barrier_step: must be a number in \\[0, 1\\]"),
+        ({"barrier_step": True}, "tuning.barrier_step: must be a number in \\[0, 1\\]"),
         (
             {"uncertainty": {"mass": {"mode": "relative", "lo": 0.0, "hi": 0.0}}},
             "tuning.uncertainty.mass.lo",
@@ -518,7 +536,7 @@ def test_config_errors_name_the_field(tmp_path):
         st.sampled_from(
             ["steps", "batch", "learning_rate", "dtype", "trainable", "bounds", "loss", "seed"]
             + ["samples_val", "train_duration_s", "method", "axis", "outlier_factor", "bogus"]
-            + ["val_steps", "adam_b1", "adam_b2", "barrier_light_modal_scale"]
+            + ["val_steps", "adam_b1", "adam_b2", "barrier_light_modal_scale", "barrier_step"]
         ),
         st.one_of(
             st.integers(-5, 10**13),

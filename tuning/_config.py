@@ -144,6 +144,15 @@ class TuningConfig:
     # validation CVaR90 of 0.24-0.28 mm against 0.17-0.19 mm (tuning/README.md, "Barrier
     # projection").
     barrier_projection: bool = False
+    # Adam only, a candidate (0: off, the default): the penalty's gradient is kept out of the
+    # gradient clipping and Adam's moments; instead each step, after Adam's, moves the gains
+    # this fraction (0, 1] of the way to the closest point where no barrier ratio exceeds the
+    # onset (Objective.project_onto_barrier, reference None). Adam is scale-free: however
+    # steep the penalty, its steps carry the momentum past the onset for several steps (the
+    # bounce at steps 13-19); this step acts at once, in proportion to the excess. The gains
+    # sit past the onset where Adam's push and this pull balance (about learning_rate x
+    # (1 - barrier_step) / barrier_step in log-gains); 1 is barrier_projection.
+    barrier_step: float = 0.0
     # Position-loop damping edge of the barrier at the box's heaviest plant (0: no damping
     # margin); see StabilityBarrier in tuning/_objective.py.
     barrier_edge_damping: float = 0.25
@@ -154,9 +163,11 @@ class TuningConfig:
     # (tuning/README.md, "Modal damping").
     barrier_modal_scale: float = 0.1
     # Second modal-damping margin, at the box's light, slow-valve, soft-oil corner: onset at
-    # 0.3 x this (0: off, the default). Measured as a candidate (tuning/README.md, "Light
-    # corner"); see StabilityBarrier.
-    barrier_light_modal_scale: float = 0.0
+    # 0.3 x this (0: off); see StabilityBarrier. Without it, light, soft-oil held-out plants
+    # latched into the end stops in the boom's early steps (L2 raised) and 10 of 15 benchmark
+    # runs reached CMA-ES's final loss with 5x fewer trajectories; with it no curve plant fails
+    # and 12 of 15 do (benchmarks/results/tuning.md; tuning/README.md, "Light corner").
+    barrier_light_modal_scale: float = 0.25
     # Adversarial training: every adversarial_every steps (0: never), a worst-case search
     # (jaxhydro.worst_case) from adversarial_starts random plants of the pool, for
     # adversarial_steps ascent steps, adds its adversarial_keep worst plants to the pool.
@@ -278,6 +289,9 @@ class TuningConfig:
             bad("reject_factor", f"must be >= 1, got {self.reject_factor!r}")
         if not isinstance(self.barrier_projection, bool):
             bad("barrier_projection", f"must be true or false, got {self.barrier_projection!r}")
+        b = self.barrier_step
+        if isinstance(b, bool) or not (isinstance(b, (int, float)) and 0 <= b <= 1):
+            bad("barrier_step", f"must be a number in [0, 1], got {b!r}")
         for name in ("adam_b1", "adam_b2"):
             b = getattr(self, name)
             if isinstance(b, bool) or not (isinstance(b, (int, float)) and 0 <= b < 1):

@@ -133,8 +133,8 @@ class StabilityBarrier(eqx.Module):
       0.54-0.57x the bulk modulus latched into the end stops, fully saturated, while Adam's
       first steps carried L2 up (restoring L2 alone restored them), and their own linearised
       loops' damping fell below ~0.1, the corner's to 0.035-0.04; the final gains of those
-      runs have 0.17-0.19 there. ``light_modal_scale = 0.25`` puts the onset at zeta_L = 0.075
-      (0: off, the default).
+      runs have 0.17-0.19 there. ``light_modal_scale = 0.25`` (the tuner's default) puts
+      the onset at zeta_L = 0.075 (0: off, this class's default).
 
     The Routh bound of the over-cancelled damping is not used: CMA-ES's best bucket gains
     exceed it 2x and are stable on every validation plant (the bound is linear and assumes
@@ -266,7 +266,8 @@ class Objective(eqx.Module):
 
     def project_onto_barrier(self, trainable, fixed, reference, iterations: int = 6):
         """``trainable`` moved back to where no barrier ratio exceeds its onset (or its value
-        at ``reference``, the point before the step, where that was already above).
+        at ``reference``, the point before the step, where that was already above; ``None``:
+        the onset for every ratio).
 
         The closest point in log-gain space, by sequential linearisation: with ``x`` the
         point, each of ``iterations`` steps linearises the ratios at the current ``v``
@@ -284,7 +285,8 @@ class Objective(eqx.Module):
         steep gradient (weight per ratio over ``1 - onset``) carries Adam's momentum and
         second-moment estimate off for several steps. Off by default: measured, the gains
         that stay on the onset are not safe for every plant (tuning/README.md, "Barrier
-        projection").
+        projection"). With ``barrier_step`` (and ``reference=None``) the Adam run moves only
+        that fraction of the way to this point, the penalty's gradient kept out of Adam.
         """
         if self.barrier is None:
             return trainable
@@ -294,8 +296,11 @@ class Objective(eqx.Module):
             return self.barrier_ratios(unflatten(v), fixed)
 
         onset = jnp.asarray(self.barrier.onset, vector.dtype)
-        limit = jnp.maximum(onset, q(ravel_pytree(reference)[0]))
         q_point = q(vector)
+        if reference is None:
+            limit = jnp.full_like(q_point, onset)
+        else:
+            limit = jnp.maximum(onset, q(ravel_pytree(reference)[0]))
         v, q_v = vector, q_point
         for i in range(iterations):
             jac = jax.jacrev(q)(v)

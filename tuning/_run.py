@@ -333,6 +333,10 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
                 trainable, fixed, batch, config.gradient_mode
             )
             head = tail = jnp.full((), jnp.nan, loss.dtype)  # unused without the test
+        relax = config.barrier_step > 0 and objective.barrier is not None
+        if relax:  # the penalty's gradient stays out of the clipping and Adam's moments
+            g_barrier = jax.grad(lambda t: objective.penalty(eqx.combine(t, fixed)))(trainable)
+            grad = jax.tree.map(jnp.subtract, grad, g_barrier)
         # optax computes decay ** count with an int32 count: allowed under the standard
         # promotion rules, refused under "strict" (which the test suite enables).
         with jax.numpy_dtype_promotion("standard"):
@@ -346,6 +350,12 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
         trainable = param.project(optax.apply_updates(trainable, updates))
         if config.barrier_projection:
             trainable = objective.project_onto_barrier(trainable, fixed, before)
+        if relax:  # barrier_step of the way back to the onset of every exceeded ratio
+            target = objective.project_onto_barrier(trainable, fixed, None)
+            a = config.barrier_step
+            trainable = param.project(
+                jax.tree.map(lambda x, y: x + jnp.asarray(a, x.dtype) * (y - x), trainable, target)
+            )
         stats = {
             "loss": loss,
             "grad_norm": optax.tree.norm(grad),
