@@ -516,7 +516,7 @@ def test_config_errors_name_the_field(tmp_path):
         ({"barrier_projection": 1}, "tuning.barrier_projection: expected bool"),
         ({"barrier_light_modal_scale": -0.25}, "tuning.barrier_light_modal_scale: must be a"),
         ({"barrier_step": 1.5}, "tuning.barrier_step: must be a number in \\[0, 1\\]"),
-        ({"barrier_step": True}, "tuning.barrier_step: must be a number in \\[0, 1\\]"),
+        ({"barrier_step": True}, "tuning.barrier_step: expected float, got True"),
         (
             {"uncertainty": {"mass": {"mode": "relative", "lo": 0.0, "hi": 0.0}}},
             "tuning.uncertainty.mass.lo",
