@@ -152,8 +152,8 @@ class TuningConfig:
     # bounce at steps 13-19); this step acts at once, in proportion to the excess. The gains
     # sit past the onset where Adam's push and this pull balance (about learning_rate x
     # (1 - barrier_step) / barrier_step in log-gains); 1 is barrier_projection. Screened at
-    # 0.5 on the 3 runs that miss the 5x reach: reach better on all 3, CVaR90 worse on 2
-    # (tuning/README.md, "Barrier step").
+    # 0.5: the reach better on the 3 runs that miss the 5x target, but boom seed 0 falls from
+    # 8x to 1x, its gains deep past the onset (tuning/README.md, "Barrier step"): off.
     barrier_step: float = 0.0
     # Position-loop damping edge of the barrier at the box's heaviest plant (0: no damping
     # margin); see StabilityBarrier in tuning/_objective.py.
