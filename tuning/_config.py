@@ -144,8 +144,8 @@ class TuningConfig:
     # validation CVaR90 of 0.24-0.28 mm against 0.17-0.19 mm (tuning/README.md, "Barrier
     # projection").
     barrier_projection: bool = False
-    # Adam only, a candidate (0: off, the default): the penalty's gradient is kept out of the
-    # gradient clipping and Adam's moments; instead each step, after Adam's, moves the gains
+    # Adam only, screened and dropped (0: off, the default): the penalty's gradient is kept out
+    # of the gradient clipping and Adam's moments; instead each step, after Adam's, moves the gains
     # this fraction (0, 1] of the way to the closest point where no barrier ratio exceeds the
     # onset (Objective.project_onto_barrier, reference None). Adam is scale-free: however
     # steep the penalty, its steps carry the momentum past the onset for several steps (the
