@@ -16,7 +16,7 @@ from jax.flatten_util import ravel_pytree
 from scipy.optimize import minimize
 
 import tuning
-from tuning._run import make_optimizer, make_setup, make_update
+from tuning._run import make_optimizer, make_setup, make_update, minibatch
 
 NAMES = ("damping", "force_loop", "modal", "modal_light", "observer")  # barrier_ratios, sorted
 
@@ -186,8 +186,6 @@ def test_barrier_step_moves_that_fraction_back_and_keeps_the_penalty_out_of_adam
     assert got[0.5][0] == pytest.approx(math.sqrt(0.8 * onset), rel=1e-9)
     assert got[1.0][0] == pytest.approx(onset, rel=1e-9)
     # Adam's first moment after one step is (1 - b1) x the clipped gradient it was given.
-    from tuning._run import minibatch
-
     batch = minibatch(
         setup.pool,
         make_update(setup, make_optimizer(setup.config)[0]).key,
