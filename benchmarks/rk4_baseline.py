@@ -17,8 +17,11 @@ import jaxhydro as jh
 
 
 def _rsqrt_flow(dp, ptr):
-    # regularised signed square root of the orifice model (jaxhydro.regularised_sqrt)
-    return dp * jnp.sqrt(1.0 / jnp.sqrt(dp * dp + ptr * ptr))
+    # regularised signed square root of the orifice model (jaxhydro.regularised_sqrt):
+    # dp (dp^2 + ptr^2)^(-1/4), written without a reciprocal square root (slow in float64)
+    s = dp * dp + ptr * ptr
+    r = jnp.sqrt(jnp.sqrt(s))
+    return dp * (r * r * r) / s
 
 
 def simulate_rk4(

@@ -13,8 +13,18 @@ def regularised_sqrt(dp: ArrayLike, transition_pressure: ArrayLike):
     linear with slope ``p_tr^(-1/2)`` through zero, and is smooth everywhere, so the Jacobian and
     gradients stay finite at zero pressure drop (as the laminar transition region of
     fluid-power simulators does). Reverse flow (dp < 0) is allowed.
+
+    Evaluated as ``dp r^3 / s`` with ``s = dp^2 + p_tr^2`` and ``r = sqrt(sqrt(s)) = s^(1/4)``
+    (two square roots, one division; relative error within the first-order rounding bound
+    of 6 eps, tested against 50-digit decimal arithmetic). The algebraically equal
+    ``dp / sqrt(sqrt(s))`` or ``dp sqrt(1 / sqrt(s))`` is rewritten by XLA into a reciprocal
+    square root, which on a CPU costs about 7x as much in float64 and was the most expensive
+    operation of the closed loop: float64 sweeps ran 2.3x slower with it
+    (``python -m benchmarks.bench_orifice_root``, ``benchmarks/results/orifice_root.md``).
     """
-    return dp * jnp.sqrt(jnp.reciprocal(jnp.sqrt(dp * dp + transition_pressure**2)))
+    s = dp * dp + transition_pressure**2
+    r = jnp.sqrt(jnp.sqrt(s))
+    return dp * (r * r * r) / s
 
 
 def valve_flows(spool, p_cap, p_rod, plant):

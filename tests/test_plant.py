@@ -63,6 +63,35 @@ def test_regularised_sqrt_limits():
     )
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_regularised_sqrt_within_rounding_bound_of_decimal_arithmetic(dtype):
+    """The evaluation order (dp r^3 / s, no reciprocal square root) keeps rounding accuracy.
+
+    Bound: with unit roundoff u = eps/2, s = dp^2 + p_tr^2 carries <= 2u, each square root
+    halves the error it receives and adds u (r: <= 2u), r^3 <= 8u, the product 9u and the
+    division by s 12u = 6 eps relative (first order). Reference: 50-digit ``decimal``
+    arithmetic of dp / (dp^2 + p_tr^2)^(1/4) from the same (rounded) inputs, over 13
+    decades of |dp| on both sides of zero, and zero itself.
+    """
+    from decimal import Decimal, localcontext
+
+    ptr = 2.0e5
+    mags = np.logspace(-3, 10, 400)
+    dp = np.asarray(np.concatenate([-mags[::-1], [0.0], mags]), dtype)
+    got = np.asarray(jax.jit(jh.blocks.regularised_sqrt)(jnp.asarray(dp), dtype(ptr)))
+    assert got.dtype == dtype
+    with localcontext() as ctx:
+        ctx.prec = 50
+        p2 = Decimal(float(dtype(ptr))) ** 2
+        want = np.array(
+            [float(Decimal(float(x)) / (Decimal(float(x)) ** 2 + p2).sqrt().sqrt()) for x in dp]
+        )
+    nonzero = want != 0
+    rel = np.abs(got.astype(np.float64) - want)[nonzero] / np.abs(want[nonzero])
+    assert got[len(mags)] == 0.0
+    assert np.max(rel) <= 6 * np.finfo(dtype).eps
+
+
 def test_valve_flows_follow_branch_table():
     plant = _plant(tank_pressure=0.3e6)
     q = as_floats(plant)
