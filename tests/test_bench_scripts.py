@@ -68,3 +68,21 @@ def test_bench_chunks_quick(tmp_path):
     rows = _rows(out.read_text())
     assert [r[1] for r in rows] == ["4", "16"] and all(float(r[3]) > 0 for r in rows)
     assert "Best: float64 chunk" in out.read_text()
+
+
+def test_bench_orifice_root_quick_reports_every_formulation(tmp_path):
+    from benchmarks import bench_orifice_root
+
+    out = tmp_path / "root.md"
+    assert bench_orifice_root.main(["--quick", "--dtypes", "float64", "--out", str(out)]) == 0
+    text = out.read_text()
+    rows = _rows(text)
+    micro = [r for r in rows if r[0] in bench_orifice_root.FORMULATIONS]
+    assert [r[0] for r in micro] == list(bench_orifice_root.FORMULATIONS)  # float64 only
+    jaxhydro_row = micro[0]
+    assert jaxhydro_row[3] == "1.00" and float(jaxhydro_row[4]) <= 6.0  # rounding bound
+    ((dtype, new, old, _ratio, ok, _rel),) = [r for r in rows if r[0] == "float64"]
+    assert float(new) > 0 and float(old) > 0
+    a, b = ok.split(" / ")
+    assert a == b  # the same samples succeed with either root
+    assert [r[0] for r in rows if r[0] in ("jaxhydro's", "previous")] == ["jaxhydro's", "previous"]
