@@ -1,0 +1,227 @@
+"""Sweep throughput against baselines measured in the same run: ``python -m
+benchmarks.bench_throughput``.
+
+Kernels, each timed in its own fresh process (the XLA CPU options are fixed when JAX starts),
+interleaved over ``--rounds`` rounds so that load drifting on a shared machine hits them
+alike:
+
+- ``run_sweep``: :func:`jaxhydro.run_sweep` of this checkout on the bucket axis at the default
+  uncertainty box (``--noise none`` sets every plant's pressure-noise level to 0);
+- ``baseline``: the same sweep by jaxhydro at git revision ``--baseline-rev`` (checked out into
+  a temporary directory with ``git worktree``; the "previous code" of a redesign);
+- ``yardstick``: the independent hand-written kernel ``run.py`` in ``--yardstick DIR`` (the
+  project's throughput yardstick; never copied into this repository), when the directory
+  exists.
+
+Each process compiles, then reports the median wall time of ``--repeats`` calls, as million
+sample-steps per second (N x control steps / s). Same XLA options for all: the small-while-
+loop threshold of :func:`jaxhydro.configure_cpu` and one host device. The table gives the
+median over rounds and every ratio to ``run_sweep`` computed round by round (then the
+median), so a busy moment inflates neither side. Writes ``--out`` (default
+``runs/bench/throughput.md``; never a tracked file unless asked).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from ._common import REPO, load_average, markdown_table, write_report
+
+DEFAULT_OUT = Path("runs/bench/throughput.md")
+DEFAULT_YARDSTICK = REPO.parent / "shared" / "bench" / "yardstick"
+SMALL_WHILE = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000000000"
+
+# Runs with whichever jaxhydro is first on sys.path (this checkout, or a baseline revision's).
+_SWEEP_WORKER = r"""
+import json, statistics, sys, time
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import equinox as eqx
+import jaxhydro as jh
+n, steps, reps = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[4])
+dtype, noise, substeps = sys.argv[3], sys.argv[5], sys.argv[6]
+plant = jh.load_axis("bucket")
+gains = jh.design_gains(plant)
+scen = jh.sample_scenarios(jax.random.key(0), plant, n)
+if noise == "none":
+    scen = eqx.tree_at(lambda s: s.plant.pressure_noise_std, scen, jnp.zeros(n))
+scen = scen.astype(jnp.dtype(dtype))
+extra = {} if substeps == "default" else {"substeps": int(substeps)}
+opts = jh.SimulationOptions(duration=steps * 0.002, metric_start=min(1.0, steps * 0.001), **extra)
+t0 = time.perf_counter()
+r = jh.run_sweep(scen, gains, options=opts, chunk_size=None)
+first = time.perf_counter() - t0
+walls = []
+for _ in range(reps):
+    w0 = time.perf_counter()
+    r = jh.run_sweep(scen, gains, options=opts, chunk_size=None)
+    walls.append(time.perf_counter() - w0)
+w = statistics.median(walls)
+ok = float((r.status == 0).mean())
+print(json.dumps(dict(first_call_s=first, wall_s=w, msteps_per_s=n * steps / w / 1e6, ok=ok,
+                      rms_mean=float(r.metrics.rms_position_error_m.mean()))))
+"""
+
+
+def _env():
+    env = dict(os.environ)
+    flags = env.get("XLA_FLAGS", "")
+    if "xla_cpu_small_while_loop_byte_threshold" not in flags:
+        env["XLA_FLAGS"] = (flags + " " + SMALL_WHILE).strip()
+    env.pop("PYTHONPATH", None)
+    return env
+
+
+def _run_sweep(cwd: Path, args, dtype: str, pythonpath: Path | None = None) -> dict:
+    env = _env()
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
+    cmd = [sys.executable, "-c", _SWEEP_WORKER, str(args.n), str(args.steps), dtype]
+    cmd += [str(args.repeats), args.noise, str(args.substeps)]
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        return {"error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _run_yardstick(directory: Path, args, dtype: str) -> dict:
+    cmd = [sys.executable, "run.py", str(args.n), str(args.steps), str(args.repeats)]
+    proc = subprocess.run(
+        cmd, cwd=directory, env=_env(), capture_output=True, text=True, check=False
+    )
+    if proc.returncode != 0:
+        return {"error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
+    for line in proc.stdout.splitlines():
+        row = json.loads(line)
+        if row.get("dtype") == dtype:
+            return row
+    return {"error": [f"yardstick printed no {dtype} row"]}
+
+
+def _worktree(rev: str) -> tuple[Path, Path]:
+    tmp = Path(tempfile.mkdtemp(prefix="jaxhydro-baseline-"))
+    path = tmp / "src"
+    subprocess.run(
+        ["git", "-C", str(REPO), "worktree", "add", "--detach", "-f", str(path), rev],
+        check=True,
+        capture_output=True,
+    )
+    return tmp, path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.bench_throughput",
+        description="Sweep throughput against the previous code and the yardstick.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--n", type=int, default=4096, help="samples")
+    p.add_argument("--steps", type=int, default=5000, help="control steps (2 ms each)")
+    p.add_argument("--dtypes", default="float32,float64")
+    p.add_argument("--repeats", type=int, default=3, help="timed calls per process")
+    p.add_argument("--rounds", type=int, default=2, help="interleaved rounds")
+    p.add_argument("--noise", choices=("default", "none"), default="default")
+    p.add_argument(
+        "--substeps",
+        default="default",
+        help="RK4 substeps per period for both jaxhydro kernels (default: each one's default)",
+    )
+    p.add_argument("--baseline-rev", default=None, help="git revision of the previous code")
+    p.add_argument("--yardstick", type=Path, default=DEFAULT_YARDSTICK, help="run.py's folder")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.quick:
+        args.n, args.steps, args.repeats, args.rounds = 8, 50, 1, 1
+    dtypes = args.dtypes.split(",")
+    for d in dtypes:
+        if d not in ("float32", "float64"):
+            print(f"error: --dtypes: unknown dtype {d!r}", file=sys.stderr)
+            return 2
+    if args.out.exists() and args.out.is_dir():
+        print(f"error: --out: {args.out} is a directory", file=sys.stderr)
+        return 2
+    kernels = ["run_sweep"]
+    tmp = baseline = None
+    if args.baseline_rev:
+        try:
+            tmp, baseline = _worktree(args.baseline_rev)
+        except subprocess.CalledProcessError as err:
+            print(f"error: --baseline-rev: {err.stderr.decode().strip()}", file=sys.stderr)
+            return 2
+        kernels.append("baseline")
+    yardstick = args.yardstick if (args.yardstick / "run.py").exists() else None
+    if yardstick is not None:
+        kernels.append("yardstick")
+    load_before = load_average()
+    results: dict = {(k, d): [] for k in kernels for d in dtypes}
+    try:
+        for r in range(args.rounds):
+            for d in dtypes:
+                order = kernels if r % 2 == 0 else kernels[::-1]
+                for k in order:
+                    if k == "run_sweep":
+                        row = _run_sweep(REPO, args, d)
+                    elif k == "baseline":
+                        row = _run_sweep(baseline, args, d, pythonpath=baseline)
+                    else:
+                        row = _run_yardstick(yardstick, args, d)
+                    print(json.dumps({"round": r, "kernel": k, "dtype": d, **row}), flush=True)
+                    results[(k, d)].append(row)
+    finally:
+        if tmp is not None:
+            subprocess.run(
+                ["git", "-C", str(REPO), "worktree", "remove", "--force", str(baseline)],
+                check=False,
+                capture_output=True,
+            )
+    header = ["kernel", "dtype", "M sample-steps/s (median)", "ratio run_sweep / kernel"]
+    rows, errors = [], []
+    for d in dtypes:
+        for k in kernels:
+            runs = results[(k, d)]
+            good = [x["msteps_per_s"] for x in runs if "msteps_per_s" in x]
+            errors += [f"{k} {d}: {x['error']}" for x in runs if "error" in x]
+            ratios = [
+                a["msteps_per_s"] / b["msteps_per_s"]
+                for a, b in zip(results[("run_sweep", d)], runs, strict=True)
+                if "msteps_per_s" in a and "msteps_per_s" in b
+            ]
+            rows.append(
+                [
+                    k,
+                    d,
+                    f"{statistics.median(good):.3g}" if good else "-",
+                    f"{statistics.median(ratios):.3f}" if ratios else "-",
+                ]
+            )
+    body = [
+        f"N = {args.n} bucket samples (default box, noise {args.noise}), {args.steps} control "
+        f"steps, RK4 x {args.substeps} substeps (yardstick: its own RK4 x 2), median of "
+        f"{args.repeats} calls after compile per process, {args.rounds} interleaved "
+        "round(s); one host device, XLA small-while-loop option."
+        f" Baseline revision: {args.baseline_rev or '-'}; yardstick: "
+        f"{'yes' if yardstick else 'not found'}. A ratio above 1: run_sweep is faster. "
+        f"Load average before: {load_before}.",
+        "",
+        markdown_table(header, rows),
+    ]
+    command = f"python -m benchmarks.bench_throughput {' '.join(argv or sys.argv[1:])}"
+    title = "Sweep throughput against the previous code and the yardstick"
+    return write_report(args.out, title, command, body, errors)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

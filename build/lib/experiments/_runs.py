@@ -1,0 +1,43 @@
+"""Reading a finished tuning run (``python -m tuning.optimize``'s output folder) for the
+experiment CLIs that rerun its plants (``gain_swap``, ``curve_failures``)."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+
+def read_run_json(parser, folder: Path, name: str) -> dict:
+    """``folder/name`` as JSON; a missing or unreadable file is ``parser.error`` (exit 2)."""
+    path = folder / name
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        parser.error(f"{path}: not found (expected a tuning.optimize output folder)")
+    except (OSError, json.JSONDecodeError) as err:
+        parser.error(f"{path}: unreadable ({err})")
+    raise AssertionError  # parser.error exits
+
+
+def run_setup(parser, folder: Path, config_dict: dict):
+    """``(config, setup)`` of the run in ``folder`` from its ``config.json`` contents: JAX on
+    every host device in float64, the run's :class:`tuning._run.Setup` (the same seed: the
+    same training pool, held-out plants and tasks). A config the tuner refuses is
+    ``parser.error``."""
+    import jaxhydro as jh
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        jh.configure_cpu(devices="auto")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from tuning._config import config_from_dict
+    from tuning._run import make_setup
+
+    try:
+        config = config_from_dict({k: v for k, v in config_dict.items() if v is not None})
+    except ValueError as err:
+        parser.error(f"{folder / 'config.json'}: {err}")
+    return config, make_setup(config)

@@ -1,0 +1,368 @@
+"""Integration of the continuous plant over one control period (valve command held).
+
+``integrate_period`` advances the plant state over ``[t0, t0 + T]`` with the command and the
+spool's start position held (zero-order hold). Integrators (``SimulationOptions.integrator``):
+
+- ``"steps"`` takes ``substeps`` fixed steps per period, unrolled: for explicit Runge-Kutta
+  solvers the stages of the diffrax solver's Butcher tableau are unrolled too
+  (:func:`_explicit_rk_step`; diffrax's own ``step`` loops over them in a ``while`` loop),
+  other solvers call their ``step``. Fixed steps are known in advance, so this skips
+  ``diffeqsolve``'s adaptive-loop machinery (a while loop per period); it is the fast
+  default. On CPU also see :func:`jaxhydro.configure_cpu`. ``solver="etdrk4"`` is an
+  exponential RK4 that integrates the laminar orifice modes exactly (:func:`_etd_rk4_step`).
+- ``"diffeqsolve"`` calls :func:`diffrax.diffeqsolve` once per period with
+  ``ConstantStepSize``, and ``"adaptive"`` with a ``PIDController``.
+- ``"reference"``: the reference-accuracy mode (:func:`_reference_period`): adaptive steps
+  with an error estimate on the state scaled by (stroke, 1 m/s, P_S), for every case of
+  ``benchmarks/bench_integrators.py`` (gates, end stops, valve steps) without failure.
+
+Stiffness. Near a vanishing orifice drop (a chamber at the tank or the supply
+pressure: resting against an end stop, a start at 0 Pa) the laminar orifice mode
+``lambda = beta k_v |u| / (V sqrt(p_tr))`` (:func:`pressure_stiffness`) reaches 4.0e3 1/s
+for the nominal boom and 6.7e3 1/s at the box corner (k_v x1.4, beta x1.2): with RK4 (real
+stability limit h lambda = 2.785) that needs h <= 0.42 ms, 5 substeps of a 2 ms period; the
+earlier default of 2 was unstable there and settled to spurious states. End-stop contact
+(k = 1e8 N/m on a 150 kg bucket: 0.8e3 rad/s) and the pressure gates are resolved by accuracy,
+not stability. The default (``SimulationOptions``: RK4, 6 substeps, h = 0.33 ms, h lambda
+<= 2.23 at the box corner) is the cheapest setting measured within 0.1 % of stroke and of
+P_S on every case and corner (``benchmarks/results/integrators.md``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import ArrayLike
+
+from ._loads import AbstractLoad, NoLoad
+from ._params import PlantParams
+from ._plant import PlantState, chamber_volumes, clip_pressures, plant_vector_field
+from ._solvers import SOLVERS
+from ._valve import spool_position
+
+
+class PeriodArgs(eqx.Module):
+    """What is held over one control period."""
+
+    u: ArrayLike  # valve command [V]
+    spool_start: ArrayLike  # spool opening at the period start [V]
+    t_start: ArrayLike  # [s]
+    plant: PlantParams
+    load: AbstractLoad = NoLoad()  # task load F(t, y, v) [N], on top of plant.external_load
+
+
+def _rate(elapsed, state: PlantState, args: PeriodArgs) -> PlantState:
+    """Plant derivative a time ``elapsed`` [s] after the period start."""
+    spool = spool_position(args.u, args.spool_start, elapsed, args.plant.spool_time_constant)
+    task = args.load(args.t_start + elapsed, state.position, state.velocity)
+    return plant_vector_field(state, spool, args.plant, task)
+
+
+def _vector_field(t, state: PlantState, args: PeriodArgs) -> PlantState:
+    return _rate(t - args.t_start, state, args)
+
+
+_TERM = diffrax.ODETerm(_vector_field)
+
+
+def _explicit_tableau(solver):
+    """(a_lower, b_sol, c) of an explicit Runge-Kutta solver, or None for other solvers."""
+    if isinstance(solver, diffrax.Euler):
+        return (), (1.0,), ()
+    if isinstance(solver, diffrax.AbstractERK):
+        tab = solver.tableau
+        return (
+            tuple(tuple(float(a) for a in row) for row in tab.a_lower),
+            tuple(float(b) for b in tab.b_sol),
+            tuple(float(c) for c in tab.c),
+        )
+    return None
+
+
+def _stage_rate(elapsed: float, state: PlantState, args: PeriodArgs) -> PlantState:
+    # Time enters through the spool's response to the held command and the task load, here
+    # at a time ``elapsed`` [s] after the period start known when tracing. A static offset
+    # is exact (t - t_start rounds by up to ulp(t): 0.2 % of h/2 at t = 20 s in float32) and
+    # lets XLA share the spool decay between stages at equal offsets.
+    return _rate(elapsed, state, args)
+
+
+def _explicit_rk_step(tableau, elapsed: float, h: float, y, args):
+    """One explicit Runge-Kutta step of the plant, stages unrolled in Python.
+
+    ``elapsed``: start of the step after the period start [s] (static). The same arithmetic
+    as the diffrax solver's ``step`` (``y_i = y0 + h sum_j a_ij k_j``, ``y1 = y0 + h sum_j
+    b_j k_j``), but diffrax runs the stages in a ``while`` loop over a stacked stage array;
+    unrolled, a period is a few fused elementwise kernels: on CPU several times faster for
+    batched runs and about 20x faster under ``jax.grad``.
+    """
+    a_lower, b_sol, c = tableau
+
+    def combine(coefs, ks):
+        # y + h sum_j coefs_j k_j over the nonzero coefficients (leaf by leaf)
+        used = [(a, k) for a, k in zip(coefs, ks, strict=True) if a != 0.0]
+        if not used:
+            return y
+        coefs, ks = zip(*used, strict=True)
+        return jax.tree.map(
+            lambda y0, *kk: y0 + h * sum(a * ki for a, ki in zip(coefs, kk, strict=True)),
+            y,
+            *ks,
+        )
+
+    ks = [_stage_rate(elapsed, y, args)]
+    for a_row, c_i in zip(a_lower, c, strict=True):
+        ks.append(_stage_rate(elapsed + c_i * h, combine(a_row, ks), args))
+    return combine(b_sol, ks)
+
+
+def pressure_stiffness(state: PlantState, spool, plant: PlantParams):
+    """Diagonal of the pressure Jacobian, (d p1'/d p1, d p2'/d p2) [1/s] (both <= 0).
+
+    ``-beta/V_i (k_v |s| r'(dp_i) + C_ip)`` with ``r`` the regularised root
+    (:func:`~jaxhydro.regularised_sqrt`) and ``dp_i`` the drop across chamber i's orifice:
+    the laminar orifice mode. At a vanishing drop ``r' = p_tr^(-1/2)`` and the mode reaches
+    ``beta k_v u_max / (V_L sqrt(p_tr))``, up to 6.7e3 1/s in the default uncertainty box
+    (boom) -- h lambda = 6.7 at h = 1 ms, beyond any explicit method's stability interval.
+    The pressure gates are ignored (the mode exists on both sides of them).
+    """
+    ps, pt, ptr = plant.supply_pressure, plant.tank_pressure, plant.transition_pressure
+    extend = spool >= 0
+    drop1 = jnp.where(extend, ps - state.p_cap, state.p_cap - pt)
+    drop2 = jnp.where(extend, state.p_rod - pt, ps - state.p_rod)
+    v1, v2 = chamber_volumes(state.position, plant)
+    gain = plant.valve_flow_gain * jnp.abs(spool)
+
+    def root_slope(dp):
+        # d/dx [x (x^2 + c^2)^(-1/4)] = (x^2/2 + c^2) (x^2 + c^2)^(-5/4)
+        s = dp * dp + ptr * ptr
+        return (0.5 * dp * dp + ptr * ptr) / (s * jnp.sqrt(jnp.sqrt(s)))
+
+    l1 = -plant.bulk_modulus / v1 * (gain * root_slope(drop1) + plant.leakage)
+    l2 = -plant.bulk_modulus / v2 * (gain * root_slope(drop2) + plant.leakage)
+    return l1, l2
+
+
+def _phi123(z):
+    """phi_1, phi_2, phi_3 of ``z`` (elementwise; z <= 0 here), accurate for all z.
+
+    phi_k(z) = sum_j z^j / (j + k)!; the closed-form recurrences phi_{k+1} = (phi_k -
+    1/k!)/z lose digits for small |z|, so |z| < 1 uses the series (18 terms: truncation
+    below 1e-17). The branches see safe arguments so that gradients stay finite.
+    """
+    small = jnp.abs(z) < 1.0
+    zs = jnp.where(small, z, 0.0)
+    zl = jnp.where(small, -1.0, z)
+
+    # series, Horner form: phi_k = sum_j z^j / (j+k)!
+    def series(k):
+        acc = jnp.zeros_like(zs) + 1.0 / math.factorial(k + 17)
+        for j in range(16, -1, -1):
+            acc = acc * zs + 1.0 / math.factorial(j + k)
+        return acc
+
+    em1 = jnp.expm1(zl)
+    p1 = em1 / zl
+    p2 = (p1 - 1.0) / zl
+    p3 = (p2 - 0.5) / zl
+    return (
+        jnp.where(small, series(1), p1),
+        jnp.where(small, series(2), p2),
+        jnp.where(small, series(3), p3),
+    )
+
+
+def _etd_rk4_step(elapsed: float, h: float, y: PlantState, args: PeriodArgs) -> PlantState:
+    """One exponential RK4 step (Cox-Matthews ETDRK4) with a diagonal stiff pressure part.
+
+    The vector field is split exactly as ``f(x) = L x + N(x)`` with ``L = diag(0, 0, l1,
+    l2)`` frozen at the step start (:func:`pressure_stiffness`) and ``N = f - L x``. The
+    laminar orifice modes are integrated exactly (any h lambda), the rest by RK4-like
+    stages: with L = 0 the step is the classical RK4 step. Position and velocity take the
+    classical RK4 combination. Static ``elapsed``/``h`` [s] as in :func:`_explicit_rk_step`.
+    """
+    spool0 = spool_position(args.u, args.spool_start, elapsed, args.plant.spool_time_constant)
+    l1, l2 = pressure_stiffness(y, spool0, args.plant)
+
+    def split(x, k):
+        # N(x) = f(x) - L x, leaf by leaf (L = 0 on position and velocity)
+        return PlantState(k.position, k.velocity, k.p_cap - l1 * x.p_cap, k.p_rod - l2 * x.p_rod)
+
+    half = [0.5 * h * lam for lam in (l1, l2)]
+    full = [h * lam for lam in (l1, l2)]
+    e_half = [jnp.exp(z) for z in half]
+    e_full = [jnp.exp(z) for z in full]
+    phi_half = [_phi123(z)[0] for z in half]
+    phis = [_phi123(z) for z in full]
+
+    def stage(base, n_a, n_b=None):
+        # E2 base + h/2 phi1(hL/2) (n_a [+ 2 n_b - n_a]) on pressures; Euler-like on y, v
+        def comb(na, nb):
+            return na if nb is None else 2.0 * nb - na
+
+        pos = base.position + 0.5 * h * comb(n_a.position, None if n_b is None else n_b.position)
+        vel = base.velocity + 0.5 * h * comb(n_a.velocity, None if n_b is None else n_b.velocity)
+        pc = e_half[0] * base.p_cap + 0.5 * h * phi_half[0] * comb(
+            n_a.p_cap, None if n_b is None else n_b.p_cap
+        )
+        pr = e_half[1] * base.p_rod + 0.5 * h * phi_half[1] * comb(
+            n_a.p_rod, None if n_b is None else n_b.p_rod
+        )
+        return PlantState(pos, vel, pc, pr)
+
+    n0 = split(y, _stage_rate(elapsed, y, args))
+    a = stage(y, n0)
+    na = split(a, _stage_rate(elapsed + 0.5 * h, a, args))
+    b = stage(y, na)
+    nb = split(b, _stage_rate(elapsed + 0.5 * h, b, args))
+    # Cox-Matthews: c = E2 a + h/2 phi1(hL/2) (2 N(b) - N(y))
+    c = stage(a, n0, nb)
+    nc = split(c, _stage_rate(elapsed + h, c, args))
+
+    def final(y0, e, ph, k0, ka, kb, kc):
+        p1, p2, p3 = ph
+        f1 = p1 - 3.0 * p2 + 4.0 * p3
+        f2 = p2 - 2.0 * p3
+        f3 = -p2 + 4.0 * p3
+        return e * y0 + h * (f1 * k0 + 2.0 * f2 * (ka + kb) + f3 * kc)
+
+    def rk4(y0, k0, ka, kb, kc):
+        return y0 + h / 6.0 * (k0 + 2.0 * (ka + kb) + kc)
+
+    return PlantState(
+        rk4(y.position, n0.position, na.position, nb.position, nc.position),
+        rk4(y.velocity, n0.velocity, na.velocity, nb.velocity, nc.velocity),
+        final(y.p_cap, e_full[0], phis[0], n0.p_cap, na.p_cap, nb.p_cap, nc.p_cap),
+        final(y.p_rod, e_full[1], phis[1], n0.p_rod, na.p_rod, nb.p_rod, nc.p_rod),
+    )
+
+
+def _scales(plant: PlantParams) -> PlantState:
+    # Natural units of the state: stroke [m], 1 m/s, supply pressure [Pa].
+    one = jnp.ones_like(jnp.asarray(plant.stroke))
+    ps = plant.supply_pressure * one
+    return PlantState(plant.stroke * one, one, ps, ps)
+
+
+def _scaled_field(t, z: PlantState, args: PeriodArgs) -> PlantState:
+    scale = _scales(args.plant)
+    x = jax.tree.map(lambda a, b: a * b, z, scale)
+    return jax.tree.map(lambda a, b: a / b, _vector_field(t, x, args), scale)
+
+
+_SCALED_TERM = diffrax.ODETerm(_scaled_field)
+REFERENCE_MAX_STEPS = 4096  # per control period
+
+REFERENCE_SOLVERS = {"tsit5": diffrax.Tsit5, "dopri8": diffrax.Dopri8, "kvaerno5": diffrax.Kvaerno5}
+
+
+def _reference_period(state: PlantState, t0, t1, args: PeriodArgs, options):
+    """The ``"reference"`` integrator: adaptive steps with an error estimate, scaled state.
+
+    ``options.reference_solver``: ``"tsit5"`` (default), ``"dopri8"`` or ``"kvaerno5"`` (an
+    L-stable ESDIRK, for the laminar orifice modes at any step; slower per step). The state
+    is divided by (stroke, 1 m/s, P_S, P_S), so ``options.reference_rtol``/``_atol`` are
+    relative to those scales (1e-10: 0.04 nm of a 0.4 m stroke, 1.4 mPa of 14 MPa);
+    unscaled, an atol in pascals near p = 0 drives the step size to nothing. At 1e-8 Tsit5
+    accepted a step whose stages all lay beyond the relief gate (boom valve steps at the
+    stiff corner: 1.3e-3 of P_S off); 1e-10 costs about the same per period (the per-period
+    overhead of ``diffeqsolve`` dominates) and agrees with scipy to 1e-8. The PID
+    controller rejects steps across the pressure gates' and the end stops' kinks (the
+    end-stop force is continuous, :func:`~jaxhydro._plant.end_stop_force`), so no event
+    location is needed.
+    """
+    scale = _scales(args.plant)
+    z0 = jax.tree.map(lambda a, b: a / b, state, scale)
+    controller = diffrax.PIDController(
+        rtol=options.reference_rtol, atol=options.reference_atol, pcoeff=0.3, icoeff=0.4
+    )
+    sol = diffrax.diffeqsolve(
+        _SCALED_TERM,
+        REFERENCE_SOLVERS[options.reference_solver](),
+        t0,
+        t1,
+        (t1 - t0) / options.substeps,  # first trial step
+        z0,
+        args,
+        saveat=diffrax.SaveAt(t1=True),
+        stepsize_controller=controller,
+        max_steps=REFERENCE_MAX_STEPS,
+        throw=False,
+    )
+    final = jax.tree.map(lambda x, b: x[-1] * b, sol.ys, scale)
+    return final, sol.result != diffrax.RESULTS.successful
+
+
+def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options):
+    """Integrate the plant over one control period; returns (state, solver failed).
+
+    ``options``: a :class:`~jaxhydro.SimulationOptions` (solver, integrator, substeps).
+    """
+    h = period / options.substeps
+    if options.integrator == "steps" and options.solver == "etdrk4":
+        for i in range(options.substeps):
+            state = clip_pressures(_etd_rk4_step(i * h, h, state, args), args.plant)
+        return state, jnp.asarray(False)
+    solver = SOLVERS[options.solver]()
+    if options.integrator == "steps":
+        tableau = _explicit_tableau(solver)
+        if tableau is not None:
+
+            def substep(elapsed, state):
+                state = _explicit_rk_step(tableau, elapsed, h, state, args)
+                # Project onto [0, relief] after every step, not only per period: a step that
+                # crosses a pressure gate overshoots it, and the overshoot (a negative
+                # pressure the gate then holds) would persist to the period's end. Measured
+                # on the boom valve steps at the stiff corner, RK4 x 8: 7.2e-4 -> 5.6e-5 of P_S.
+                return clip_pressures(state, args.plant)
+
+            if options.unroll_substeps:  # None (auto) outside run_sweep: the loop
+                for i in range(options.substeps):
+                    state = substep(i * h, state)
+            else:
+                # One substep in a fori_loop: the same arithmetic with a traced offset. The
+                # program is substeps times smaller: on the bucket with 6 substeps, jit of one
+                # trajectory compiled in 1.4 s instead of 73 s and jit(grad) in 12 s instead of
+                # 139 s (loaded 2-core CPU); a vmapped sweep runs ~1.5x slower than unrolled.
+                state = jax.lax.fori_loop(
+                    0, options.substeps, lambda i, s: substep(i * h, s), state
+                )
+            return state, jnp.asarray(False)
+        solver_state = solver.init(_TERM, t0, t0 + h, state, args)
+        for i in range(options.substeps):
+            ta = t0 + i * h
+            state, _, _, solver_state, result = solver.step(
+                _TERM, ta, ta + h, state, args, solver_state, made_jump=False
+            )
+        return state, jnp.asarray(False)
+    t1 = t0 + period
+    if options.integrator == "reference":
+        return _reference_period(state, t0, t1, args, options)
+    if options.integrator == "diffeqsolve":
+        # ConstantStepSize takes ceil((t1 - t0)/dt0) steps; with t0 = k T the rounded t1 - t0
+        # can exceed substeps * h and give substeps + 1 uneven steps (1, 1/3, 2/3 of h for
+        # substeps = 2). dt0 from the rounded interval gives exactly substeps equal steps.
+        controller, max_steps = diffrax.ConstantStepSize(), options.substeps + 2
+        h = (t1 - t0) / options.substeps
+    else:
+        controller = diffrax.PIDController(rtol=options.rtol, atol=options.atol)
+        max_steps = 100_000
+    sol = diffrax.diffeqsolve(
+        _TERM,
+        solver,
+        t0,
+        t1,
+        h,
+        state,
+        args,
+        saveat=diffrax.SaveAt(t1=True),
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        throw=False,
+    )
+    final = jax.tree.map(lambda x: x[-1], sol.ys)
+    return final, sol.result != diffrax.RESULTS.successful

@@ -1,0 +1,109 @@
+"""Asymmetric single-rod cylinder with a 4-way servo valve (paper eqs. 1-3, notes "Plant").
+
+State ``[y, v, p1, p2]``: piston displacement from full retraction [m], velocity [m/s], cap-side
+pressure [Pa], rod-side pressure [Pa].
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import ArrayLike
+
+from ._friction import total_friction
+from ._params import PlantParams, chamber_volumes, hydraulic_force
+from ._valve import valve_flows
+
+
+class PlantState(eqx.Module):
+    """Continuous plant state."""
+
+    position: ArrayLike  # y [m], 0 = fully retracted
+    velocity: ArrayLike  # y' [m/s]
+    p_cap: ArrayLike  # p1 [Pa]
+    p_rod: ArrayLike  # p2 [Pa]
+
+
+def end_stop_force(position, velocity, plant: PlantParams):
+    """Spring-damper contact force at y = 0 and y = L, pushing back into the stroke [N].
+
+    ``F = -k d - clip(c v, -k |d|, k |d|)`` with the penetration ``d = min(y, 0) + max(y - L,
+    0)``: a Kelvin-Voigt contact whose damper force is bounded by the spring force. The
+    bound makes the force continuous in time at first contact and at separation (a plain
+    ``-c v`` jumps by ``c v`` there, e.g. 13 kN for the boom at 0.13 m/s) and keeps the stop
+    from pulling the piston back while it separates. A jump in the force limits every
+    fixed-step integrator to first order at each impact; with it continuous, RK steps keep
+    their accuracy. The damper ramps in over the first ``c |v| / k`` of
+    penetration (0.1 mm at 0.1 m/s with the shipped k = 1e8 N/m, c = 1e5 N s/m), the role of
+    the penetration ramp of the damping in multibody contact models.
+    """
+    penetration = jnp.minimum(position, 0.0) + jnp.maximum(position - plant.stroke, 0.0)
+    spring = plant.end_stop_stiffness * penetration
+    bound = jnp.abs(spring)
+    damper = jnp.clip(plant.end_stop_damping * velocity, -bound, bound)
+    return -spring - damper
+
+
+def _gate(dp, p, lower, upper):
+    # Pressures stay physical: a chamber at the lower (cavitation) or upper (relief) bound can
+    # not be driven further outward.
+    return jnp.where(((p <= lower) & (dp < 0)) | ((p >= upper) & (dp > 0)), 0.0, dp)
+
+
+def plant_vector_field(
+    state: PlantState, spool, plant: PlantParams, task_load: ArrayLike = 0.0
+) -> PlantState:
+    """Time derivative of the plant state for effective spool opening ``spool`` [V].
+
+    ``task_load``: a task force opposing extension [N] (:mod:`jaxhydro._loads`), on top of
+    the plant's constant ``external_load``.
+    """
+    y, v, p1, p2 = state.position, state.velocity, state.p_cap, state.p_rod
+    v1, v2 = chamber_volumes(y, plant)
+    q1, q2 = valve_flows(spool, p1, p2, plant)
+    leak = plant.leakage * (p1 - p2)
+    force = hydraulic_force(p1, p2, plant)
+    accel = (
+        force
+        - total_friction(v, plant)
+        - plant.external_load
+        - task_load
+        + end_stop_force(y, v, plant)
+    ) / plant.mass
+    dp1 = plant.bulk_modulus / v1 * (q1 - plant.area_cap * v - leak)
+    dp2 = plant.bulk_modulus / v2 * (-q2 + plant.area_rod * v + leak)
+    lower, upper = jnp.zeros_like(p1), plant.relief_pressure
+    return PlantState(v, accel, _gate(dp1, p1, lower, upper), _gate(dp2, p2, lower, upper))
+
+
+def clip_pressures(state: PlantState, plant: PlantParams) -> PlantState:
+    """Project pressures back into [0, relief] (after a step may overshoot the bound)."""
+    return PlantState(
+        state.position,
+        state.velocity,
+        jnp.clip(state.p_cap, 0.0, plant.relief_pressure),
+        jnp.clip(state.p_rod, 0.0, plant.relief_pressure),
+    )
+
+
+def null_pressures(plant: PlantParams, load: ArrayLike | None = None):
+    """Chamber pressures at rest that balance ``load`` with a centred valve [Pa].
+
+    Besides the force balance A1 p1 - A2 p2 = load, the pressures are those a critically
+    centred valve settles to with matched orifices: flow continuity A2 Q1 = A1 Q2 for a small
+    opening gives A2^2 (P_S - p1) = A1^2 (p2 - P_T).
+    """
+    f = plant.external_load if load is None else load
+    a1, a2, ps, pt = plant.area_cap, plant.area_rod, plant.supply_pressure, plant.tank_pressure
+    r = (a2 / a1) ** 2
+    # p2 = P_T + r (P_S - p1);  a1 p1 - a2 p2 = f
+    p1 = (f + a2 * (pt + r * ps)) / (a1 + a2 * r)
+    p2 = pt + r * (ps - p1)
+    return p1, p2
+
+
+def initial_plant_state(plant: PlantParams, position: ArrayLike, pressures=None) -> PlantState:
+    """Plant at rest at ``position``; ``pressures=(p1, p2)`` or the load-balancing null ones."""
+    p1, p2 = null_pressures(plant) if pressures is None else pressures
+    zero = jnp.zeros_like(jnp.asarray(position))
+    return PlantState(jnp.asarray(position), zero, jnp.asarray(p1) + zero, jnp.asarray(p2) + zero)

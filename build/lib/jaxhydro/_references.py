@@ -1,0 +1,695 @@
+"""Reference trajectories y_d(t) of the piston position, with their first three derivatives.
+
+Every reference is an :class:`AbstractReference`: calling it at a time ``t`` [s] (a scalar,
+possibly traced) returns ``(y_d, y_d', y_d'', y_d''')`` in m, m/s, m/s^2, m/s^3. The
+controller needs all four: eq. 21 uses y_d, y_d', y_d'' and its force rate F_d' (eq. 20) uses
+y_d'''. References are pure functions of ``t`` and of their array leaves, so they ``jit``,
+``vmap`` (over times, or over a batch of references whose array leaves carry a leading axis)
+and ``grad`` (with respect to ``t`` or to their parameters).
+
+Concrete references (equinox's abstract/final pattern: each of these is final):
+
+- :class:`SinusoidReference`: the paper's sinusoid (Section V), ``paper_reference``;
+- :class:`PointToPointReference`: smooth rest-to-rest moves through waypoints (minimum-jerk
+  quintic, or a septic profile with continuous jerk), e.g. the digging cycle of
+  :func:`digging_reference`;
+- :class:`TrapezoidalReference`: trapezoidal velocity with smoothed corners (triangular when a
+  move is too short to reach the maximum velocity);
+- :class:`RecordedReference`: a C2 cubic spline (interpax) through samples ``(t, y)``, e.g.
+  from a CSV file.
+
+:func:`check_reference` verifies, for concrete values, that a reference stays inside the stroke
+``[0, L]`` at every control instant. Extension point: subclass :class:`AbstractReference` and
+implement ``__call__``.
+"""
+
+from __future__ import annotations
+
+import abc
+import csv
+import math
+import re
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import interpax
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._params import AXES, PlantParams, _is_concrete, load_axis
+
+PROFILES = ("minimum_jerk", "septic")
+DIGGING_PHASES = ("approach", "penetrate", "drag", "lift", "dump", "return")
+
+
+class AbstractReference(eqx.Module):
+    """A desired piston position y_d(t) with derivatives (module docstring)."""
+
+    @abc.abstractmethod
+    def __call__(self, t: ArrayLike) -> tuple[Array, Array, Array, Array]:
+        """``(y_d, y_d', y_d'', y_d''')`` [m, m/s, m/s^2, m/s^3] at a scalar time ``t`` [s]."""
+        raise NotImplementedError
+
+
+def _float_array(x) -> Array:
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.inexact) else x.astype(jnp.result_type(float))
+
+
+def _all_concrete(*xs) -> bool:
+    return all(_is_concrete(x) for x in xs)
+
+
+# --- the paper's sinusoid -----------------------------------------------------------------
+
+
+class SinusoidReference(AbstractReference):
+    """``y_d = center + amplitude sin(omega t)`` (paper Section V) [m].
+
+    Calling it returns ``(y_d, y_d', y_d'', y_d''')`` in m, m/s, m/s^2, m/s^3 (analytic).
+    """
+
+    center: Float[ArrayLike, "*batch"]  # [m]
+    amplitude: Float[ArrayLike, "*batch"]  # [m]
+    omega: Float[ArrayLike, "*batch"]  # angular frequency [rad/s]
+
+    def __call__(self, t):
+        s, c = jnp.sin(self.omega * t), jnp.cos(self.omega * t)
+        a, w = self.amplitude, self.omega
+        return self.center + a * s, a * w * c, -a * w**2 * s, -a * w**3 * c
+
+
+def paper_reference(stroke: ArrayLike) -> SinusoidReference:
+    """``y_d = L/2 + 0.4 L sin(0.1 pi t)``: the Section V sinusoid, 20 s period."""
+    return SinusoidReference(0.5 * stroke, 0.4 * stroke, 0.1 * jnp.pi)
+
+
+# --- smooth rest-to-rest moves --------------------------------------------------------------
+
+
+def _profile(tau: Array, profile: str) -> tuple[Array, Array, Array, Array]:
+    """A rest-to-rest shape s(tau) on [0, 1] (0 before, 1 after) and ds/dtau, d2, d3.
+
+    ``"minimum_jerk"``: s = 10 tau^3 - 15 tau^4 + 6 tau^5 (Flash & Hogan 1985, the
+    minimum-jerk move; C2: its jerk jumps from 0 to 60 at both ends). ``"septic"``:
+    s = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 (C3: zero jerk at both ends).
+    """
+    x = jnp.clip(tau, 0.0, 1.0)
+    inside = (tau > 0) & (tau < 1)
+    if profile == "minimum_jerk":
+        s = x**3 * (10.0 + x * (-15.0 + 6.0 * x))
+        s1 = 30.0 * x**2 * (1.0 - x) ** 2
+        s2 = 60.0 * x * (1.0 + x * (-3.0 + 2.0 * x))
+        s3 = jnp.where(inside, 60.0 + x * (-360.0 + 360.0 * x), 0.0)
+    else:
+        s = x**4 * (35.0 + x * (-84.0 + x * (70.0 - 20.0 * x)))
+        s1 = 140.0 * x**3 * (1.0 - x) ** 3
+        s2 = 420.0 * x**2 * (1.0 + x * (-4.0 + x * (5.0 - 2.0 * x)))
+        s3 = 840.0 * x * (1.0 + x * (-6.0 + x * (10.0 - 5.0 * x)))
+    return s, s1, s2, s3
+
+
+class Phase(NamedTuple):
+    """One move of a :class:`PointToPointReference`: times [s] and end positions [m]."""
+
+    start: Array  # [s]
+    end: Array  # [s]
+    y_start: Array  # [m]
+    y_end: Array  # [m]
+
+
+def _check_moves(where: str, waypoints, start_times, durations) -> None:
+    w, t0, d = (np.asarray(x, dtype=float) for x in (waypoints, start_times, durations))
+    if t0.ndim < 1 or w.shape[-1] != t0.shape[-1] + 1:
+        raise ValueError(
+            f"{where}: waypoints must hold one more entry than start_times (the initial "
+            f"position), got shapes {w.shape} and {t0.shape}"
+        )
+    for name, x in (("waypoints", w), ("start_times", t0), ("durations", d)):
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{where}.{name}: must be finite, got {x}")
+    if not np.all(d > 0):
+        raise ValueError(f"{where}.durations: every move needs a duration > 0 s, got {d}")
+    end = t0[..., :-1] + d[..., :-1]
+    gap = t0[..., 1:] - end
+    scale = 1e-12 * np.maximum(1.0, np.abs(end))
+    if np.any(gap < -scale):
+        k = int(np.argwhere(gap < -scale)[0][-1])
+        raise ValueError(
+            f"{where}.start_times: move {k + 1} starts before move {k} ends "
+            f"(moves must not overlap; start_times {t0}, durations {d})"
+        )
+
+
+class PointToPointReference(AbstractReference):
+    """Smooth rest-to-rest moves through waypoints (e.g. pick-and-place, a digging cycle).
+
+    Move ``k`` goes from ``waypoints[k]`` to ``waypoints[k+1]`` during
+    ``[start_times[k], start_times[k] + durations[k]]`` with a rest-to-rest shape s(tau),
+    tau = (t - t_k)/D_k; the reference rests at each waypoint between moves, at
+    ``waypoints[0]`` before the first and at ``waypoints[-1]`` after the last:
+
+        y_d(t) = w_0 + sum_k (w_{k+1} - w_k) s((t - t_k) / D_k)
+
+    ``profile = "minimum_jerk"`` (default) is the quintic s = 10 tau^3 - 15 tau^4 + 6 tau^5 of
+    Flash & Hogan, "The coordination of arm movements", J. Neurosci. 5(7), 1985 (zero velocity
+    and acceleration at both ends, peak velocity 1.875 distance/D; its jerk jumps at the start
+    and end of each move); ``"septic"`` is the C3 septic (zero jerk at both ends too, peak
+    velocity 2.1875 distance/D). Moves must not overlap (checked for concrete values).
+
+    Array leaves may carry leading batch axes (same number of moves in each), so a batch of
+    tasks ``vmap`` s. ``labels`` optionally names the moves (the phases of a digging cycle);
+    :meth:`phase` returns a move's times and positions.
+    """
+
+    waypoints: Float[Array, "*batch m+1"]  # rest positions; [0] is the initial one [m]
+    start_times: Float[Array, "*batch m"]  # start of each move [s]
+    durations: Float[Array, "*batch m"]  # duration of each move [s]
+    profile: str = eqx.field(static=True, default="minimum_jerk")
+    labels: tuple[str, ...] = eqx.field(static=True, default=())
+
+    def __init__(self, waypoints, start_times, durations, profile: str = "minimum_jerk", labels=()):
+        self.waypoints = _float_array(waypoints)
+        self.start_times = _float_array(start_times)
+        self.durations = _float_array(durations)
+        self.profile = profile
+        self.labels = tuple(labels)
+
+    def __check_init__(self):
+        if self.profile not in PROFILES:
+            raise ValueError(
+                f"PointToPointReference.profile: unknown {self.profile!r}; choose from {PROFILES}"
+            )
+        if self.labels and len(self.labels) != np.shape(self.start_times)[-1]:
+            raise ValueError(
+                f"PointToPointReference.labels: {len(self.labels)} labels for "
+                f"{np.shape(self.start_times)[-1]} moves"
+            )
+        if np.shape(self.durations) != np.shape(self.start_times):
+            raise ValueError(
+                "PointToPointReference.durations: must have the shape of start_times, got "
+                f"{np.shape(self.durations)} and {np.shape(self.start_times)}"
+            )
+        if _all_concrete(self.waypoints, self.start_times, self.durations):
+            _check_moves("PointToPointReference", self.waypoints, self.start_times, self.durations)
+
+    @classmethod
+    def from_moves(
+        cls,
+        waypoints,
+        durations,
+        dwells: ArrayLike = 0.0,
+        start_time: ArrayLike = 0.0,
+        profile: str = "minimum_jerk",
+        labels=(),
+    ) -> PointToPointReference:
+        """Moves back to back: move ``k`` starts ``dwells[k-1]`` after move ``k-1`` ends.
+
+        ``waypoints`` [m] (m + 1 entries), ``durations`` [s] (m), ``dwells`` [s] (a scalar or
+        m - 1 entries: rest between moves), ``start_time`` [s]: rest before the first move.
+        Unbatched (build a batch with ``jax.vmap``).
+        """
+        durations = _float_array(durations)
+        m = durations.shape[-1]
+        dwells = jnp.broadcast_to(_float_array(dwells), (max(m - 1, 0),))
+        gaps = jnp.concatenate([jnp.zeros((1,), durations.dtype), durations[:-1] + dwells])
+        start_times = jnp.asarray(start_time, durations.dtype) + jnp.cumsum(gaps)
+        return cls(waypoints, start_times, durations, profile, labels)
+
+    @property
+    def end_times(self) -> Float[Array, "*batch m"]:
+        """End of each move [s]."""
+        return self.start_times + self.durations
+
+    def phase(self, label: str | int) -> Phase:
+        """Start/end time [s] and position [m] of a move, by label or index."""
+        k = self.labels.index(label) if isinstance(label, str) else int(label)
+        return Phase(
+            self.start_times[..., k],
+            self.start_times[..., k] + self.durations[..., k],
+            self.waypoints[..., k],
+            self.waypoints[..., k + 1],
+        )
+
+    def phases(self) -> dict[str, Phase]:
+        """Every labelled move's :class:`Phase` (e.g. for plotting a digging cycle's phases)."""
+        return {label: self.phase(k) for k, label in enumerate(self.labels)}
+
+    def __call__(self, t):
+        t = jnp.asarray(t, self.waypoints.dtype)
+        dur = self.durations
+        s, s1, s2, s3 = _profile((t - self.start_times) / dur, self.profile)
+        dw = self.waypoints[..., 1:] - self.waypoints[..., :-1]
+        y = self.waypoints[..., 0] + jnp.sum(dw * s, axis=-1)
+        v = jnp.sum(dw * s1 / dur, axis=-1)
+        a = jnp.sum(dw * s2 / dur**2, axis=-1)
+        j = jnp.sum(dw * s3 / dur**3, axis=-1)
+        return y, v, a, j
+
+
+# --- trapezoidal velocity ---------------------------------------------------------------------
+
+# Peak of ds/dtau for the quintic smoothstep s = 10 tau^3 - 15 tau^4 + 6 tau^5 (at tau = 1/2).
+_SMOOTHSTEP_PEAK = 1.875
+
+
+def _ramp(tau: Array) -> tuple[Array, Array, Array, Array]:
+    """I(tau) = integral of the clamped quintic smoothstep (0 before 0, tau - 1/2 after 1).
+
+    Returns I, I' = s, I'' = s', I''' = s'' (all continuous: s' and s'' vanish at both ends).
+    """
+    x = jnp.clip(tau, 0.0, 1.0)
+    integral = x**4 * (2.5 + x * (-3.0 + x)) + jnp.maximum(tau - 1.0, 0.0)
+    s = x**3 * (10.0 + x * (-15.0 + 6.0 * x))
+    s1 = 30.0 * x**2 * (1.0 - x) ** 2
+    s2 = 60.0 * x * (1.0 + x * (-3.0 + 2.0 * x))
+    return integral, s, s1, s2
+
+
+class TrapezoidalReference(AbstractReference):
+    """Moves with a trapezoidal velocity profile whose corners are smoothed.
+
+    Each move ``k`` (from ``waypoints[k]`` to ``waypoints[k+1]``, starting at
+    ``start_times[k]``) accelerates to the cruise velocity v_p <= ``max_velocity`` with
+    velocity v_p s(tau), s the quintic smoothstep 10 tau^3 - 15 tau^4 + 6 tau^5 over the
+    acceleration time T_a = 1.875 v_p / ``max_acceleration`` (so the peak acceleration is
+    exactly ``max_acceleration``), cruises, and decelerates symmetrically. The velocity is C2
+    (the jerk is continuous), unlike the textbook trapezoid with its acceleration steps
+    (Biagiotti & Melchiorri, *Trajectory Planning for Automatic Machines and Robots*,
+    Springer 2008, sec. 3.2 and 3.4: trapezoidal velocity, and polynomial smoothing of its
+    acceleration phases). A distance D shorter than 1.875 v_max^2 / a_max gives the triangular
+    profile: v_p = sqrt(D a_max / 1.875), no cruise. Move duration: T_a + D / v_p.
+
+    Velocity of a move as the difference of two delayed smoothsteps,
+    v(t) = v_p [s((t - t_k)/T_a) - s((t - t_k - T_a - T_c)/T_a)], integrated analytically.
+    ``max_velocity`` and ``max_acceleration`` are scalars or per move. Moves must not overlap
+    (checked for concrete values). Array leaves may carry leading batch axes.
+    """
+
+    waypoints: Float[Array, "*batch m+1"]  # rest positions; [0] is the initial one [m]
+    start_times: Float[Array, "*batch m"]  # start of each move [s]
+    max_velocity: Float[Array, "*batch #m"]  # cruise velocity limit [m/s]
+    max_acceleration: Float[Array, "*batch #m"]  # peak acceleration [m/s^2]
+
+    def __init__(self, waypoints, start_times, max_velocity, max_acceleration):
+        self.waypoints = _float_array(waypoints)
+        self.start_times = _float_array(start_times)
+        self.max_velocity = _float_array(max_velocity)
+        self.max_acceleration = _float_array(max_acceleration)
+
+    def __check_init__(self):
+        leaves = (self.waypoints, self.start_times, self.max_velocity, self.max_acceleration)
+        if not _all_concrete(*leaves):
+            return
+        for name in ("max_velocity", "max_acceleration"):
+            x = np.asarray(getattr(self, name))
+            if not np.all(np.isfinite(x) & (x > 0)):
+                raise ValueError(f"TrapezoidalReference.{name}: must be finite and > 0, got {x}")
+        _, _, _, dur = self._timing()
+        _check_moves("TrapezoidalReference", self.waypoints, self.start_times, np.asarray(dur))
+
+    def _timing(self):
+        """Per move: direction, peak velocity v_p [m/s], T_a [s], duration [s]."""
+        dw = self.waypoints[..., 1:] - self.waypoints[..., :-1]
+        dist = jnp.abs(dw)
+        moving = dist > 0
+        dist_safe = jnp.where(moving, dist, 1.0)
+        vmax, amax = self.max_velocity, self.max_acceleration
+        v_peak = jnp.minimum(vmax, jnp.sqrt(dist_safe * amax / _SMOOTHSTEP_PEAK))
+        t_acc = _SMOOTHSTEP_PEAK * v_peak / amax
+        duration = jnp.where(moving, t_acc + dist_safe / v_peak, t_acc)
+        direction = jnp.where(moving, jnp.sign(dw), 0.0)
+        return direction, v_peak, t_acc, duration
+
+    @property
+    def durations(self) -> Float[Array, "*batch m"]:
+        """Duration of each move [s] (acceleration + cruise + deceleration)."""
+        return self._timing()[3]
+
+    @property
+    def end_times(self) -> Float[Array, "*batch m"]:
+        """End of each move [s]."""
+        return self.start_times + self.durations
+
+    def __call__(self, t):
+        t = jnp.asarray(t, self.waypoints.dtype)
+        direction, v_peak, t_acc, duration = self._timing()
+        rel = t - self.start_times
+        i1, s1, a1, j1 = _ramp(rel / t_acc)
+        i2, s2, a2, j2 = _ramp((rel - (duration - t_acc)) / t_acc)
+        gain = direction * v_peak
+        y = self.waypoints[..., 0] + jnp.sum(gain * t_acc * (i1 - i2), axis=-1)
+        v = jnp.sum(gain * (s1 - s2), axis=-1)
+        a = jnp.sum(gain * (a1 - a2) / t_acc, axis=-1)
+        j = jnp.sum(gain * (j1 - j2) / t_acc**2, axis=-1)
+        return y, v, a, j
+
+
+# --- recorded samples ---------------------------------------------------------------------------
+
+_HEADER_CELL = re.compile(r"^\s*([^\[\]]*?)\s*\[\s*([^\[\]]*?)\s*\]\s*$")
+BC_TYPES = ("not-a-knot", "natural", "clamped")
+
+
+def read_samples_csv(
+    path: str | Path, columns: tuple[tuple[str, str], ...], min_rows: int = 2
+) -> tuple[np.ndarray, ...]:
+    """Read a CSV whose header names ``columns`` (``(name, unit)`` pairs, e.g. ``t [s]``).
+
+    The first column must be time, strictly increasing. Returns one float array per column.
+    Raises ``ValueError`` naming the file, column and row (data rows counted from 1, the
+    line number in parentheses) of a missing or extra column, a wrong or missing unit, a value
+    that is not a finite number, a time that does not increase, or too few rows.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (FileNotFoundError, IsADirectoryError):
+        raise ValueError(f"{path}: no such file") from None
+    text = text.removeprefix("\ufeff")  # a byte-order mark, as spreadsheets write
+    numbered = [
+        (i + 1, r) for i, r in enumerate(csv.reader(text.splitlines())) if any(c.strip() for c in r)
+    ]
+    lines = [i for i, _ in numbered]
+    rows = [r for _, r in numbered]
+    wanted = ", ".join(f"'{n} [{u}]'" for n, u in columns)
+    if not rows:
+        raise ValueError(f"{path}: empty file; expected a header {wanted}")
+    header = rows[0]
+    found: dict[str, tuple[int, str]] = {}
+    for i, cell in enumerate(header):
+        m = _HEADER_CELL.match(cell)
+        name, unit = (m.group(1), m.group(2)) if m else (cell.strip(), None)
+        if name in found:
+            raise ValueError(f"{path}: column {name!r} appears twice in the header")
+        found[name] = (i, unit)
+    index = []
+    for name, unit in columns:
+        if name not in found:
+            raise ValueError(f"{path}: missing column '{name} [{unit}]' (header: {header})")
+        i, got = found[name]
+        if got is None:
+            raise ValueError(f"{path}: column {name!r} has no unit; write '{name} [{unit}]'")
+        if got != unit:
+            raise ValueError(f"{path}: column '{name} [{got}]' has unit [{got}], expected [{unit}]")
+        index.append(i)
+    extra = [c for c in found if c not in dict(columns)]
+    if extra:
+        raise ValueError(f"{path}: unexpected column(s) {extra}; expected {wanted}")
+    data = np.empty((len(rows) - 1, len(columns)))
+    for r, row in enumerate(rows[1:]):
+        where = f"{path}: row {r + 1} (line {lines[r + 1]})"
+        if len(row) != len(header):
+            raise ValueError(f"{where}: {len(row)} values for {len(header)} columns")
+        for c, (i, (name, unit)) in enumerate(zip(index, columns, strict=True)):
+            try:
+                x = float(row[i])
+            except ValueError:
+                raise ValueError(
+                    f"{where}, column '{name} [{unit}]': not a number: {row[i]!r}"
+                ) from None
+            if not math.isfinite(x):
+                raise ValueError(f"{where}, column '{name} [{unit}]': not finite: {row[i]!r}")
+            data[r, c] = x
+        if r > 0 and not data[r, 0] > data[r - 1, 0]:
+            name, unit = columns[0]
+            raise ValueError(
+                f"{where}, column '{name} [{unit}]': {float(data[r, 0])!r} does not increase "
+                f"from the previous row's {float(data[r - 1, 0])!r} (time must increase strictly)"
+            )
+    if len(data) < min_rows:
+        raise ValueError(f"{path}: needs at least {min_rows} data rows, got {len(data)}")
+    return tuple(data[:, c] for c in range(len(columns)))
+
+
+class RecordedReference(AbstractReference):
+    """A reference through recorded samples ``(t_i, y_i)``: a C2 cubic spline.
+
+    Built with interpax's ``CubicSpline`` (the scipy algorithm in JAX; ``bc_type``
+    "not-a-knot" by default, "clamped" for zero end slopes, or "natural"); derivatives are
+    those of the spline (y_d''' is piecewise constant: it jumps at the samples). Outside
+    ``[t_0, t_N]`` the reference holds its end value with zero derivatives. With samples at
+    1 kHz of a smooth signal the position error is at rounding level; each further derivative
+    loses about one power of the sample spacing (tests/test_references.py).
+
+    Array leaves may carry leading batch axes (same number of samples).
+    """
+
+    times: Float[Array, "*batch n"]  # sample times, strictly increasing [s]
+    coefficients: Float[Array, "*batch 4 n-1"]  # per interval, highest power first [m/s^(3-i)]
+
+    def __init__(self, times, positions, bc_type: str = "not-a-knot"):
+        times, positions = _float_array(times), _float_array(positions)
+        if bc_type not in BC_TYPES:
+            raise ValueError(f"RecordedReference.bc_type: unknown {bc_type!r}; choose {BC_TYPES}")
+        if times.ndim != 1 or positions.shape != times.shape:
+            raise ValueError(
+                "RecordedReference: times and positions must be 1-D of equal length, got "
+                f"shapes {times.shape} and {positions.shape} (batch with jax.vmap)"
+            )
+        if times.shape[0] < 4:
+            raise ValueError(f"RecordedReference: needs at least 4 samples, got {times.shape[0]}")
+        if _all_concrete(times, positions):
+            t, y = np.asarray(times), np.asarray(positions)
+            if not np.all(np.isfinite(t)) or not np.all(np.isfinite(y)):
+                raise ValueError("RecordedReference: times and positions must be finite")
+            bad = np.flatnonzero(np.diff(t) <= 0)
+            if bad.size:
+                i = int(bad[0]) + 1
+                raise ValueError(
+                    f"RecordedReference.times: sample {i} (t = {t[i]!r}) does not increase "
+                    f"from sample {i - 1} (t = {t[i - 1]!r})"
+                )
+        # interpax builds the spline with implicit rank promotion.
+        with jax.numpy_rank_promotion("allow"), jax.numpy_dtype_promotion("standard"):
+            spline = interpax.CubicSpline(times, positions, bc_type=bc_type, check=False)
+        self.times = spline.x
+        self.coefficients = spline.c
+
+    @classmethod
+    def from_csv(cls, path: str | Path, bc_type: str = "not-a-knot") -> RecordedReference:
+        """Load samples from a CSV file with header ``t [s],y [m]`` (time increasing).
+
+        ``ValueError`` names the column and row of a bad file (missing column, wrong unit,
+        non-numeric or non-finite value, time not increasing, fewer than 4 rows).
+        """
+        t, y = read_samples_csv(path, (("t", "s"), ("y", "m")), min_rows=4)
+        return cls(t, y, bc_type)
+
+    def __call__(self, t):
+        times, c = self.times, self.coefficients
+        t = jnp.asarray(t, times.dtype)
+        tc = jnp.clip(t, times[0], times[-1])
+        i = jnp.clip(jnp.searchsorted(times, tc, side="right"), 1, times.shape[0] - 1) - 1
+        h = tc - times[i]
+        c3, c2, c1, c0 = c[0, i], c[1, i], c[2, i], c[3, i]
+        inside = (t >= times[0]) & (t <= times[-1])
+        y = c0 + h * (c1 + h * (c2 + h * c3))
+        v = jnp.where(inside, c1 + h * (2.0 * c2 + 3.0 * h * c3), 0.0)
+        a = jnp.where(inside, 2.0 * c2 + 6.0 * h * c3, 0.0)
+        j = jnp.where(inside, 6.0 * c3, 0.0)
+        return y, v, a, j
+
+
+# --- digging cycle --------------------------------------------------------------------------------
+
+
+class DiggingCycle(NamedTuple):
+    """Per-axis rest poses (fractions of the stroke) and phase durations of a digging cycle.
+
+    ``direction``: +1 if the axis pushes the tool into the soil by extending, -1 by
+    retracting. ``contact``: pose where the tool meets the soil (end of "approach").
+    ``durations`` [s]: approach, penetrate, drag, lift, dump, return. Engineering estimates
+    (E): poses of a typical backhoe cycle, durations chosen so that no phase's peak velocity
+    (1.875 x distance / duration) exceeds about 55 % of the axis's valve-limited no-load
+    speed at +-10 V (bucket 0.15-0.18 m/s, stick 0.19-0.22 m/s, boom 0.22 m/s), which
+    leaves the controller authority to reject the soil load.
+    """
+
+    direction: int
+    start: float
+    contact: float
+    lift: float
+    dump: float
+    durations: tuple[float, float, float, float, float, float]
+
+
+# Typical backhoe conventions (E): the bucket cylinder curls the bucket by extending, the
+# stick cylinder crowds the stick in by extending, the boom cylinder lowers the boom by
+# retracting. Each cycle starts and ends at ``start``, on the free side of the contact pose,
+# so the approach moves towards the soil.
+DIGGING_CYCLES: dict[str, DiggingCycle] = {
+    "bucket": DiggingCycle(1, 0.20, 0.30, 0.70, 0.25, (1.5, 1.0, 1.5, 2.0, 3.0, 1.0)),
+    "stick": DiggingCycle(1, 0.15, 0.20, 0.60, 0.30, (1.5, 1.0, 1.5, 2.0, 2.0, 1.5)),
+    "boom": DiggingCycle(-1, 0.60, 0.45, 0.75, 0.70, (1.5, 1.0, 1.5, 2.5, 1.0, 1.5)),
+}
+
+
+def _axis_and_stroke(axis_or_plant, axis: str | None) -> tuple[str, Any]:
+    if isinstance(axis_or_plant, PlantParams):
+        name = "bucket" if axis is None else axis
+        stroke = axis_or_plant.stroke
+    elif isinstance(axis_or_plant, str):
+        if axis is not None and axis != axis_or_plant:
+            raise ValueError(f"axis: {axis!r} contradicts {axis_or_plant!r}")
+        name = axis_or_plant
+        if name not in AXES:
+            raise ValueError(f"axis: unknown axis {name!r}; choose from {AXES}")
+        stroke = load_axis(name).stroke
+    else:
+        raise ValueError(f"expected an axis name or PlantParams, got {type(axis_or_plant)}")
+    if name not in DIGGING_CYCLES:
+        raise ValueError(f"axis: unknown axis {name!r}; choose from {tuple(DIGGING_CYCLES)}")
+    return name, stroke
+
+
+def digging_reference(
+    axis_or_plant: str | PlantParams,
+    *,
+    axis: str | None = None,
+    depth: ArrayLike = 0.06,
+    drag: ArrayLike = 0.04,
+    durations: ArrayLike | None = None,
+    time_scale: ArrayLike = 1.0,
+    start_time: ArrayLike = 0.5,
+    cycle: DiggingCycle | None = None,
+    profile: str = "minimum_jerk",
+) -> PointToPointReference:
+    """One digging cycle of an axis: approach, penetrate, drag, lift, dump, return.
+
+    A :class:`PointToPointReference` with ``labels = DIGGING_PHASES``, moving back to back
+    (rest-to-rest at each phase boundary) through the rest poses of ``DIGGING_CYCLES[axis]``
+    (fractions of the stroke L; or ``cycle``):
+
+        start -> contact -> contact + dir depth -> contact + dir (depth + drag) -> lift
+              -> dump -> start
+
+    ``depth`` and ``drag`` are fractions of the stroke travelled past the soil contact while
+    penetrating and dragging, in the axis's penetration direction ``dir``; ``durations`` [s]
+    the six phase durations (default ``cycle.durations``), multiplied by ``time_scale``;
+    ``start_time`` [s] the rest before the approach. ``axis_or_plant``: an axis name (its
+    shipped stroke) or a plant (its stroke; the cycle of ``axis``, default "bucket").
+
+    Phase boundaries: ``ref.phase("penetrate")`` etc. (times and positions); the soil contact
+    position is ``ref.phase("penetrate").y_start``. Scalar arguments only; build a batch with
+    ``jax.vmap`` (as :func:`~jaxhydro.sample_tasks` does).
+    """
+    name, stroke = _axis_and_stroke(axis_or_plant, axis)
+    c = DIGGING_CYCLES[name] if cycle is None else cycle
+    return _cycle_reference(stroke, c, depth, drag, durations, time_scale, start_time, profile)
+
+
+def _cycle_reference(stroke, c, depth, drag, durations, time_scale, start_time, profile):
+    stroke = _float_array(stroke)
+    dtype = stroke.dtype
+    depth, drag = jnp.asarray(depth, dtype), jnp.asarray(drag, dtype)
+    d = float(c.direction)
+    fractions = [
+        jnp.asarray(c.start, dtype),
+        jnp.asarray(c.contact, dtype),
+        c.contact + d * depth,
+        c.contact + d * (depth + drag),
+        jnp.asarray(c.lift, dtype),
+        jnp.asarray(c.dump, dtype),
+        jnp.asarray(c.start, dtype),
+    ]
+    waypoints = stroke * jnp.stack(fractions)
+    durs = jnp.asarray(c.durations if durations is None else durations, dtype)
+    if durs.shape != (len(DIGGING_PHASES),):
+        raise ValueError(f"durations: need {len(DIGGING_PHASES)} phase durations, got {durs}")
+    durs = durs * jnp.asarray(time_scale, dtype)
+    return PointToPointReference.from_moves(
+        waypoints, durs, 0.0, jnp.asarray(start_time, dtype), profile, DIGGING_PHASES
+    )
+
+
+# --- stroke check ---------------------------------------------------------------------------------
+
+
+@eqx.filter_jit
+def _sample_positions(reference, times, batched: bool):
+    def positions(ref):
+        y = jax.vmap(lambda t: ref(t)[0])(times)
+        return y
+
+    if batched:
+        return eqx.filter_vmap(positions)(reference)
+    return positions(reference)
+
+
+def _core_leaf(reference) -> Array | None:
+    """A leaf of a shipped reference whose unbatched rank is 1 (None for other references)."""
+    if isinstance(reference, (PointToPointReference, TrapezoidalReference)):
+        return reference.waypoints
+    if isinstance(reference, RecordedReference):
+        return reference.times
+    return None
+
+
+def check_reference(
+    reference: AbstractReference,
+    stroke: ArrayLike,
+    duration: float,
+    period: float = 0.002,
+) -> None:
+    """Raise ``ValueError`` if y_d leaves the stroke ``[0, L]`` (or is not finite).
+
+    y_d is sampled at every control instant ``k * period`` [s], ``0 <= k <= duration /
+    period``. A batch of references (array leaves with one leading axis n) is checked by
+    vmapping; ``stroke`` [m] is a scalar or one per sample. The message names the sample, the
+    time and the value. Only for concrete values (call it outside ``jit``).
+    """
+    leaves = [x for x in jax.tree.leaves(reference) if eqx.is_array(x)]
+    if not all(_is_concrete(x) for x in leaves + [stroke]):
+        raise ValueError("check_reference: needs concrete values (call it outside jit)")
+    if not (duration >= 0 and math.isfinite(duration)) or not period > 0:
+        raise ValueError(f"check_reference: bad duration {duration!r} or period {period!r}")
+    k = int(math.floor(duration / period + 1e-9))
+    times = np.arange(k + 1) * period
+    dtypes = {x.dtype for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)}
+    dtype = dtypes.pop() if len(dtypes) == 1 else jnp.result_type(float)
+    times = jnp.asarray(times, dtype)
+    core = _core_leaf(reference)
+    if core is not None:  # the shipped references know their unbatched ranks
+        batched, shape = core.ndim > 1, ()
+    else:  # another reference: one that broadcasts over batched leaves, or else vmapped
+        try:
+            shape = jax.eval_shape(reference, jnp.zeros((), dtype))[0].shape
+            batched = False
+        except Exception:
+            shape, batched = (), True
+    y = np.asarray(_sample_positions(reference, times, batched))
+    if not batched and shape != ():
+        y = np.moveaxis(y, 0, -1)  # broadcasting reference: (times, n) -> (n, times)
+    y = y.reshape(-1, times.shape[0])
+    length = np.broadcast_to(np.asarray(stroke, dtype=float).reshape(-1, 1), (y.shape[0], 1))
+    tol = 1e-12 * length
+    bad = ~np.isfinite(y) | (y < -tol) | (y > length + tol)
+    if np.any(bad):
+        i, j = (int(v) for v in np.argwhere(bad)[0])
+        sample = f" (sample {i} of the batch)" if y.shape[0] > 1 else ""
+        value = float(y[i, j])
+        raise ValueError(
+            f"reference leaves the stroke [0, {length[i, 0]:g}] m{sample}: y_d = {value!r} m "
+            f"at t = {float(times[j]):g} s"
+        )
+
+
+__all__ = [
+    "AbstractReference",
+    "SinusoidReference",
+    "PointToPointReference",
+    "TrapezoidalReference",
+    "RecordedReference",
+    "Phase",
+    "DiggingCycle",
+    "DIGGING_CYCLES",
+    "DIGGING_PHASES",
+    "paper_reference",
+    "digging_reference",
+    "check_reference",
+    "read_samples_csv",
+]

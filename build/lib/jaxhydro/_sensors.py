@@ -1,0 +1,109 @@
+"""Sensors of the closed loop: what the controller measures of the plant (extension point).
+
+A sensor turns the true plant state at sample ``t_k`` into a :class:`Measurement`. The
+default, :class:`PressureNoiseSensor`, reads the position exactly (or quantised) and each
+chamber pressure with additive Gaussian noise of rms ``plant.pressure_noise_std`` (an
+uncertain plant quantity, so each sampled plant has its own noise level).
+
+**Noise at the cost of its use.** The noise of sample ``k`` is drawn inside the loop from a
+counter-based generator (one Threefry block of the run's key and the counter ``k``,
+:func:`pressure_noise`): nothing is stored per step, memory is independent of the horizon,
+and a run's noise depends only on its key and the step index, so the same seed gives the
+same noise whatever the chunking or device count of a sweep, and float32 and float64 runs
+draw the same numbers. With no key (``noise_key=None`` in :func:`~jaxhydro.simulate`) no
+noise is drawn at all.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.extend.random import threefry_2x32
+from jaxtyping import ArrayLike, PRNGKeyArray
+
+
+class Measurement(eqx.Module):
+    """Sampled sensor readings."""
+
+    position: ArrayLike  # y_m [m]
+    p_cap: ArrayLike  # p1_m [Pa]
+    p_rod: ArrayLike  # p2_m [Pa]
+
+
+class AbstractSensor(eqx.Module):
+    """Measurement model (module docstring)."""
+
+    @abc.abstractmethod
+    def __call__(self, state, plant, key: PRNGKeyArray | None, step: ArrayLike) -> Measurement:
+        """Readings of the plant ``state`` at sample ``step``; ``key``: this run's noise key."""
+        raise NotImplementedError
+
+
+def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
+    """Two independent standard normals for sample ``step`` of the run keyed by ``key``.
+
+    One Threefry-2x32 block (JAX's own counter-based generator, ``jax.extend.random``) of the
+    key and the counter ``(step, 0)`` gives two 32-bit words; each becomes a uniform in
+    (-1, 1) from its top 23 bits and a normal by ``sqrt(2) erfinv(u)``, the transform of
+    ``jax.random.normal`` (:func:`normal_from_bits`). Distinct steps are distinct counters,
+    so the draws are independent across steps and channels (tested: mean, variance, lag-1
+    autocorrelation, cross correlation, Kolmogorov-Smirnov against the normal CDF); the
+    tails are cut at
+    ``sqrt(2) erfinv(1 - 2^-23) = 5.3`` standard deviations (probability 1e-7). Computed in
+    float32 whatever ``dtype`` (then cast), so float32 and float64 runs of the same scenario
+    see the same noise. One block per step costs half of ``normal(fold_in(key, step))``
+    (which hashes twice). Keys of another PRNG implementation fall back to the latter.
+    """
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if "threefry" not in str(jax.random.key_impl(key)):
+            z = jax.random.normal(jax.random.fold_in(key, step), (2,), jnp.float32)
+            return z[0].astype(dtype), z[1].astype(dtype)
+        key = jax.random.key_data(key)
+    count = jnp.stack([jnp.asarray(step).astype(jnp.uint32), jnp.zeros((), jnp.uint32)])
+    z = normal_from_bits(threefry_2x32(key, count))
+    return z[0].astype(dtype), z[1].astype(dtype)
+
+
+def normal_from_bits(bits: ArrayLike) -> ArrayLike:
+    """Standard normals (float32) from 32-bit words: the top 23 bits ``k`` give the uniform
+    ``u = (2 k + 1 - 2^23) 2^-23`` in (-1, 1) (odd multiples of 2^-23, symmetric), then
+    ``sqrt(2) erfinv(u)``, ``|z| <= 5.3``.
+
+    ``u`` is built in integer arithmetic and converted once, exactly, so no floating-point
+    rewrite by the compiler can move it onto +-1. (An earlier ``2 x - 3 + 2^-23`` from the
+    float ``x`` in [1, 2) was rewritten under ``jit`` so that ``k = 0`` gave ``u = -1`` and
+    ``z = -inf``: one draw in 2^23, a non-finite pressure reading in ~0.2 % of 20 s runs.)
+    """
+    k = (jnp.asarray(bits, jnp.uint32) >> jnp.uint32(9)).astype(jnp.int32)  # [0, 2^23)
+    u = (2 * k + (1 - 2**23)).astype(jnp.float32) * jnp.float32(2.0**-23)  # exact
+    return jnp.float32(np.sqrt(2.0)) * jax.lax.erf_inv(u)
+
+
+class PressureNoiseSensor(AbstractSensor):
+    """Exact (optionally quantised) position; pressures with Gaussian noise (default sensor).
+
+    ``position_resolution`` [m]: quantisation step of the position encoder (0: exact).
+    """
+
+    position_resolution: float = eqx.field(static=True, default=0.0)
+
+    def __check_init__(self):
+        if not self.position_resolution >= 0:
+            raise ValueError(
+                "PressureNoiseSensor.position_resolution: must be >= 0 m, "
+                f"got {self.position_resolution!r}"
+            )
+
+    def __call__(self, state, plant, key, step):
+        y = state.position
+        if self.position_resolution > 0:
+            y = self.position_resolution * jnp.round(y / self.position_resolution)
+        if key is None:
+            return Measurement(y, state.p_cap, state.p_rod)
+        z1, z2 = pressure_noise(key, step, jnp.result_type(state.p_cap))
+        std = plant.pressure_noise_std
+        return Measurement(y, state.p_cap + std * z1, state.p_rod + std * z2)

@@ -1,0 +1,58 @@
+"""4-way critically-centred servo valve: turbulent orifice flows (paper eq. 3, notes "Plant")."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import ArrayLike
+
+
+def regularised_sqrt(dp: ArrayLike, transition_pressure: ArrayLike):
+    """Signed square root of a pressure drop, laminar near zero [sqrt(Pa)].
+
+    ``dp / (dp^2 + p_tr^2)^(1/4)``: equals ``sign(dp) sqrt(|dp|)`` for ``|dp| >> p_tr``, is
+    linear with slope ``p_tr^(-1/2)`` through zero, and is smooth everywhere, so the Jacobian and
+    gradients stay finite at zero pressure drop (as the laminar transition region of
+    fluid-power simulators does). Reverse flow (dp < 0) is allowed.
+
+    Evaluated as ``dp r^3 / s`` with ``s = dp^2 + p_tr^2`` and ``r = sqrt(sqrt(s)) = s^(1/4)``
+    (two square roots, one division; relative error within the first-order rounding bound
+    of 6 eps, tested against 50-digit decimal arithmetic). The algebraically equal
+    ``dp / sqrt(sqrt(s))`` or ``dp sqrt(1 / sqrt(s))`` is rewritten by XLA into a reciprocal
+    square root, which on a CPU costs about 7x as much in float64 and was the most expensive
+    operation of the closed loop: float64 sweeps ran 2.3x slower with it
+    (``python -m benchmarks.bench_orifice_root``, ``benchmarks/results/orifice_root.md``).
+    """
+    s = dp * dp + transition_pressure**2
+    r = jnp.sqrt(jnp.sqrt(s))
+    return dp * (r * r * r) / s
+
+
+def valve_flows(spool, p_cap, p_rod, plant):
+    """Flows (Q1 into the cap chamber, Q2 out of the rod chamber) [m^3/s].
+
+    ``spool`` is the effective spool opening in volts (after saturation and spool lag).
+    u >= 0 connects supply to the cap side and the rod side to tank; u < 0 the reverse.
+    """
+    ps, pt, ptr = plant.supply_pressure, plant.tank_pressure, plant.transition_pressure
+    extend = spool >= 0
+    dp1 = jnp.where(extend, ps - p_cap, p_cap - pt)
+    dp2 = jnp.where(extend, p_rod - pt, ps - p_rod)
+    q1 = plant.valve_flow_gain * spool * regularised_sqrt(dp1, ptr)
+    q2 = plant.valve_flow_gain * spool * regularised_sqrt(dp2, ptr)
+    return q1, q2
+
+
+def spool_position(command, spool_start, elapsed, time_constant):
+    """Exact first-order spool response to a command held since the period start [V].
+
+    With the command held constant over a control period (zero-order hold) the lag
+    ``tau s' = u - s`` has the closed form ``u + (s0 - u) exp(-elapsed/tau)``; ``tau = 0``
+    means no lag. Using the closed form keeps the ODE non-stiff for any tau.
+    """
+    if isinstance(elapsed, (int, float)) and elapsed == 0:
+        # exp(0) = 1 exactly: skip the exponential (a stage at the period start).
+        decay = jnp.where(time_constant > 0, 1.0, 0.0)
+    else:
+        safe_tau = jnp.where(time_constant > 0, time_constant, 1.0)
+        decay = jnp.where(time_constant > 0, jnp.exp(-elapsed / safe_tau), 0.0)
+    return command + (spool_start - command) * decay
