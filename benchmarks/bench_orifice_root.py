@@ -101,7 +101,23 @@ with localcontext() as ctx:
 print(json.dumps(out))
 """
 
-_SWEEP = r"""
+# Worker prelude: the previous evaluation of the root, patched into the two modules that call it.
+_PREVIOUS_ROOT = r"""
+def use_previous_root():
+    import jax.numpy as jnp
+    import jaxhydro._controller
+    import jaxhydro._valve
+
+    def previous(dp, ptr):
+        return dp * jnp.sqrt(jnp.reciprocal(jnp.sqrt(dp * dp + ptr**2)))
+
+    jaxhydro._valve.regularised_sqrt = previous
+    jaxhydro._controller.regularised_sqrt = previous
+"""
+
+_SWEEP = (
+    _PREVIOUS_ROOT
+    + r"""
 import json, sys, time
 import jax
 jax.config.update("jax_enable_x64", True)
@@ -109,11 +125,7 @@ import jax.numpy as jnp
 import jaxhydro as jh
 n, steps, dtype, variant = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
 if variant == "old":
-    import jaxhydro._controller, jaxhydro._valve
-    def old(dp, ptr):
-        return dp * jnp.sqrt(jnp.reciprocal(jnp.sqrt(dp * dp + ptr**2)))
-    jaxhydro._valve.regularised_sqrt = old
-    jaxhydro._controller.regularised_sqrt = old
+    use_previous_root()
 plant = jh.load_axis("bucket")
 gains = jh.design_gains(plant)
 scen = jh.sample_scenarios(jax.random.key(0), plant, n).astype(jnp.dtype(dtype))
@@ -125,13 +137,18 @@ for _ in range(2):
     r = jh.run_sweep(scen, gains, options=opts)
     best = min(best, time.perf_counter() - t0)
 ok = r.status == 0
-print(json.dumps(dict(msteps=n * steps / best / 1e6, ok=int(ok.sum()),
+import jaxhydro._valve
+print(json.dumps(dict(root=jaxhydro._valve.regularised_sqrt.__name__,
+                      msteps=n * steps / best / 1e6, ok=int(ok.sum()),
                       rms_mean=float(r.metrics.rms_position_error_m[ok].mean()))))
 """
+)
 
 # The tuner's jitted Adam update (default bucket setup: per-plant reverse-mode gradients of
 # 16 plants x 20 s, split over the host devices as `python -m tuning.optimize` runs it).
-_STEP = r"""
+_STEP = (
+    _PREVIOUS_ROOT
+    + r"""
 import json, sys, time
 import jaxhydro as jh
 jh.configure_cpu(devices="auto")
@@ -140,11 +157,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 steps, variant, quick = int(sys.argv[1]), sys.argv[2], sys.argv[3] == "1"
 if variant == "old":
-    import jaxhydro._controller, jaxhydro._valve
-    def old(dp, ptr):
-        return dp * jnp.sqrt(jnp.reciprocal(jnp.sqrt(dp * dp + ptr**2)))
-    jaxhydro._valve.regularised_sqrt = old
-    jaxhydro._controller.regularised_sqrt = old
+    use_previous_root()
 from tuning._config import TuningConfig
 from tuning._run import make_optimizer, make_setup, make_update, replicate
 extra = dict(batch=4, samples_train=8, samples_val=4, train_duration_s=0.4,
@@ -165,8 +178,18 @@ for k in range(steps + 1):
     state = (out[0], state[1], out[1])
     losses.append(float(out[2]["loss"]))
 times = sorted(times[1:])
-print(json.dumps(dict(step_s=times[len(times) // 2], first_loss=losses[0])))
+import jaxhydro._valve
+print(json.dumps(dict(root=jaxhydro._valve.regularised_sqrt.__name__,
+                      step_s=times[len(times) // 2], first_loss=losses[0])))
 """
+)
+
+
+def _check_root(row: dict, variant: str) -> None:
+    """The worker ran the root it was asked for (the patch took effect, or none was made)."""
+    want = "previous" if variant == "old" else "regularised_sqrt"
+    if row["root"] != want:
+        raise RuntimeError(f"worker for {variant!r} ran {row['root']!r}, expected {want!r}")
 
 
 def _run(code: str, args: list[str], devices: int = 1) -> dict | list:
@@ -230,12 +253,14 @@ def main(argv=None) -> int:
         for dtype in dtypes:
             for variant in ("new", "old"):
                 row = _run(_SWEEP, [str(args.n), str(args.steps), dtype, variant])
+                _check_root(row, variant)
                 print(json.dumps({"dtype": dtype, "variant": variant, **row}), flush=True)
                 sweep.setdefault((dtype, variant), []).append(row)
     step: dict[str, list[dict]] = {}
     for _ in range(args.rounds):
         for variant in ("new", "old"):
             row = _run(_STEP, [str(3 if not args.quick else 1), variant, str(int(args.quick))], 0)
+            _check_root(row, variant)
             print(json.dumps({"tuner step": variant, **row}), flush=True)
             step.setdefault(variant, []).append(row)
     step_ratio = statistics.median(
