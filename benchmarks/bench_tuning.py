@@ -108,9 +108,9 @@ NEUTRAL_DEFAULTS = {"barrier_light_modal_scale": 0.0}
 def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> str | None:
     """Why the CMA-ES run ``source/AXIS-SEED/cmaes`` can not stand for this command's, or
     ``None`` if it can: it finished, and its ``config.json`` is the configuration this command
-    would run (every field it holds equal; a field it lacks must be one of
-    :data:`ADAM_ONLY_FIELDS`, or asked for at its value of :data:`NEUTRAL_DEFAULTS`: added to
-    the tuner since)."""
+    would run (every field it holds equal but those of :data:`ADAM_ONLY_FIELDS`, which the
+    CMA-ES run never reads; a field it lacks must be one of them, or asked for at its value of
+    :data:`NEUTRAL_DEFAULTS`: added to the tuner since)."""
     from tuning._config import TuningConfig, load_config
 
     run = source / f"{axis}-{seed}" / "cmaes"
@@ -127,7 +127,7 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
                 continue
             if key not in ADAM_ONLY_FIELDS:
                 return f"{run}: its configuration lacks {key!r}, which the CMA-ES run reads"
-        elif have[key] != want[key]:
+        elif have[key] != want[key] and key not in ADAM_ONLY_FIELDS:
             return f"{run}: {key} = {have[key]!r}, this command runs {want[key]!r}"
     return None
 

@@ -74,6 +74,9 @@ def test_bench_tuning_quick_writes_its_table(tmp_path, monkeypatch):
     saved.write_text(json.dumps({**fields, "cmaes_popsize": fields["cmaes_popsize"] + 2}))
     why = bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs")
     assert why is not None and "cmaes_popsize" in why
+    # An Adam-only option at another value: CMA-ES never reads it, so the same run.
+    saved.write_text(json.dumps({**fields, "adam_b1": 0.8, "barrier_step": 0.5}))
+    assert bench_tuning.reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
     del fields["adam_b1"], fields["val_steps"]  # Adam-only options added since: same run
     del fields["barrier_light_modal_scale"]  # added since: reused when asked at its neutral value
     saved.write_text(json.dumps(fields))
