@@ -441,9 +441,9 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str | None) ->
             "",
             f"CMA-ES runs of {len(reused)} of {len(rows)} axis-seed pairs are reused from "
             f"{', '.join(where)} (`--cmaes-from`): each saved configuration is this "
-            "command's in every field it holds, and lacks only options that the Adam run "
-            "alone reads, so they are the runs this command would make; their wall times "
-            "are those of the earlier benchmark.",
+            "command's in every field but options that the Adam run alone reads (which may "
+            "differ or be missing), so they are the runs this command would make; their "
+            "wall times are those of the earlier benchmark.",
         ]
     lines += ["", "Targets (each run, i.e. every axis and seed):", "", *targets(rows)]
     by_cache = wall_by_cache(rows)
