@@ -40,7 +40,26 @@ FORMULATIONS = {
     "dp (s)^(-1/4) via power": "pow",
 }
 
-_MICRO = r"""
+# Worker prelude: the previous evaluation of the root, and patching it into the two modules
+# that call it.
+_PREVIOUS_ROOT = r"""
+def previous_root(dp, ptr):
+    import jax.numpy as jnp
+
+    return dp * jnp.sqrt(jnp.reciprocal(jnp.sqrt(dp * dp + ptr**2)))
+
+
+def use_previous_root():
+    import jaxhydro._controller
+    import jaxhydro._valve
+
+    jaxhydro._valve.regularised_sqrt = previous_root
+    jaxhydro._controller.regularised_sqrt = previous_root
+"""
+
+_MICRO = (
+    _PREVIOUS_ROOT
+    + r"""
 import json, sys, time
 from decimal import Decimal, localcontext
 import jax
@@ -50,13 +69,7 @@ import numpy as np
 n, steps = int(sys.argv[1]), int(sys.argv[2])
 PTR = 2.0e5
 
-def new(d, c):
-    s = d * d + c * c
-    r = jnp.sqrt(jnp.sqrt(s))
-    return d * (r * r * r) / s
-
-def old(d, c):
-    return d * jnp.sqrt(jnp.reciprocal(jnp.sqrt(d * d + c * c)))
+import jaxhydro as jh
 
 def div(d, c):
     return d / jnp.sqrt(jnp.sqrt(d * d + c * c))
@@ -64,7 +77,7 @@ def div(d, c):
 def pw(d, c):
     return d * jnp.power(d * d + c * c, -0.25)
 
-FUNCS = {"new": new, "old": old, "div": div, "pow": pw}
+FUNCS = {"new": jh.blocks.regularised_sqrt, "old": previous_root, "div": div, "pow": pw}
 mags = np.logspace(-3, 10, 400)
 grid = np.concatenate([-mags[::-1], mags])
 with localcontext() as ctx:
@@ -100,20 +113,7 @@ with localcontext() as ctx:
                             rel_eps=rel))
 print(json.dumps(out))
 """
-
-# Worker prelude: the previous evaluation of the root, patched into the two modules that call it.
-_PREVIOUS_ROOT = r"""
-def use_previous_root():
-    import jax.numpy as jnp
-    import jaxhydro._controller
-    import jaxhydro._valve
-
-    def previous(dp, ptr):
-        return dp * jnp.sqrt(jnp.reciprocal(jnp.sqrt(dp * dp + ptr**2)))
-
-    jaxhydro._valve.regularised_sqrt = previous
-    jaxhydro._controller.regularised_sqrt = previous
-"""
+)
 
 _SWEEP = (
     _PREVIOUS_ROOT
@@ -187,7 +187,7 @@ print(json.dumps(dict(root=jaxhydro._valve.regularised_sqrt.__name__,
 
 def _check_root(row: dict, variant: str) -> None:
     """The worker ran the root it was asked for (the patch took effect, or none was made)."""
-    want = "previous" if variant == "old" else "regularised_sqrt"
+    want = "previous_root" if variant == "old" else "regularised_sqrt"
     if row["root"] != want:
         raise RuntimeError(f"worker for {variant!r} ran {row['root']!r}, expected {want!r}")
 
