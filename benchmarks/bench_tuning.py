@@ -122,12 +122,13 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
     for key in sorted(set(want) | set(have)):
         if key not in want:
             return f"{run}: field {key!r} is no longer a tuner option"
+        if key in ADAM_ONLY_FIELDS:  # CMA-ES never reads it: missing or at any value
+            continue
         if key not in have:
             if key in NEUTRAL_DEFAULTS and want[key] == NEUTRAL_DEFAULTS[key]:
                 continue
-            if key not in ADAM_ONLY_FIELDS:
-                return f"{run}: its configuration lacks {key!r}, which the CMA-ES run reads"
-        elif have[key] != want[key] and key not in ADAM_ONLY_FIELDS:
+            return f"{run}: its configuration lacks {key!r}, which the CMA-ES run reads"
+        if have[key] != want[key]:
             return f"{run}: {key} = {have[key]!r}, this command runs {want[key]!r}"
     return None
 
