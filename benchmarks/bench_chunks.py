@@ -6,8 +6,9 @@ step touches every sample's state in the chunk, so the chunk size trades vector 
 ~40 scalars per sample, should stay in the core's cache). This script measures that trade
 on the machine at hand: for each dtype and chunk size it runs the same N samples (the
 bucket at the default box), each configuration in a fresh process, and reports the
-throughput and the working set per chunk. :func:`jaxhydro.blocks.auto_chunk_size` uses the
-chunk sizes measured best here (per dtype), recorded in ``benchmarks/results/chunks.md``.
+throughput and the working set per chunk, and what :func:`jaxhydro.blocks.auto_chunk_size`
+picks on this host (a power of two whose state fills at most 1/8 of a core's L2 cache, the
+rule read off ``benchmarks/results/chunks_amd.md``).
 """
 
 from __future__ import annotations
@@ -46,6 +47,30 @@ print(json.dumps(dict(msteps_per_s=n * steps / w / 1e6)))
 """
 
 
+def _auto_line(n: int, dtypes: list[str], rates: dict) -> str:
+    """What :func:`jaxhydro.blocks.auto_chunk_size` picks on this host, against the rows."""
+    import jaxhydro as jh
+    from jaxhydro._sweep import l2_cache_bytes
+
+    parts = []
+    for dtype in dtypes:
+        itemsize = 4 if dtype == "float32" else 8
+        pick = jh.blocks.auto_chunk_size(n, jh.SimulationOptions(), itemsize=itemsize)
+        text = f"{dtype} {pick}"
+        if (dtype, pick) in rates:
+            best = max(r for (d, _), r in rates.items() if d == dtype)
+            text += f" ({rates[dtype, pick] / best:.2f} of the best row"
+            if (dtype, 2048) in rates:
+                text += f", {rates[dtype, pick] / rates[dtype, 2048]:.2f}x chunk 2048"
+            text += ")"
+        parts.append(text)
+    return (
+        f"`auto_chunk_size` on this host (L2 {l2_cache_bytes() // 1024} KiB per core): "
+        + ", ".join(parts)
+        + "."
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.bench_chunks",
@@ -74,7 +99,7 @@ def main(argv=None) -> int:
     dtypes = args.dtypes.split(",")
     if not set(dtypes) <= {"float32", "float64"}:
         parser.error(f"--dtypes: choose from float32, float64, got {args.dtypes!r}")
-    rows, best, errors = [], {}, []
+    rows, best, errors, rates = [], {}, [], {}
     for dtype in dtypes:
         for chunk in chunks:
             cmd = [sys.executable, "-c", _WORKER, str(args.n), str(args.steps), dtype]
@@ -89,6 +114,7 @@ def main(argv=None) -> int:
             print(json.dumps({"dtype": dtype, "chunk": chunk, "msteps_per_s": rate}), flush=True)
             itemsize = 4 if dtype == "float32" else 8
             rows.append([dtype, chunk, f"{chunk * 40 * itemsize / 1024:.0f}", f"{rate:.3g}"])
+            rates[dtype, chunk] = rate
             if rate > best.get(dtype, (0, 0))[1]:
                 best[dtype] = (chunk, rate)
     header = ["dtype", "chunk size", "state working set [KiB] (~40 values/sample)"]
@@ -100,6 +126,8 @@ def main(argv=None) -> int:
         markdown_table(header, rows),
         "",
         "Best: " + ", ".join(f"{d} chunk {c} ({r:.3g})" for d, (c, r) in best.items()) + ".",
+        "",
+        _auto_line(args.n, dtypes, rates),
     ]
     command = f"python -m benchmarks.bench_chunks {' '.join(argv or sys.argv[1:])}"
     title = "Sweep throughput against the chunk size"

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from pathlib import Path
 from typing import Any
 
 import equinox as eqx
@@ -63,11 +64,20 @@ from ._uncertainty import Scenarios
 # Memory bound of one chunk's per-sample arrays (noise drawn up front, scan inputs).
 DEFAULT_CHUNK_BYTES = 256 * 2**20
 MAX_CHUNK_SIZE = 4096
-# Measured chunk size of best throughput per float itemsize (benchmarks/results/chunks.md,
-# ``python -m benchmarks.bench_chunks``: N = 4096, 2-core Xeon, one device): 2048 samples for
-# both float32 (4.8 M sample-steps/s, 4096: 3.7) and float64 (2.2, 4096: 1.3); beyond it a
-# chunk's state (~40 values per sample per step) leaves the core's cache.
-BEST_CHUNK_SIZE = {4: 2048, 8: 2048}
+MIN_CHUNK_SIZE = 32
+# Values per sample that every control step reads and writes (plant, spool, observer and
+# controller states, stage temporaries, metric accumulators): ~40 scalars.
+STATE_VALUES_PER_SAMPLE = 40
+# Fraction of a core's L2 cache that one chunk's state may fill on a CPU. Measured
+# (``python -m benchmarks.bench_chunks``, ``benchmarks/results/chunks_amd.md``, AMD EPYC,
+# 512 KiB L2 per core, N = 4096): throughput is within noise from a state of 20 KiB to 80 KiB
+# (L2 / 6) in both dtypes and falls by 18 % (float64, chunk 256 -> 512) and 29 % (float32,
+# 512 -> 1024) once it reaches 160 KiB; 1/8 keeps the chunk a power of two below that knee.
+# Below 64-128 samples the per-step overhead shows (chunk 32: 0.82-0.84x the best).
+L2_FRACTION = 1 / 8
+# Per-core L2 assumed where the operating system does not report it: the smallest of current
+# x86 server and laptop cores.
+FALLBACK_L2_BYTES = 512 * 1024
 # Per-sample memory of a chunk: the scan's carry and the vmapped temporaries of one step
 # (noise is drawn in the loop; nothing grows with the horizon when no trajectory is saved).
 _PER_SAMPLE_BYTES = 64 * 1024
@@ -248,23 +258,55 @@ def _chunk_function(
     return jax.jit(fn)
 
 
+@functools.cache
+def l2_cache_bytes() -> int:
+    """Per-core L2 cache of this host [bytes], from Linux sysfs; else :data:`FALLBACK_L2_BYTES`."""
+    root = Path("/sys/devices/system/cpu/cpu0/cache")
+    try:
+        for index in sorted(root.glob("index*")):
+            level = (index / "level").read_text().strip()
+            kind = (index / "type").read_text().strip()
+            if level == "2" and kind in ("Unified", "Data"):
+                text = (index / "size").read_text().strip().upper()
+                scale = {"K": 1024, "M": 2**20}.get(text[-1:], 1)
+                return int(text.rstrip("KM")) * scale
+    except (OSError, ValueError):
+        pass
+    return FALLBACK_L2_BYTES
+
+
 def auto_chunk_size(
     n: int,
     options: SimulationOptions,
     itemsize: int = 8,
     devices: int = 1,
     budget_bytes: int = DEFAULT_CHUNK_BYTES,
+    cache_bytes: int | None = None,
 ) -> int:
-    """Samples per device per compiled call: the measured best chunk size for the dtype
-    (:data:`BEST_CHUNK_SIZE`), within ``budget_bytes`` of memory per device.
+    """Samples per device per compiled call, from the cache size and the dtype.
+
+    On a CPU, the largest power of two whose per-step state (:data:`STATE_VALUES_PER_SAMPLE`
+    values of ``itemsize`` bytes per sample) fills at most :data:`L2_FRACTION` of a core's L2
+    cache (``cache_bytes``; default :func:`l2_cache_bytes`), at least
+    :data:`MIN_CHUNK_SIZE`: on the AMD EPYC host (512 KiB) 128 samples in float64 and 256 in
+    float32, 1.27x and 1.43x the throughput of chunks of 2048, 0.90 and 0.98 of the best
+    chunk measured (``benchmarks/results/chunks_amd.md``; float64 128 measured again in a
+    second run: 1.74-1.85, within 3 % of 64 and 256).
+    On an accelerator, :data:`MAX_CHUNK_SIZE`. Both within ``budget_bytes`` of memory per
+    device (:data:`_PER_SAMPLE_BYTES` per sample) and no larger than needed to hold N samples
+    on ``devices`` devices.
 
     Sensor noise is drawn inside the loop, so a chunk's memory does not grow with the horizon
-    (``options`` is kept for the signature and a future trajectory-saving mode). The result is
-    a power of two (stable compiled shapes across N), at most :data:`MAX_CHUNK_SIZE`, and no
-    larger than needed to hold N samples on ``devices`` devices.
+    (``options`` is kept for the signature and a future trajectory-saving mode). Chunking does
+    not change results beyond rounding (other vector widths compile to other kernels).
     """
     del options
-    best = BEST_CHUNK_SIZE.get(int(itemsize), min(BEST_CHUNK_SIZE.values()))
+    if jax.default_backend() == "cpu":
+        cache = l2_cache_bytes() if cache_bytes is None else int(cache_bytes)
+        fit = int(cache * L2_FRACTION) // (STATE_VALUES_PER_SAMPLE * int(itemsize))
+        best = max(MIN_CHUNK_SIZE, fit)
+    else:
+        best = MAX_CHUNK_SIZE
     size = max(1, min(MAX_CHUNK_SIZE, best, budget_bytes // _PER_SAMPLE_BYTES))
     size = 2 ** int(np.floor(np.log2(size)))
     return max(1, min(size, -(-n // devices)))

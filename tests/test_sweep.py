@@ -157,15 +157,25 @@ def test_summary_statistics_exact():
 
 def test_chunk_size_rules():
     opts = jh.SimulationOptions()  # 10,000 steps
-    c = jh.blocks.auto_chunk_size(100_000, opts, itemsize=8)
-    assert c & (c - 1) == 0 and c == jh._sweep.BEST_CHUNK_SIZE[8]
-    assert jh.blocks.auto_chunk_size(100_000, opts, itemsize=4) == jh._sweep.BEST_CHUNK_SIZE[4]
-    # A small memory budget wins over the measured best.
-    small = jh.blocks.auto_chunk_size(100_000, opts, budget_bytes=64 * 1024 * 100)
-    assert small == 64
-    assert jh.blocks.auto_chunk_size(5, opts) == 5
-    assert jh.blocks.auto_chunk_size(5, opts, devices=2) == 3  # per device
-    assert jh.blocks.auto_chunk_size(100_000, opts, devices=3) == c
+    auto = jh.blocks.auto_chunk_size
+    # On a CPU: a power of two whose state (40 values per sample) fills <= 1/8 of the L2.
+    kib = 1024
+    assert auto(100_000, opts, itemsize=8, cache_bytes=512 * kib) == 128  # 40 KiB of 64
+    assert auto(100_000, opts, itemsize=4, cache_bytes=512 * kib) == 256
+    assert auto(100_000, opts, itemsize=8, cache_bytes=2048 * kib) == 512
+    assert auto(100_000, opts, itemsize=8, cache_bytes=300 * kib) == 64  # 96 -> 64
+    assert auto(100_000, opts, itemsize=8, cache_bytes=1) == jh._sweep.MIN_CHUNK_SIZE
+    assert auto(100_000, opts, itemsize=4, cache_bytes=2**40) == jh._sweep.MAX_CHUNK_SIZE
+    c = auto(100_000, opts, itemsize=8)  # this host's cache
+    assert c & (c - 1) == 0 and jh._sweep.MIN_CHUNK_SIZE <= c <= jh._sweep.MAX_CHUNK_SIZE
+    assert auto(100_000, opts, itemsize=4) >= c
+    assert jh._sweep.l2_cache_bytes() > 0
+    # A small memory budget wins over the cache rule.
+    small = auto(100_000, opts, budget_bytes=64 * 1024 * 40, cache_bytes=2**40)
+    assert small == 32
+    assert auto(5, opts) == 5
+    assert auto(5, opts, devices=2) == 3  # per device
+    assert auto(100_000, opts, devices=3) == c
     with pytest.raises(ValueError, match="chunk_size"):
         jh.run_sweep(jh.nominal_scenario(NOMINAL, 2), GAINS, options=OPTIONS, chunk_size=0)
 
