@@ -97,7 +97,17 @@ def _run(args: list[str], timeout: float) -> tuple[int, float, str]:
 # Tuner options that only the Adam run reads (tuning/_run.py: make_optimizer, run_adam):
 # a CMA-ES run saved before one of them existed ran exactly as it would now.
 ADAM_ONLY_FIELDS = frozenset(
-    {"adam_b1", "adam_b2", "barrier_projection", "barrier_step", "val_steps"}
+    {
+        "adam_b1",
+        "adam_b2",
+        "barrier_projection",
+        "barrier_step",
+        "clip_norm",
+        "final_lr_fraction",
+        "learning_rate",
+        "val_steps",
+        "warmup_steps",
+    }
 )
 
 # Options added to the tuner since, with the value that runs exactly as before they existed:

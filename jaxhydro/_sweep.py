@@ -291,7 +291,8 @@ def auto_chunk_size(
     :data:`MIN_CHUNK_SIZE`: on the AMD EPYC host (512 KiB) 128 samples in float64 and 256 in
     float32, 1.27x and 1.43x the throughput of chunks of 2048, 0.90 and 0.98 of the best
     chunk measured (``benchmarks/results/chunks_amd.md``; float64 128 measured again in a
-    second run: 1.74-1.85, within 3 % of 64 and 256).
+    second run: 1.74 and 1.85 M sample-steps/s, 64 and 256 1.72 and 1.73,
+    ``chunks_amd_f64.md``).
     On an accelerator, :data:`MAX_CHUNK_SIZE`. Both within ``budget_bytes`` of memory per
     device (:data:`_PER_SAMPLE_BYTES` per sample) and no larger than needed to hold N samples
     on ``devices`` devices.

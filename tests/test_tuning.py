@@ -301,6 +301,27 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     assert _main(tiny_config, split, "--method", "cmaes", "--stop-after", "1") == 0
     assert _main(tiny_config, split, "--method", "cmaes", "--resume") == rc
     assert json.loads((split / "gains.json").read_text()) == gains
+    # The options only Adam reads (bench_tuning.ADAM_ONLY_FIELDS: a benchmark reuses a CMA-ES
+    # run across them) leave the CMA-ES run as it was, every one changed at once.
+    from benchmarks.bench_tuning import ADAM_ONLY_FIELDS
+
+    adam_only = {
+        "adam_b1": 0.5,
+        "adam_b2": 0.9,
+        "barrier_projection": True,
+        "barrier_step": 0.5,
+        "clip_norm": 0.1,
+        "final_lr_fraction": 0.5,
+        "learning_rate": 0.3,
+        "val_steps": [1, 3],
+        "warmup_steps": 1,
+    }
+    assert set(adam_only) == ADAM_ONLY_FIELDS
+    default = tuning.TuningConfig()
+    assert all(getattr(default, k) != v for k, v in adam_only.items() if k != "val_steps")
+    other = _write_config(tmp_path / "adam_only.toml", {**TINY, **adam_only})
+    assert _main(other, tmp_path / "cma_other", "--method", "cmaes") == rc
+    assert json.loads((tmp_path / "cma_other" / "gains.json").read_text()) == gains
 
 
 def test_paired_acceptance_test_undoes_steps_that_fail_the_shared_plants(tmp_path):
