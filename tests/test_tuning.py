@@ -480,9 +480,10 @@ def test_benchmarked_modal_barrier_config_is_the_default():
 
 
 def test_benchmarked_light_corner_config_is_the_default():
-    """The benchmark table (benchmarks/results/tuning.md) was run with
-    tuning/configs/light_corner.toml before its value became the default; a default run must
-    be that run, and the default setup's barrier must have the light-corner margin on."""
+    """The benchmark table before the learning-rate change (benchmarks/results/
+    tuning_180dce2.md) was run with tuning/configs/light_corner.toml before its value became
+    the default; its value is the default's, and the default setup's barrier must have the
+    light-corner margin on."""
     from pathlib import Path
 
     from tuning._config import TuningConfig, load_config
@@ -493,6 +494,22 @@ def test_benchmarked_light_corner_config_is_the_default():
     assert TuningConfig().barrier_light_modal_scale > 0
     setup_barrier = tuning.make_setup(tuning.config_from_dict(TINY)).objective.barrier
     assert setup_barrier.light_modal_scale == TuningConfig().barrier_light_modal_scale
+
+
+def test_benchmarked_learning_rate_config_is_the_default():
+    """The benchmark table (benchmarks/results/tuning.md) was run with
+    tuning/configs/learning_rate_0.08.toml before its values became the default; a default run
+    must be that run, and the default optimiser must peak at that learning rate."""
+    from pathlib import Path
+
+    from tuning._config import TuningConfig, load_config
+
+    path = Path(__file__).resolve().parents[1] / "tuning" / "configs" / "learning_rate_0.08.toml"
+    assert load_config(path) == TuningConfig()
+    assert TuningConfig().learning_rate == 0.08
+    _, schedule = tuning.make_optimizer(TuningConfig())
+    peak = max(float(schedule(k)) for k in range(TuningConfig().steps))
+    assert peak == pytest.approx(0.08, rel=1e-6)
 
 
 def test_learning_curve_steps_dense_early_then_sparse():

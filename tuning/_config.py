@@ -109,7 +109,10 @@ class TuningConfig:
     monitor_samples: int = 0  # plants of the pool the monitor evaluates (0: the whole pool)
     reject_factor: float = 2.0
     # Optimiser (Adam on the log-gains).
-    learning_rate: float = 0.05  # peak, in log-gain units per step (5 % relative change)
+    # Peak, in log-gain units per step (8 % relative change). 0.08 since its table
+    # (tuning/configs/learning_rate_0.08.toml, benchmarks/results/tuning.md): with the
+    # stability barrier's modal margins it reaches CMA-ES's final loss sooner than 0.05 did.
+    learning_rate: float = 0.08
     warmup_steps: int = 5
     final_lr_fraction: float = 0.1  # cosine decay to this fraction of the peak
     clip_norm: float = 1.0  # global-norm gradient clipping before Adam
