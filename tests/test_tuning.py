@@ -362,9 +362,11 @@ def test_learning_curve_is_the_first_validation_plants_and_the_ends_the_whole_se
         assert rec["loss"] == pytest.approx(alone["loss"]["loss"], rel=1e-12)
         cvar = alone["rms_position_error_m"]["cvar90"]
         assert rec["rms_position_cvar90_m"] == pytest.approx(cvar, rel=1e-12)
-    # The whole-set CVaR90 is not the curve's (the other 4 plants count).
-    whole = run.after["rms_position_error_m"]["cvar90"]
-    assert whole != pytest.approx(curve[-1]["rms_position_cvar90_m"], rel=1e-9)
+    # The whole-set summary is not the curve's (the other 4 plants count): its mean differs
+    # from the first 4 plants' (a CVaR90 of 8 plants is about their worst one, which may be
+    # among the first 4 and then equal to the curve's).
+    whole = run.after["rms_position_error_m"]["mean"]
+    assert whole != pytest.approx(alone["rms_position_error_m"]["mean"], rel=1e-9)
 
 
 def test_limit_cycle_plants_are_named_with_their_place_in_the_box():
