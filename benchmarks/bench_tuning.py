@@ -100,6 +100,7 @@ ADAM_ONLY_FIELDS = frozenset(
     {
         "adam_b1",
         "adam_b2",
+        "average_decay",
         "barrier_projection",
         "barrier_step",
         "clip_norm",
@@ -109,6 +110,18 @@ ADAM_ONLY_FIELDS = frozenset(
         "warmup_steps",
     }
 )
+
+# Options that the CMA-ES run reads only through Adam's trajectory budget
+# (TuningConfig.train_trajectories, the budget CMA-ES gets): they may differ where the budget
+# is the same.
+BUDGET_FIELDS = frozenset({"early_batch", "early_steps", "steps"})
+
+
+def _budget(fields: dict) -> int:
+    early_steps = fields.get("early_steps", 0)
+    early = early_steps * fields.get("early_batch", 0)
+    return early + (fields["steps"] - early_steps) * fields["batch"]
+
 
 # Options added to the tuner since, with the value that runs exactly as before they existed:
 # a CMA-ES run saved without one ran as this command does when it asks for that value.
@@ -120,7 +133,8 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
     ``None`` if it can: it finished, and its ``config.json`` is the configuration this command
     would run (every field it holds equal but those of :data:`ADAM_ONLY_FIELDS`, which the
     CMA-ES run never reads; a field it lacks must be one of them, or asked for at its value of
-    :data:`NEUTRAL_DEFAULTS`: added to the tuner since)."""
+    :data:`NEUTRAL_DEFAULTS`: added to the tuner since; those of :data:`BUDGET_FIELDS` may
+    differ where the trajectory budget is the same)."""
     from tuning._config import TuningConfig, load_config
 
     run = source / f"{axis}-{seed}" / "cmaes"
@@ -132,7 +146,7 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
     for key in sorted(set(want) | set(have)):
         if key not in want:
             return f"{run}: field {key!r} is no longer a tuner option"
-        if key in ADAM_ONLY_FIELDS:  # CMA-ES never reads it: missing or at any value
+        if key in ADAM_ONLY_FIELDS or key in BUDGET_FIELDS:  # budget: compared below
             continue
         if key not in have:
             if key in NEUTRAL_DEFAULTS and want[key] == NEUTRAL_DEFAULTS[key]:
@@ -140,6 +154,8 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
             return f"{run}: its configuration lacks {key!r}, which the CMA-ES run reads"
         if have[key] != want[key]:
             return f"{run}: {key} = {have[key]!r}, this command runs {want[key]!r}"
+    if _budget(have) != _budget(want):
+        return f"{run}: a budget of {_budget(have)} trajectories, this command's is {_budget(want)}"
     return None
 
 
@@ -616,6 +632,7 @@ def main(argv=None) -> int:
     command = "python -m benchmarks.bench_tuning" + (
         " " + " ".join(argv) if argv else (" " + " ".join(sys.argv[1:]) if argv is None else "")
     )
+    seeds = sorted({row["seed"] for row in rows})  # --table-only: the runs found
     text = table(rows, seeds, command.strip(), None if args.table_only else load)
     (args.dir / "tuning.md").write_text(text)
     (args.dir / "tuning.json").write_text(json.dumps(rows, indent=2) + "\n")

@@ -267,7 +267,7 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path, capsys):
     assert _without_wall_time(again) == _without_wall_time(history)
     # The update step compiled once for all three invocations (same config, one process).
     setup = tuning.make_setup(tuning.load_config(tiny_config))
-    counter, update = tuning._run.cached(setup, "adam_update", lambda: None)
+    counter, update, _ = tuning._run.cached(setup, "adam_update", lambda: None)
     assert counter.count == 1 and update._cache_size() == 1
 
     # Resuming with another configuration is refused, naming the setting that differs.
@@ -303,11 +303,12 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     assert json.loads((split / "gains.json").read_text()) == gains
     # The options only Adam reads (bench_tuning.ADAM_ONLY_FIELDS: a benchmark reuses a CMA-ES
     # run across them) leave the CMA-ES run as it was, every one changed at once.
-    from benchmarks.bench_tuning import ADAM_ONLY_FIELDS
+    from benchmarks.bench_tuning import ADAM_ONLY_FIELDS, BUDGET_FIELDS
 
     adam_only = {
         "adam_b1": 0.5,
         "adam_b2": 0.9,
+        "average_decay": 0.5,
         "barrier_projection": True,
         "barrier_step": 0.5,
         "clip_norm": 0.1,
@@ -319,7 +320,11 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     assert set(adam_only) == ADAM_ONLY_FIELDS
     default = tuning.TuningConfig()
     assert all(getattr(default, k) != v for k, v in adam_only.items() if k != "val_steps")
-    other = _write_config(tmp_path / "adam_only.toml", {**TINY, **adam_only})
+    # ... and so do BUDGET_FIELDS where Adam's trajectory budget stays: 2 x 2 + 3 x 4 = 4 x 4.
+    budget = {"early_batch": 2, "early_steps": 2, "steps": 5}
+    assert set(budget) == BUDGET_FIELDS
+    assert tuning.config_from_dict({**TINY, **budget}).train_trajectories == 16
+    other = _write_config(tmp_path / "adam_only.toml", {**TINY, **adam_only, **budget})
     assert _main(other, tmp_path / "cma_other", "--method", "cmaes") == rc
     assert json.loads((tmp_path / "cma_other" / "gains.json").read_text()) == gains
 
@@ -343,6 +348,64 @@ def test_paired_acceptance_test_undoes_steps_that_fail_the_shared_plants(tmp_pat
         assert scale < 0.75  # halved (the schedule itself changes by far less per step)
     assert all(r["paired_ratio"] is None or r["paired_ratio"] >= 0 for r in train)
     assert np.isfinite(run.after["rms_position_error_m"]["cvar90"])
+
+
+def test_iterate_averaging_validates_and_returns_the_weighted_geometric_mean(tmp_path):
+    """average_decay = d: after step t the gains validated and returned are the iterates'
+    geometric mean with weights d ** (t - i) (the log-gains' bias-corrected moving average),
+    computed here from the iterates' own gains in history; d = 0 is the last iterate."""
+    d = 0.5
+    config = tuning.config_from_dict(dict(TINY, steps=5, average_decay=d))
+    setup = tuning.make_setup(config)
+    run = tuning.run_adam(setup, tmp_path, progress=False)
+    train = run.history["train"]
+    names = list(setup.param.design)
+
+    def averaged(t):
+        w = np.array([d ** (t - i) for i in range(1, t + 1)])
+        logs = np.array(
+            [[np.log(train[i - 1][f"gain_{k}"]) for k in names] for i in range(1, t + 1)]
+        )
+        return dict(zip(names, np.exp(w @ logs / w.sum()), strict=True))
+
+    result = setup.param.gains_dict(run.theta)
+    expected = averaged(5)
+    assert [result[k] for k in names] == pytest.approx([expected[k] for k in names], rel=1e-10)
+    last = {k: train[-1][f"gain_{k}"] for k in names}
+    trained = [k for k in names if k in setup.param.trainable]
+    assert any(abs(result[k] / last[k] - 1) > 1e-6 for k in trained)  # not the last iterate
+    # The curve's point at step 2 is the average of the first two iterates.
+    point, _ = tuning.evaluate(setup, setup.param.theta_from_dict(averaged(2)), setup.val)
+    curve = {r["step"]: r for r in run.history["validation"]}
+    assert curve[2]["loss"] == pytest.approx(point["loss"]["loss"], rel=1e-9)
+    # Interrupted and resumed: the running average survives the checkpoint.
+    split = tmp_path / "split"
+    assert tuning.run_adam(setup, split, progress=False, stop_after=3) is None
+    resumed = tuning.run_adam(setup, split, resume=True, progress=False)
+    assert setup.param.gains_dict(resumed.theta) == pytest.approx(result, rel=1e-12)
+
+
+def test_early_phase_takes_small_minibatches_then_the_full_size(tmp_path):
+    """early_batch = 2 for early_steps = 2, then batch = 4: the trajectory count grows by 2,
+    2, then 4 per step (the budget train_trajectories), each step's minibatch loss is the
+    objective's on that many plants of the step's draw, and each size compiles once."""
+    config = tuning.config_from_dict(dict(TINY, steps=4, early_batch=2, early_steps=2))
+    assert config.train_trajectories == 2 * 2 + 2 * 4
+    setup = tuning.make_setup(config)
+    run = tuning.run_adam(setup, tmp_path, progress=False)
+    train = run.history["train"]
+    assert [r["train_trajectories"] for r in train] == [2, 4, 8, 12]
+    assert run.after["trajectories"]["train"] == 12
+    assert run.trace_count == 2  # one program per minibatch size
+    # The first step's loss: the design gains on the first 2-plant draw (not on 4 plants).
+    key = jax.random.key(config.seed)
+    paired = tuning._run.uses_paired_test(setup)
+    theta0 = setup.param.init(jnp.float64)
+    for size, expect_equal in ((2, True), (4, False)):
+        batch = tuning._run.minibatch(setup.pool, key, jnp.asarray(0), size, overlap=paired)
+        loss, _ = setup.objective.loss(theta0, batch)
+        close = float(loss) == pytest.approx(train[0]["loss"], rel=1e-9)
+        assert close == expect_equal, size
 
 
 def test_learning_curve_is_the_first_validation_plants_and_the_ends_the_whole_set(tmp_path):

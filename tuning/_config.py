@@ -56,6 +56,14 @@ class TuningConfig:
     # 512-plant one at the design gains (32 plants: 0.93).
     steps: int = 120
     batch: int = 16  # training plants per step (minibatch)
+    # Early phase (Adam): the first early_steps steps take minibatches of early_batch plants
+    # (0: off). At a fixed trajectory budget, more and noisier steps get further while the
+    # loss still falls steeply. Off: measured with 8 plants for 30 steps
+    # (tuning/configs/early_batch_8.toml), CMA-ES's final loss was reached sooner in 3 of 4
+    # runs, but on bucket seed 4 the later steps went on to gains with a limit-cycle plant
+    # (tuning/README.md, "Screens after the learning rate").
+    early_batch: int = 0
+    early_steps: int = 0
     samples_train: int = 2048  # training pool the minibatches are drawn from
     samples_val: int = 4096  # held-out validation plants (another seed)
     # Edge-weighted training pool: this share of the pool's plants (chosen at random) has its
@@ -116,6 +124,12 @@ class TuningConfig:
     warmup_steps: int = 5
     final_lr_fraction: float = 0.1  # cosine decay to this fraction of the peak
     clip_norm: float = 1.0  # global-norm gradient clipping before Adam
+    # Iterate averaging (Polyak-Ruppert, exponential): the gains validated and returned are
+    # the bias-corrected exponential moving average of Adam's iterates (log-gains) with this
+    # decay per step, in [0, 1); 0: the last iterate. Off: measured at 0.8 on bucket seed 4,
+    # the average lags the iterates while they still descend and reached CMA-ES's final loss
+    # later (tuning/README.md, "Screens after the learning rate").
+    average_decay: float = 0.0
     adam_b1: float = 0.9  # Adam's first-moment (momentum) decay, in [0, 1)
     # Adam's second-moment decay, in [0, 1). 0.9 measured on every axis and seed: lower
     # held-out CVaR90 and max, the 5x reach of CMA-ES's loss in 9 of 15 runs instead of 10
@@ -259,6 +273,8 @@ class TuningConfig:
             "adversarial_starts",
             "adversarial_steps",
             "adversarial_keep",
+            "early_batch",
+            "early_steps",
             "check_worst_case_starts",
             "check_worst_case_steps",
         ):
@@ -297,7 +313,7 @@ class TuningConfig:
         b = self.barrier_step
         if isinstance(b, bool) or not (isinstance(b, (int, float)) and 0 <= b <= 1):
             bad("barrier_step", f"must be a number in [0, 1], got {b!r}")
-        for name in ("adam_b1", "adam_b2"):
+        for name in ("adam_b1", "adam_b2", "average_decay"):
             b = getattr(self, name)
             if isinstance(b, bool) or not (isinstance(b, (int, float)) and 0 <= b < 1):
                 bad(name, f"must be a number in [0, 1), got {b!r}")
@@ -323,13 +339,24 @@ class TuningConfig:
             )
         if not (isinstance(self.accept_recovery, (int, float)) and self.accept_recovery >= 1):
             bad("accept_recovery", f"must be a number >= 1, got {self.accept_recovery!r}")
-        pool_part = self.batch - (self.adversarial_keep if self.adversarial_every else 0)
-        if self.accept_factor and self.method == "adam" and (pool_part < 2 or pool_part % 2):
-            bad(
-                "batch",
-                f"the paired acceptance test needs an even number >= 2 of pool plants per "
-                f"minibatch, got {pool_part} (set accept_factor = 0 to turn it off)",
+        if bool(self.early_batch) != bool(self.early_steps):
+            bad("early_steps", "early_batch and early_steps are both 0 (off) or both >= 1")
+        if self.early_steps >= self.steps:
+            bad("early_steps", f"({self.early_steps}) must be less than steps ({self.steps})")
+        if self.early_batch > self.samples_train:
+            bad("early_batch", f"({self.early_batch}) exceeds samples_train ({self.samples_train})")
+        for name in ("batch", "early_batch") if self.early_batch else ("batch",):
+            pool_part = getattr(self, name) - (
+                self.adversarial_keep if self.adversarial_every else 0
             )
+            if self.accept_factor and self.method == "adam" and (pool_part < 2 or pool_part % 2):
+                bad(
+                    name,
+                    f"the paired acceptance test needs an even number >= 2 of pool plants per "
+                    f"minibatch, got {pool_part} (set accept_factor = 0 to turn it off)",
+                )
+            if self.adversarial_every and pool_part < 1:
+                bad(name, f"must exceed adversarial_keep ({self.adversarial_keep})")
         if self.adversarial_every and self.adversarial_keep > self.adversarial_starts:
             bad("adversarial_keep", "must not exceed adversarial_starts")
         if self.monitor_samples > self.samples_train:
@@ -386,6 +413,15 @@ class TuningConfig:
         plants = self.batch if self.method == "adam" else self.cmaes_popsize * self.cmaes_batch
         gradient = plants * train_steps * 64 * itemsize if self.method == "adam" else 0
         return gradient + sweep_memory_bytes(self.samples_val, val_steps, itemsize)
+
+    def batch_at(self, step: int) -> int:
+        """Plants in the minibatch of Adam step ``step`` (0-based)."""
+        return self.early_batch if step < self.early_steps else self.batch
+
+    @property
+    def train_trajectories(self) -> int:
+        """Adam's minibatch trajectories over the whole run (CMA-ES gets as many)."""
+        return self.early_steps * self.early_batch + (self.steps - self.early_steps) * self.batch
 
     def _size_text(self) -> str:
         return (

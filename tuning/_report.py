@@ -438,7 +438,7 @@ def _write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comm
     config = setup.config
     b, a, lim = run.before, run.after, validation["limits"]
     budget = (
-        config.steps * config.batch
+        config.train_trajectories
         if method == "adam"
         else (run.history["train"][-1]["trajectories"] if run.history["train"] else 0)
     )

@@ -109,7 +109,8 @@ def make_setup(config: TuningConfig) -> Setup:
         barrier=barrier,
         # Split the minibatch over the host devices only where they divide it (the same
         # decision for the gradients and for replicate(): no half-sharded run).
-        sharded=len(jax.devices()) > 1 and config.batch % len(jax.devices()) == 0,
+        sharded=len(jax.devices()) > 1
+        and all(b % len(jax.devices()) == 0 for b in (config.batch, config.early_batch)),
     )
     return Setup(
         config, nominal, param, objective, pool, val, config.val_options(), uncertainty, dtype
@@ -253,11 +254,13 @@ def minibatch(
     return batch if extra is None else batch.concatenate(extra)
 
 
-def paired_halves(costs, config: TuningConfig):
+def paired_halves(costs, config: TuningConfig, size: int | None = None):
     """Per-sample costs (failure cost for invalid samples) of the two pool halves of an
-    overlapping minibatch (:func:`minibatch`): ``(head, tail)``, the shared-with-previous and
-    the shared-with-next half, each ``[(batch - a) / 2]``."""
-    half = (config.batch - (config.adversarial_keep if config.adversarial_every else 0)) // 2
+    overlapping minibatch (:func:`minibatch`) of ``size`` plants (``config.batch``):
+    ``(head, tail)``, the shared-with-previous and the shared-with-next half, each
+    ``[(size - a) / 2]``."""
+    size = config.batch if size is None else size
+    half = (size - (config.adversarial_keep if config.adversarial_every else 0)) // 2
     total = costs.total
     return total[:half], total[half : 2 * half]
 
@@ -302,9 +305,11 @@ class TraceCounter:
         self.count = 0
 
 
-def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
+def make_update(
+    setup: Setup, optimizer, counter: TraceCounter | None = None, size: int | None = None
+):
     """The jitted Adam step ``(trainable, fixed, opt_state, pool, step, lr_scale) ->
-    (trainable, opt_state, stats)``.
+    (trainable, opt_state, stats)`` on minibatches of ``size`` plants (``config.batch``).
 
     The minibatch is selected inside (from the pool, by step index), so the function's
     argument shapes never change and it compiles once. ``lr_scale`` multiplies the step (the
@@ -316,6 +321,7 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
     # cache (jaxhydro._cache) instead of compiling it again.
     key = jax.random.key(config.seed)
     paired = uses_paired_test(setup)
+    size = config.batch if size is None else size
 
     def update(trainable, fixed, opt_state, pool, step, lr_scale, extra=None):
         return _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, key)
@@ -324,10 +330,10 @@ def make_update(setup: Setup, optimizer, counter: TraceCounter | None = None):
     def _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, key):
         if counter is not None:
             counter.count += 1  # Python side effect: runs only while tracing
-        batch = minibatch(pool, key, step, config.batch, extra, overlap=paired)
+        batch = minibatch(pool, key, step, size, extra, overlap=paired)
         if paired:
             loss, grad, info, costs = objective.value_grad_and_costs(trainable, fixed, batch)
-            head, tail = paired_halves(costs, config)
+            head, tail = paired_halves(costs, config, size)
         else:
             loss, grad, info = objective.value_and_grad(
                 trainable, fixed, batch, config.gradient_mode
@@ -395,8 +401,14 @@ def unreplicate(tree):
 
 
 def _counted_update(setup, optimizer):
+    """``(counter, update, early_update)``: the update steps of both minibatch sizes (the
+    early one ``None`` without an early phase), tracing counted together."""
     counter = TraceCounter()
-    return counter, make_update(setup, optimizer, counter)
+    config = setup.config
+    early = (
+        make_update(setup, optimizer, counter, config.early_batch) if config.early_batch else None
+    )
+    return counter, make_update(setup, optimizer, counter), early
 
 
 class _Progress:
@@ -564,6 +576,21 @@ def adversarial_search(setup: Setup, theta, round_index: int):
     return keep, result.value[: config.adversarial_keep], result.evaluations
 
 
+def average_iterate(avg_sum, avg_weight: float, trainable, decay: float):
+    """One step of the bias-corrected exponential moving average of the iterates:
+    ``(avg_sum, avg_weight, average)``. ``avg_sum`` starts at zeros and ``avg_weight`` at 0;
+    ``average = avg_sum / avg_weight`` weighs the iterate of k steps ago by ``decay ** k``
+    (normalised), so the first average is the first iterate itself (no pull towards zero)."""
+    avg_weight = decay * avg_weight + (1.0 - decay)
+    avg_sum = jax.tree.map(
+        lambda a, x: jnp.asarray(decay, a.dtype) * a + jnp.asarray(1.0 - decay, x.dtype) * x,
+        avg_sum,
+        trainable,
+    )
+    average = jax.tree.map(lambda a: a / jnp.asarray(avg_weight, a.dtype), avg_sum)
+    return avg_sum, avg_weight, average
+
+
 def run_adam(
     setup: Setup,
     out_dir: str | Path,
@@ -591,6 +618,10 @@ def run_adam(
     refreshes a buffer of ``adversarial_keep`` plants that every following minibatch contains
     (in place of as many pool plants). Its trajectories count in the budget.
 
+    **Iterate averaging** (``average_decay > 0``): the learning curve and the result are the
+    bias-corrected exponential moving average of the iterates (:func:`average_iterate`); the
+    minibatch losses and ``gain_*`` of ``history["train"]`` stay those of the iterates.
+
     ``history["train"][i]["trajectories"]`` counts every simulated training-horizon
     trajectory so far: minibatches, monitor and adversarial searches.
     """
@@ -603,6 +634,9 @@ def run_adam(
     opt_state = optimizer.init(trainable)
     best = (trainable, opt_state)
     prev = (trainable, opt_state)  # the point before the last accepted step (paired test)
+    # Iterate averaging: the running weighted sum of the iterates and its total weight.
+    avg_sum = jax.tree.map(jnp.zeros_like, trainable)
+    avg = {"weight": 0.0}
     monitor = {"best_loss": None, "best_step": 0, "lr_scale": 1.0, "rejected": []}
     paired = uses_paired_test(setup)
     # Paired acceptance test: the shared half's per-plant costs before the current point's step.
@@ -614,24 +648,28 @@ def run_adam(
     history: dict[str, list] = {"train": [], "validation": [], "monitor": [], "adversarial": []}
     before = None
     if resume:
-        like = (trainable, opt_state, trainable, opt_state, _extra_arrays(extra), *prev)
+        like = (trainable, opt_state, trainable, opt_state, _extra_arrays(extra), *prev, avg_sum)
         payload, arrays = load_checkpoint(out_dir, like)
         _check_resume(payload, config, out_dir)
         trainable, opt_state = arrays[0], arrays[1]
         best = (arrays[2], arrays[3])
         extra = _extra_from_arrays(arrays[4], setup.pool.nominal)
         prev = (arrays[5], arrays[6])
+        avg_sum = arrays[7]
         step, history, before = payload["step"], payload["history"], payload["before"]
         monitor, counts, accept = payload["monitor"], payload["counts"], payload["accept"]
+        avg = payload["average"]
     # The sharded update returns arrays replicated over the host devices; its inputs start
     # out that way too, so that the second call sees the same shardings (no recompile).
-    trainable, fixed, opt_state, best, prev, extra = replicate(
-        setup, (trainable, fixed, opt_state, best, prev, extra)
+    trainable, fixed, opt_state, best, prev, extra, avg_sum = replicate(
+        setup, (trainable, fixed, opt_state, best, prev, extra, avg_sum)
     )
     pool = replicate(setup, setup.pool)
     # counter.count: how often the update step was traced (compiled) in this process for this
     # setup, over every run that reused it; 1 means it compiled once.
-    counter, update = cached(setup, "adam_update", lambda: _counted_update(setup, optimizer))
+    counter, update, early_update = cached(
+        setup, "adam_update", lambda: _counted_update(setup, optimizer)
+    )
     pool_loss = cached(setup, "pool_loss", lambda: make_pool_loss(setup))
     watched = monitor_pool(setup)
     bar = _progress(config.steps, f"adam {config.axis}", step, progress)
@@ -647,9 +685,9 @@ def run_adam(
             step,
             history,
             before,
-            (trainable, opt_state, *best, _extra_arrays(extra), *prev),
+            (trainable, opt_state, *best, _extra_arrays(extra), *prev, avg_sum),
             on_checkpoint,
-            extra={"monitor": monitor, "counts": counts, "accept": accept},
+            extra={"monitor": monitor, "counts": counts, "accept": accept, "average": avg},
         )
 
     def check_pool():
@@ -689,6 +727,12 @@ def run_adam(
             {"step": step, "costs": [float(v) for v in values], "trajectories": spent}
         )
 
+    def evaluated():
+        """The point the curve and the result report: the iterate, or its average."""
+        if not config.average_decay or avg["weight"] == 0.0:
+            return trainable
+        return jax.tree.map(lambda a: a / jnp.asarray(avg["weight"], a.dtype), avg_sum)
+
     try:
         if before is None:
             before, before_result = _validate_into(setup, theta0, 0, 0, history, bar, full=True)
@@ -699,7 +743,8 @@ def run_adam(
             save()
         done_here = 0
         while step < config.steps:
-            new_trainable, new_opt_state, stats = update(
+            step_update = early_update if step < config.early_steps else update
+            new_trainable, new_opt_state, stats = step_update(
                 trainable,
                 fixed,
                 opt_state,
@@ -710,6 +755,9 @@ def run_adam(
             )
             info = _info_dict(stats["info"])
             ratio = None
+            if step == config.early_steps and config.early_steps:
+                # The first full-size minibatch's halves are not the last early one's.
+                accept["ref"] = None
             if paired and accept["ref"] is not None:
                 # The current point came from the last step; this minibatch's first half is
                 # that step's second half: the same plants, before and after it.
@@ -743,7 +791,11 @@ def run_adam(
                 action = "accepted"
             step += 1
             done_here += 1
-            counts["train"] += config.batch
+            counts["train"] += config.batch_at(step - 1)
+            if config.average_decay:
+                avg_sum, avg["weight"], _ = average_iterate(
+                    avg_sum, avg["weight"], trainable, config.average_decay
+                )
             if config.monitor_every and (step % config.monitor_every == 0 or step == config.steps):
                 check_pool()
             if adversarial and step % config.adversarial_every == 0 and step < config.steps:
@@ -769,7 +821,7 @@ def run_adam(
             if config.validates_at(step):
                 _validate_into(
                     setup,
-                    eqx.combine(trainable, fixed),
+                    eqx.combine(evaluated(), fixed),
                     step,
                     total(),
                     history,
@@ -780,7 +832,7 @@ def run_adam(
                 save()
             if stop_after is not None and done_here >= stop_after and step < config.steps:
                 return None
-        final = best[0] if config.monitor_every else trainable
+        final = best[0] if config.monitor_every else evaluated()
         # Back to plain (uncommitted) arrays: later checks then run on one device as usual.
         theta = unreplicate(eqx.combine(final, fixed))
         after, after_result = _validate_into(
@@ -835,7 +887,7 @@ def _save(out_dir, config, step, history, before, arrays, on_checkpoint, extra=N
 def cmaes_generations(config: TuningConfig) -> int:
     """Generations that spend the Adam budget (``steps x batch`` trajectories)."""
     per_generation = config.cmaes_popsize * config.cmaes_batch
-    return max(1, (config.steps * config.batch) // per_generation)
+    return max(1, config.train_trajectories // per_generation)
 
 
 def make_population_loss(setup: Setup):
