@@ -41,3 +41,11 @@ def run_setup(parser, folder: Path, config_dict: dict):
     except ValueError as err:
         parser.error(f"{folder / 'config.json'}: {err}")
     return config, make_setup(config)
+
+
+def step_gains(history: dict, step: int) -> dict[str, float] | None:
+    """The gains after training step ``step`` (``history["train"]``), or ``None``."""
+    for rec in history["train"]:
+        if rec["step"] == step:
+            return {k[5:]: float(v) for k, v in rec.items() if k.startswith("gain_")}
+    return None

@@ -35,7 +35,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._runs import read_run_json, run_setup
+from ._runs import read_run_json, run_setup, step_gains
 
 RATIOS = ("mass", "valve_flow_gain", "bulk_modulus", "leakage", "viscous_friction")
 
@@ -63,14 +63,6 @@ def _ints(parser, flag: str, text: str | None) -> list[int] | None:
     if not values or min(values) < 0:
         parser.error(f"{flag}: expected integers >= 0, got {text!r}")
     return values
-
-
-def step_gains(history: dict, step: int) -> dict[str, float] | None:
-    """The gains after training step ``step`` (``history["train"]``), or ``None``."""
-    for rec in history["train"]:
-        if rec["step"] == step:
-            return {k[5:]: float(v) for k, v in rec.items() if k.startswith("gain_")}
-    return None
 
 
 def main(argv=None) -> int:

@@ -91,6 +91,7 @@ CLI_MODULES = (
     "experiments.worst_case",
     "experiments.gain_swap",
     "experiments.curve_failures",
+    "experiments.pool_path",
     "experiments.modal_damping",
     "experiments.identify",
     "experiments.identify_chain",

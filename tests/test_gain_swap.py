@@ -107,3 +107,25 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
     # the light corner: the box's lightest mass, smallest valve gain, softest oil, least w
     np.testing.assert_allclose(damping["0"]["light corner"], design_damping(0.5, 0.6), rtol=1e-9)
     assert "| bucket | adam seed 0 |" in out.read_text()
+
+
+def test_pool_path_rebuilds_the_runs_pool_and_its_loss(tmp_path):
+    """experiments.pool_path on a run whose minibatch is its whole pool (4 of 4 plants, no
+    paired halves): the pool loss it computes at each step's gains is the loss the run's next
+    step recorded for its minibatch at those gains (the same plants in another order)."""
+    from experiments import pool_path
+
+    table = dict(QUICK, samples_train=4, batch=4, accept_factor=0.0)
+    config = tmp_path / "pool.toml"
+    config.write_text("[tuning]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in table.items()))
+    run = tmp_path / "run"
+    argv = ["--axis", "bucket", "--config", str(config), "--out", str(run), "--no-progress"]
+    assert optimize.main(argv) in (0, 3)
+    out = tmp_path / "path.md"
+    assert pool_path.main(["--run", str(run), "--steps", "0,1,2", "--out", str(out)]) == 0
+    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
+    assert [r["step"] for r in rows] == [0, 1, 2]
+    for r in rows:
+        np.testing.assert_allclose(r["pool_loss"], r["minibatch_loss"], rtol=1e-9)
+    assert len({r["pool_loss"] for r in rows}) == 3  # the gains change, and so does the loss
+    assert "| 2 |" in out.read_text()
