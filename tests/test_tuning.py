@@ -620,6 +620,12 @@ def test_config_errors_name_the_field(tmp_path):
         ({"barrier_light_modal_scale": -0.25}, "tuning.barrier_light_modal_scale: must be a"),
         ({"barrier_step": 1.5}, "tuning.barrier_step: must be a number in \\[0, 1\\]"),
         ({"barrier_step": True}, "tuning.barrier_step: expected float, got True"),
+        ({"average_decay": 1.0}, "tuning.average_decay: must be a number in \\[0, 1\\)"),
+        ({"early_batch": 8}, "tuning.early_steps: early_batch and early_steps are both 0"),
+        ({"early_batch": 8, "early_steps": 120}, "tuning.early_steps: .* less than steps"),
+        ({"early_batch": 4096, "early_steps": 2}, "tuning.early_batch: .* exceeds samples_train"),
+        ({"early_batch": 3, "early_steps": 2}, "tuning.early_batch: the paired acceptance test"),
+        ({"early_batch": -1, "early_steps": 2}, "tuning.early_batch: must be an integer >= 0"),
         (
             {"uncertainty": {"mass": {"mode": "relative", "lo": 0.0, "hi": 0.0}}},
             "tuning.uncertainty.mass.lo",

@@ -59,9 +59,10 @@ class TuningConfig:
     # Early phase (Adam): the first early_steps steps take minibatches of early_batch plants
     # (0: off). At a fixed trajectory budget, more and noisier steps get further while the
     # loss still falls steeply. Off: measured with 8 plants for 30 steps
-    # (tuning/configs/early_batch_8.toml), CMA-ES's final loss was reached sooner in 3 of 4
-    # runs, but on bucket seed 4 the later steps went on to gains with a limit-cycle plant
-    # (tuning/README.md, "Screens after the learning rate").
+    # (tuning/configs/early_batch_8.toml), CMA-ES's final loss was reached sooner in 2 of 4
+    # runs (at the same curve point in the other 2), but on bucket seed 4 the later steps
+    # went on to gains with a limit-cycle plant (tuning/README.md, "Screens after the
+    # learning rate").
     early_batch: int = 0
     early_steps: int = 0
     samples_train: int = 2048  # training pool the minibatches are drawn from
@@ -410,7 +411,8 @@ class TuningConfig:
         period = jh.SimulationOptions().control_period
         train_steps = int(math.ceil(self.train_duration_s / period))
         val_steps = int(math.ceil(self.val_duration_s / period))
-        plants = self.batch if self.method == "adam" else self.cmaes_popsize * self.cmaes_batch
+        adam_plants = max(self.batch, self.early_batch)
+        plants = adam_plants if self.method == "adam" else self.cmaes_popsize * self.cmaes_batch
         gradient = plants * train_steps * 64 * itemsize if self.method == "adam" else 0
         return gradient + sweep_memory_bytes(self.samples_val, val_steps, itemsize)
 
