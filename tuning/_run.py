@@ -578,17 +578,21 @@ def adversarial_search(setup: Setup, theta, round_index: int):
 
 def average_iterate(avg_sum, avg_weight: float, trainable, decay: float):
     """One step of the bias-corrected exponential moving average of the iterates:
-    ``(avg_sum, avg_weight, average)``. ``avg_sum`` starts at zeros and ``avg_weight`` at 0;
-    ``average = avg_sum / avg_weight`` weighs the iterate of k steps ago by ``decay ** k``
-    (normalised), so the first average is the first iterate itself (no pull towards zero)."""
+    ``(avg_sum, avg_weight)``. ``avg_sum`` starts at zeros and ``avg_weight`` at 0;
+    :func:`averaged_point` weighs the iterate of k steps ago by ``decay ** k`` (normalised),
+    so the first average is the first iterate itself (no pull towards zero)."""
     avg_weight = decay * avg_weight + (1.0 - decay)
     avg_sum = jax.tree.map(
         lambda a, x: jnp.asarray(decay, a.dtype) * a + jnp.asarray(1.0 - decay, x.dtype) * x,
         avg_sum,
         trainable,
     )
-    average = jax.tree.map(lambda a: a / jnp.asarray(avg_weight, a.dtype), avg_sum)
-    return avg_sum, avg_weight, average
+    return avg_sum, avg_weight
+
+
+def averaged_point(avg_sum, avg_weight: float):
+    """The average of the iterates, ``avg_sum / avg_weight`` (:func:`average_iterate`)."""
+    return jax.tree.map(lambda a: a / jnp.asarray(avg_weight, a.dtype), avg_sum)
 
 
 def run_adam(
@@ -731,7 +735,7 @@ def run_adam(
         """The point the curve and the result report: the iterate, or its average."""
         if not config.average_decay or avg["weight"] == 0.0:
             return trainable
-        return jax.tree.map(lambda a: a / jnp.asarray(avg["weight"], a.dtype), avg_sum)
+        return averaged_point(avg_sum, avg["weight"])
 
     try:
         if before is None:
@@ -793,7 +797,7 @@ def run_adam(
             done_here += 1
             counts["train"] += config.batch_at(step - 1)
             if config.average_decay:
-                avg_sum, avg["weight"], _ = average_iterate(
+                avg_sum, avg["weight"] = average_iterate(
                     avg_sum, avg["weight"], trainable, config.average_decay
                 )
             if config.monitor_every and (step % config.monitor_every == 0 or step == config.steps):
