@@ -117,12 +117,6 @@ ADAM_ONLY_FIELDS = frozenset(
 BUDGET_FIELDS = frozenset({"early_batch", "early_steps", "steps"})
 
 
-def _budget(fields: dict) -> int:
-    early_steps = fields.get("early_steps", 0)
-    early = early_steps * fields.get("early_batch", 0)
-    return early + (fields["steps"] - early_steps) * fields["batch"]
-
-
 # Options added to the tuner since, with the value that runs exactly as before they existed:
 # a CMA-ES run saved without one ran as this command does when it asks for that value.
 NEUTRAL_DEFAULTS = {"barrier_light_modal_scale": 0.0}
@@ -135,7 +129,7 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
     CMA-ES run never reads; a field it lacks must be one of them, or asked for at its value of
     :data:`NEUTRAL_DEFAULTS`: added to the tuner since; those of :data:`BUDGET_FIELDS` may
     differ where the trajectory budget is the same)."""
-    from tuning._config import TuningConfig, load_config
+    from tuning._config import TuningConfig, config_from_dict, load_config
 
     run = source / f"{axis}-{seed}" / "cmaes"
     if not (run / "validation.json").exists() or not (run / "config.json").exists():
@@ -154,8 +148,14 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
             return f"{run}: its configuration lacks {key!r}, which the CMA-ES run reads"
         if have[key] != want[key]:
             return f"{run}: {key} = {have[key]!r}, this command runs {want[key]!r}"
-    if _budget(have) != _budget(want):
-        return f"{run}: a budget of {_budget(have)} trajectories, this command's is {_budget(want)}"
+    # The saved run's own budget (a field it lacks: the default, i.e. no early phase).
+    have_budget = config_from_dict({k: v for k, v in have.items() if v is not None})
+    have_budget = have_budget.train_trajectories
+    if have_budget != base.train_trajectories:
+        return (
+            f"{run}: a budget of {have_budget} trajectories, this command's is "
+            f"{base.train_trajectories}"
+        )
     return None
 
 

@@ -49,3 +49,17 @@ def step_gains(history: dict, step: int) -> dict[str, float] | None:
         if rec["step"] == step:
             return {k[5:]: float(v) for k, v in rec.items() if k.startswith("gain_")}
     return None
+
+
+def int_list(parser, flag: str, text: str | None) -> list[int] | None:
+    """``--flag 1,2,3`` as integers >= 0 (``None`` if not given); bad text is
+    ``parser.error`` naming the flag (exit 2)."""
+    if text is None:
+        return None
+    try:
+        values = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        parser.error(f"{flag}: expected comma-separated integers, got {text!r}")
+    if not values or min(values) < 0:
+        parser.error(f"{flag}: expected integers >= 0, got {text!r}")
+    return values

@@ -35,7 +35,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._runs import read_run_json, run_setup, step_gains
+from ._runs import int_list, read_run_json, run_setup, step_gains
 
 RATIOS = ("mass", "valve_flow_gain", "bulk_modulus", "leakage", "viscous_friction")
 
@@ -53,18 +53,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _ints(parser, flag: str, text: str | None) -> list[int] | None:
-    if text is None:
-        return None
-    try:
-        values = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        parser.error(f"{flag}: expected comma-separated integers, got {text!r}")
-    if not values or min(values) < 0:
-        parser.error(f"{flag}: expected integers >= 0, got {text!r}")
-    return values
-
-
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -73,7 +61,7 @@ def main(argv=None) -> int:
     if not history.get("train"):
         parser.error(f"{args.run / 'history.json'}: no training steps (not an Adam run?)")
     curve = history.get("validation", [])
-    steps = _ints(parser, "--steps", args.steps)
+    steps = int_list(parser, "--steps", args.steps)
     if steps is None:
         steps = [r["step"] for r in curve if r.get("failed", 0) > 0 and r["step"] > 0]
         if not steps:
@@ -85,7 +73,7 @@ def main(argv=None) -> int:
     for s in [*steps, reference]:
         if s > 0 and step_gains(history, s) is None:
             parser.error(f"--steps/--reference: the run has no training step {s}")
-    chosen = _ints(parser, "--plants", args.plants)
+    chosen = int_list(parser, "--plants", args.plants)
 
     config, setup = run_setup(parser, args.run, config_dict)
     import jax

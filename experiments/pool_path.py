@@ -27,7 +27,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._runs import read_run_json, run_setup, step_gains
+from ._runs import int_list, read_run_json, run_setup, step_gains
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,15 +50,9 @@ def main(argv=None) -> int:
     if not train:
         parser.error(f"{args.run / 'history.json'}: no training steps (not an Adam run?)")
     curve = {r["step"]: r for r in history.get("validation", [])}
-    if args.steps is None:
+    steps = int_list(parser, "--steps", args.steps)
+    if steps is None:
         steps = sorted({0, *curve, train[-1]["step"]})
-    else:
-        try:
-            steps = [int(x) for x in args.steps.split(",") if x.strip()]
-        except ValueError:
-            parser.error(f"--steps: expected comma-separated integers, got {args.steps!r}")
-        if not steps or min(steps) < 0:
-            parser.error(f"--steps: expected integers >= 0, got {args.steps!r}")
     for s in steps:
         if s > 0 and step_gains(history, s) is None:
             parser.error(f"--steps: the run has no training step {s}")
