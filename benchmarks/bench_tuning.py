@@ -119,7 +119,7 @@ BUDGET_FIELDS = frozenset({"early_batch", "early_steps", "steps"})
 
 # Options added to the tuner since, with the value that runs exactly as before they existed:
 # a CMA-ES run saved without one ran as this command does when it asks for that value.
-NEUTRAL_DEFAULTS = {"barrier_light_modal_scale": 0.0}
+NEUTRAL_DEFAULTS = {"barrier_light_modal_scale": 0.0, "sliding_weight": 0.0, "sliding_onset": 1.0}
 
 
 def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> str | None:

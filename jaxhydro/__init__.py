@@ -40,6 +40,7 @@ from ._design import CONTROLLERS as CONTROLLERS
 from ._design import DesignRules as DesignRules
 from ._design import PIDRules as PIDRules
 from ._design import SlidingConditionBox as SlidingConditionBox
+from ._design import SlidingGainDemand as SlidingGainDemand
 from ._design import check_sliding_condition as check_sliding_condition
 from ._design import design_control_system as design_control_system
 from ._design import design_gains as design_gains

@@ -326,21 +326,23 @@ def simulate(
         )
         if metrics:
             sample = StepSample(
-                t,
-                t >= options.metric_start,
-                t >= final_start,
-                ps.position,
-                ps.velocity,
-                ps.p_cap,
-                ps.p_rod,
-                ref,
-                out.u,
-                out.u_unsaturated,
-                du,
-                force_true,
-                out.force_desired,
-                task_load,
-                period,
+                t=t,
+                active=t >= options.metric_start,
+                final=t >= final_start,
+                position=ps.position,
+                velocity=ps.velocity,
+                p_cap=ps.p_cap,
+                p_rod=ps.p_rod,
+                reference=ref,
+                u=out.u,
+                u_unsaturated=out.u_unsaturated,
+                du=du,
+                force=force_true,
+                force_desired=out.force_desired,
+                load=task_load,
+                velocity_hat=est.velocity_hat,
+                force_desired_rate=out.force_desired_rate,
+                period=period,
             )
             extra = tuple(m.update(a, sample, plant) for m, a in zip(metrics, extra, strict=True))
         finite = jnp.all(

@@ -122,6 +122,8 @@ class StepSample(eqx.Module):
     force: ArrayLike  # true hydraulic force [N]
     force_desired: ArrayLike  # F_d [N]
     load: ArrayLike  # task load F(t, y, v) [N]
+    velocity_hat: ArrayLike  # observer's velocity estimate v_hat [m/s]
+    force_desired_rate: ArrayLike  # F_d' used in eq. 20 [N/s] (0 without a force loop)
     period: float = eqx.field(static=True)  # T [s]
 
 

@@ -263,3 +263,80 @@ def test_check_sliding_condition_large_and_tiny_gain():
         jh.Gains(**{**d, "K": float(np.median(required))}), traj, model
     )
     assert 0.4 < half["satisfied_fraction"] < 0.6 and not half["satisfied"]
+
+
+# -- the sliding demand along a run (streaming metric) -------------------------------------
+
+
+def test_sliding_gain_demand_is_the_power_mean_of_the_bound_along_the_saved_trajectory():
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    plant = jh.load_axis("bucket")
+    model = jh.NominalModel.from_plant(plant)
+    gains = jh.design_gains(plant)
+    metric = jh.SlidingGainDemand(model, power=8.0)
+    # A heavier plant started with a pressure imbalance: the demand moves off the reference's.
+    heavy = eqx.tree_at(lambda p: p.mass, plant, 1.8 * float(plant.mass))
+    p0 = (jnp.asarray(0.6 * float(plant.supply_pressure)), jnp.asarray(0.2e6))
+    options = jh.SimulationOptions(duration=1.0, metric_start=0.2)
+    run = jh.simulate(heavy, gains, model, options=options, metrics=(metric,), initial_pressures=p0)
+    tr = run.trajectory
+    bound = np.asarray(
+        jh.sliding_gain_bound(
+            tr.position, tr.velocity_hat, tr.p_cap, tr.p_rod, tr.force_desired_rate, model
+        )
+    )
+    scored = np.asarray(tr.t) >= 0.2
+    expected = np.mean(bound[scored] ** 8) ** (1 / 8)  # numpy, unscaled, from the trajectory
+    assert float(run.extra_metrics["sliding_gain_demand_N_s"]) == pytest.approx(expected, rel=1e-12)
+    assert float(run.extra_metrics["sliding_gain_peak_N_s"]) == pytest.approx(
+        bound[scored].max(), rel=1e-14
+    )
+    # Between the mean and the peak, and the scale only keeps it in range.
+    assert bound[scored].mean() < expected < bound[scored].max()
+    other = jh.SlidingGainDemand(model, power=8.0, scale=3.0e4)
+    again = jh.simulate(
+        heavy, gains, model, options=options, metrics=(other,), initial_pressures=p0
+    )
+    assert float(again.extra_metrics["sliding_gain_demand_N_s"]) == pytest.approx(
+        expected, rel=1e-12
+    )
+
+
+def test_sliding_gain_demand_gradient_matches_finite_differences():
+    # d D / d log k_p through the closed loop (the demand's F_d' carries k_p), reverse mode
+    # against a central difference.
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    plant = jh.load_axis("bucket")
+    model = jh.NominalModel.from_plant(plant)
+    design = jh.design_gains(plant)
+    metric = jh.SlidingGainDemand(model)
+    options = jh.SimulationOptions(duration=0.6, metric_start=0.1)
+
+    def demand(log_kp):
+        gains = eqx.tree_at(lambda g: g.k_p, design, design.k_p * jnp.exp(log_kp))
+        run = jh.simulate(
+            plant, gains, model, options=options, metrics=(metric,), save_trajectory=False
+        )
+        return run.extra_metrics["sliding_gain_demand_N_s"]
+
+    g = float(jax.jit(jax.grad(demand))(jnp.asarray(0.0)))
+    f = jax.jit(demand)
+    h = 1e-4
+    fd = (float(f(jnp.asarray(h))) - float(f(jnp.asarray(-h)))) / (2 * h)
+    assert abs(g) > 0
+    assert g == pytest.approx(fd, rel=1e-5)
+
+
+def test_sliding_gain_demand_configuration_errors_name_the_field():
+    model = jh.NominalModel.from_plant(jh.load_axis("bucket"))
+    with pytest.raises(ValueError, match="SlidingGainDemand.power"):
+        jh.SlidingGainDemand(model, power=0.5)
+    with pytest.raises(ValueError, match="SlidingGainDemand.scale"):
+        jh.SlidingGainDemand(model, scale=0.0)
+    # Static configuration: hashable, so run_sweep can cache its compiled function on it.
+    assert hash(jh.SlidingGainDemand(model)) == hash(jh.SlidingGainDemand(model))

@@ -158,10 +158,10 @@ def _without_wall_time(x):
     return x
 
 
-def _smooth_setup():
+def _smooth_setup(**changes):
     # Plants that neither chatter nor saturate (narrow box, no noise or spool lag, null initial
     # pressures), as the finite-difference comparison needs a smooth loss.
-    table = dict(TINY, samples_train=5)  # the default precision (float64)
+    table = dict(TINY, samples_train=5, **changes)  # the default precision (float64)
     table["uncertainty"] = {
         "valve_flow_gain": {"lo": 0.85, "hi": 1.15},
         "mass": {"lo": 0.8, "hi": 1.25},
@@ -206,6 +206,46 @@ def test_gradient_matches_finite_differences_through_the_whole_loss():
         fd.append((float(loss_fn(unravel(vec + e))) - float(loss_fn(unravel(vec - e)))) / (2 * h))
     np.testing.assert_allclose(gf, fd, rtol=2e-5, atol=1e-7 * np.max(np.abs(fd)))
     assert np.all(np.isfinite(gf)) and np.max(np.abs(gf)) > 0
+
+
+def test_sliding_penalty_adds_relu_of_the_demand_ratio_to_each_sample_cost():
+    # onset 0.1: every plant's demand D exceeds 0.1 K, so the term is active on all of them.
+    setup = _smooth_setup(sliding_weight=2.0, sliding_onset=0.1)
+    plain = _smooth_setup()
+    obj, batch = setup.objective, setup.pool
+    assert plain.objective.sliding is None and obj.sliding.weight == 2.0
+    theta = setup.param.init(jnp.float64)
+    trainable, fixed = setup.param.partition(theta)
+    loss, info = jax.jit(lambda t: obj.split_loss(t, fixed, batch))(trainable)
+    # Independently: each plant's run with the demand metric, the cost by hand, mean + CVaR.
+    gains = setup.param.gains(theta)
+    metric = jh.SlidingGainDemand(jh.NominalModel.from_plant(setup.nominal))
+    run = tuning.simulate_batch(batch, gains, setup.model, obj.options, (metric,))
+    demand = np.asarray(run.extra_metrics["sliding_gain_demand_N_s"])
+    base = jh.sample_costs(run.metrics, run.status, obj.loss_config, scored_time=obj.scored_time)
+    q = demand / float(gains.K)
+    assert np.all(q > 0.1) and np.all(np.asarray(base.valid))
+    total = np.asarray(base.total) + 2.0 * (q - 0.1) ** 2
+    expected, _ = jh.aggregate(eqx.tree_at(lambda c: c.total, base, jnp.asarray(total)))
+    expected = float(expected) + float(obj.penalty(theta))
+    assert float(loss) == pytest.approx(expected, rel=1e-12)
+    plain_loss, _ = plain.objective.split_loss(trainable, fixed, batch)
+    assert float(loss) > float(plain_loss)
+    # Reverse (per-sample, masked) and forward mode agree; d/dK against a central difference.
+    _, g_rev, _ = jax.jit(lambda t: obj.value_and_grad(t, fixed, batch, "reverse"))(trainable)
+    _, g_fwd, _ = jax.jit(lambda t: obj.value_and_grad(t, fixed, batch, "forward"))(trainable)
+    vec, unravel = setup.param.flatten(trainable)
+    gr, gf = (np.asarray(setup.param.flatten(g)[0]) for g in (g_rev, g_fwd))
+    np.testing.assert_allclose(gr, gf, rtol=1e-8)
+    loss_fn = jax.jit(lambda t: obj.split_loss(t, fixed, batch)[0])
+    probe = jax.tree.map(jnp.zeros_like, trainable)
+    probe = eqx.tree_at(lambda g: g.K, probe, jnp.ones_like(trainable.K))
+    k = int(np.argmax(np.asarray(setup.param.flatten(probe)[0])))  # K's place in the vector
+    h = 1e-4
+    e = jnp.zeros_like(vec).at[k].set(h)
+    fd = (float(loss_fn(unravel(vec + e))) - float(loss_fn(unravel(vec - e)))) / (2 * h)
+    assert fd < 0  # a larger K lowers q
+    assert gf[k] == pytest.approx(fd, rel=1e-5)
 
 
 # -- the CLI: outputs, compile once, resume, CMA-ES ----------------------------------------

@@ -188,6 +188,11 @@ class TuningConfig:
     # runs reached CMA-ES's final loss with 5x fewer trajectories; with it no curve plant fails
     # and 12 of 15 do (benchmarks/results/tuning.md; tuning/README.md, "Light corner").
     barrier_light_modal_scale: float = 0.25
+    # Sliding-demand penalty (0: off): each training sample's cost gains
+    # sliding_weight * relu(D/K - sliding_onset)^2, D the eq. 19 gain its own trajectory asks
+    # for (jaxhydro.SlidingGainDemand); see SlidingBarrier in tuning/_objective.py.
+    sliding_weight: float = 0.0
+    sliding_onset: float = 1.0
     # Adversarial training: every adversarial_every steps (0: never), a worst-case search
     # (jaxhydro.worst_case) from adversarial_starts random plants of the pool, for
     # adversarial_steps ascent steps, adds its adversarial_keep worst plants to the pool.
@@ -325,6 +330,8 @@ class TuningConfig:
             "barrier_edge_damping",
             "barrier_modal_scale",
             "barrier_light_modal_scale",
+            "sliding_weight",
+            "sliding_onset",
             "accept_factor",
             "accept_floor",
         ):

@@ -50,7 +50,7 @@ from ._gains import GainParametrisation
 GRADIENT_MODES = ("forward", "reverse")
 
 
-def simulate_one(plant, gains, model, options, initial_pressures, noise_key, task=None):
+def simulate_one(plant, gains, model, options, initial_pressures, noise_key, task=None, metrics=()):
     """One closed-loop run for the tuner (metrics only). THE per-sample simulation of tuning/.
 
     Every training, candidate, monitor and worst-case evaluation goes through this function;
@@ -66,6 +66,7 @@ def simulate_one(plant, gains, model, options, initial_pressures, noise_key, tas
         initial_pressures=initial_pressures,
         noise_key=noise_key,
         save_trajectory=False,
+        metrics=metrics,
         **kwargs,
     )
 
@@ -77,11 +78,11 @@ def _scenario_axes(scenarios: jh.Scenarios):
     return base if task is None else (*base, task)
 
 
-def simulate_batch(scenarios: jh.Scenarios, gains, model, options):
+def simulate_batch(scenarios: jh.Scenarios, gains, model, options, metrics=()):
     """``vmap`` of :func:`simulate_one` over a batch of scenarios (shared gains)."""
 
     def one(plant, p0, key, task=None):
-        return simulate_one(plant, gains, model, options, p0, key, task)
+        return simulate_one(plant, gains, model, options, p0, key, task, metrics)
 
     return jax.vmap(one)(*_scenario_axes(scenarios))
 
@@ -219,6 +220,43 @@ class StabilityBarrier(eqx.Module):
         return self.weight * total / (1.0 - self.onset) ** 2
 
 
+class SlidingBarrier(eqx.Module):
+    """Per-sample penalty where K falls short of the eq. 19 gain the run's own trajectory
+    asks for.
+
+    ``q = D / K`` with ``D`` the run's :class:`jaxhydro.SlidingGainDemand` (the power mean,
+    p = 8, of the eq. 19 bound along the closed-loop trajectory: true position and pressures,
+    the observer's velocity estimate, the controller's F_d'); the sample's cost gains
+    ``weight * relu(q - onset)^2``. ``onset = 1``: no penalty while K covers the demand, the
+    sliding condition of the paper holding along the run. It enters each sample's cost
+    before the mean + CVaR aggregation, so a plant whose trajectory needs a larger K weighs
+    in the tail like a plant that tracks badly.
+
+    Why (tuning/README.md, "Sliding demand"): on the bucket (seed 4) every run whose K fell
+    to <= 1.24e6 N/s had a held-out plant (heavy, soft oil, fast valve, loaded) in a limit
+    cycle, and none of the 2048 training plants cycled with those gains; the 116 training
+    plants with ``q > 0.8`` under those gains (35 under the default run's, K 1.56e6) carry
+    the signal the position costs did not.
+    """
+
+    metric: jh.SlidingGainDemand = eqx.field(static=True)
+    weight: float = eqx.field(static=True, default=1.0)
+    onset: float = eqx.field(static=True, default=1.0)
+
+    def __check_init__(self):
+        for name in ("weight", "onset"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"SlidingBarrier.{name}: must be finite and >= 0, got {v!r}")
+
+    def cost(self, extra_metrics: dict, gains, valid):
+        """The penalty of one or more samples (0 where ``valid`` is false)."""
+        demand = extra_metrics["sliding_gain_demand_N_s"]
+        safe = jnp.where(valid, demand, jnp.zeros_like(demand))  # double where
+        q = safe / gains.K
+        return jnp.where(valid, self.weight * jax.nn.relu(q - self.onset) ** 2, 0.0)
+
+
 class Objective(eqx.Module):
     """Robust loss of the closed loop as a function of the log-gains ``theta``."""
 
@@ -228,6 +266,7 @@ class Objective(eqx.Module):
     loss_config: jh.LossConfig = eqx.field(static=True)
     outlier_factor: float = eqx.field(static=True, default=0.0)  # 0: no outlier clipping
     barrier: StabilityBarrier | None = None
+    sliding: SlidingBarrier | None = None
     # Split the per-sample gradients of a batch over all host devices (``shard_map``) when
     # there are several and they divide the batch; each device computes exactly what the
     # single-device vmap computes for its block (the results are the same).
@@ -237,12 +276,32 @@ class Objective(eqx.Module):
     def scored_time(self) -> float:
         return jh.scored_time(self.options)
 
+    @property
+    def metrics(self) -> tuple:
+        """The extra streaming metrics the loss needs (the sliding demand, when used)."""
+        return () if self.sliding is None else (self.sliding.metric,)
+
     def simulate(self, theta, scenarios: jh.Scenarios, options=None):
         """``vmap(simulate_one)`` of the batch with the gains of ``theta`` (metrics only)."""
         gains = self.param.gains(theta)
         return simulate_batch(
-            scenarios, gains, self.model, self.options if options is None else options
+            scenarios,
+            gains,
+            self.model,
+            self.options if options is None else options,
+            self.metrics,
         )
+
+    def sample_costs(self, result, gains):
+        """Per-sample :class:`jaxhydro.SampleCosts` of a batch or one run, the sliding
+        penalty (when used) added to ``total``."""
+        costs = jh.sample_costs(
+            result.metrics, result.status, self.loss_config, scored_time=self.scored_time
+        )
+        if self.sliding is None:
+            return costs
+        extra = self.sliding.cost(result.extra_metrics, gains, costs.valid)
+        return eqx.tree_at(lambda c: c.total, costs, costs.total + extra)
 
     def penalty(self, theta):
         """The stability barrier of ``theta``'s gains (0 without a barrier)."""
@@ -253,9 +312,8 @@ class Objective(eqx.Module):
     def loss(self, theta, scenarios: jh.Scenarios):
         """``(loss, info)`` of the batch (``theta`` complete: both halves)."""
         result = self.simulate(theta, scenarios)
-        loss, info = jh.robust_loss(
-            result.metrics, result.status, self.loss_config, scored_time=self.scored_time
-        )
+        costs = self.sample_costs(result, self.param.gains(theta))
+        loss, info = jh.aggregate(costs, self.loss_config)
         return loss + self.penalty(theta), info
 
     def barrier_ratios(self, trainable, fixed):
@@ -341,15 +399,14 @@ class Objective(eqx.Module):
 
     def per_sample_grads(self, trainable, fixed, scenarios):
         """``(costs, grads)``: per-sample costs and their gradients (leading axis N)."""
-        config, options, param = self.loss_config, self.options, self.param
-        scored = self.scored_time
+        options, param, metrics = self.options, self.param, self.metrics
 
         # Everything array-valued is an argument (nothing traced is closed over), so that
         # the sharded form below passes it to every device as a replicated input.
         def per_sample(train, fixed, model, plant, p0, key, task=None):
             gains = param.gains(eqx.combine(train, fixed))
-            result = simulate_one(plant, gains, model, options, p0, key, task)
-            costs = jh.sample_costs(result.metrics, result.status, config, scored_time=scored)
+            result = simulate_one(plant, gains, model, options, p0, key, task, metrics)
+            costs = self.sample_costs(result, gains)
             return costs.total, costs
 
         args = _scenario_axes(scenarios)

@@ -37,7 +37,7 @@ import jaxhydro as jh
 from ._config import TuningConfig
 from ._gains import GainParametrisation
 from ._io import ResumeError, load_checkpoint, save_checkpoint
-from ._objective import Objective, cast_floats, make_barrier, simulate_one
+from ._objective import Objective, SlidingBarrier, cast_floats, make_barrier, simulate_one
 
 
 @dataclasses.dataclass
@@ -100,6 +100,13 @@ def make_setup(config: TuningConfig) -> Setup:
             modal_scale=float(config.barrier_modal_scale),
             light_modal_scale=float(config.barrier_light_modal_scale),
         )
+    sliding = None
+    if config.sliding_weight > 0:
+        sliding = SlidingBarrier(
+            jh.SlidingGainDemand(jh.NominalModel.from_plant(nominal)),
+            weight=float(config.sliding_weight),
+            onset=float(config.sliding_onset),
+        )
     objective = Objective(
         param,
         model,
@@ -107,6 +114,7 @@ def make_setup(config: TuningConfig) -> Setup:
         config.loss_config(),
         outlier_factor=float(config.outlier_factor),
         barrier=barrier,
+        sliding=sliding,
         # Split the minibatch over the host devices only where they divide it (the same
         # decision for the gradients and for replicate(): no half-sharded run).
         sharded=len(jax.devices()) > 1
