@@ -37,6 +37,8 @@ from ._common import (
 
 QUICK = {
     "steps": 4,
+    "early_batch": 0,
+    "early_steps": 0,
     "batch": 4,
     "samples_train": 8,
     "samples_val": 4,

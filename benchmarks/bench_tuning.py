@@ -44,6 +44,8 @@ from ._common import REPO
 
 QUICK = {
     "steps": 3,
+    "early_batch": 0,
+    "early_steps": 0,
     "batch": 4,
     "samples_train": 8,
     "samples_val": 8,

@@ -1,5 +1,6 @@
 """Reading a finished tuning run (``python -m tuning.optimize``'s output folder) for the
-experiment CLIs that rerun its plants (``gain_swap``, ``curve_failures``)."""
+experiment CLIs that rerun its plants (``gain_swap``, ``curve_failures``, ``pool_path``,
+``sliding_demand``, ``modal_damping``), and writing their tables."""
 
 from __future__ import annotations
 
@@ -81,3 +82,16 @@ def int_list(parser, flag: str, text: str | None) -> list[int] | None:
     if not values or min(values) < 0:
         parser.error(f"{flag}: expected integers >= 0, got {text!r}")
     return values
+
+
+def emit_table(lines: list[str], out: Path | None, record: dict) -> None:
+    """Print the markdown table ``lines``; with ``out``, also write it there and ``record``
+    (the unrounded values) as JSON beside it (``out`` with ``.json``), both atomically."""
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if out is not None:
+        from jaxhydro._io import atomic_write_json, atomic_write_text
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out, text)
+        atomic_write_json(out.with_suffix(".json"), record)

@@ -35,7 +35,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._runs import adam_run_parser, int_list, read_adam_run, run_setup, step_gains
+from ._runs import (
+    adam_run_parser,
+    emit_table,
+    int_list,
+    read_adam_run,
+    run_setup,
+    step_gains,
+)
 
 RATIOS = ("mass", "valve_flow_gain", "bulk_modulus", "leakage", "viscous_friction")
 
@@ -208,12 +215,10 @@ def main(argv=None) -> int:
     ]
     for s, row in damping.items():
         lines.append(f"| {s} | " + " | ".join(f"{row[k]:.4f}" for k in keys) + " |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out is not None:
-        from jaxhydro._io import atomic_write_json, atomic_write_text
-
-        record = {
+    emit_table(
+        lines,
+        args.out,
+        {
             "run": str(args.run),
             "steps": steps,
             "reference": reference,
@@ -221,9 +226,8 @@ def main(argv=None) -> int:
             "plants": plants,
             "swap": swap,
             "damping": damping,
-        }
-        atomic_write_text(args.out, text)
-        atomic_write_json(args.out.with_suffix(".json"), record)
+        },
+    )
     return 0
 
 

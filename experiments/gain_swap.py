@@ -28,7 +28,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._runs import read_run_json, run_setup
+from ._runs import emit_table, read_run_json, run_setup
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,13 +127,7 @@ def main(argv=None) -> int:
             + " | ".join(f"{x:.3g}" for x in rms)
             + f" | {max(rms):.3g} | {'yes' if valid else 'no'} |"
         )
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out is not None:
-        from jaxhydro._io import atomic_write_json, atomic_write_text
-
-        atomic_write_text(args.out, text)
-        atomic_write_json(args.out.with_suffix(".json"), record)
+    emit_table(lines, args.out, record)
     return 0
 
 

@@ -22,6 +22,8 @@ import json
 import math
 from pathlib import Path
 
+from ._runs import emit_table
+
 METHODS = ("adam", "cmaes")
 
 
@@ -119,13 +121,7 @@ def main(argv=None) -> int:
                 f"{r['frequency_hz']:.1f} | {r['cvar90_m'] * 1e3:.3g} | {r['max_m'] * 1e3:.3g} | "
                 f"{r['limit_cycle_plants']} |"
             )
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out is not None:
-        from jaxhydro._io import atomic_write_json, atomic_write_text
-
-        atomic_write_text(args.out, text)
-        atomic_write_json(args.out.with_suffix(".json"), {"dir": str(args.dir), "rows": rows})
+    emit_table(lines, args.out, {"dir": str(args.dir), "rows": rows})
     return 0
 
 

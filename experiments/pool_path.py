@@ -27,7 +27,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._runs import adam_run_parser, int_list, read_adam_run, run_setup, step_gains
+from ._runs import (
+    adam_run_parser,
+    emit_table,
+    int_list,
+    read_adam_run,
+    run_setup,
+    step_gains,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,14 +114,7 @@ def main(argv=None) -> int:
             + " | ".join(logs)
             + " |"
         )
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out is not None:
-        from jaxhydro._io import atomic_write_json, atomic_write_text
-
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(args.out, text)
-        atomic_write_json(args.out.with_suffix(".json"), {"run": str(args.run), "rows": rows})
+    emit_table(lines, args.out, {"run": str(args.run), "rows": rows})
     return 0
 
 

@@ -91,7 +91,8 @@ def test_a_crafted_pickle_is_never_loaded(tmp_path):
     (out / "checkpoint.pkl").write_bytes(pickle.dumps(_Exploit(str(marker))))
     proc = subprocess.run(
         [sys.executable, "-m", "tuning.optimize", "--axis", "bucket", "--out", str(out)]
-        + ["--resume", "--steps", "1", "--batch", "2", "--samples-train", "2"]
+        + ["--resume", "--steps", "1", "--early-steps", "0", "--batch", "2"]
+        + ["--samples-train", "2"]
         + ["--samples-val", "2", "--no-progress"],
         capture_output=True,
         text=True,

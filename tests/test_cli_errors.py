@@ -66,6 +66,8 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
         (["experiments.gain_swap", "--run", str(run), "--set", "L2=-1"], "must be > 0"),
         (["experiments.gain_swap", "--run", str(calm)], "no limit-cycle plants"),
         (["experiments.modal_damping", "--dir", str(tmp)], "no <axis>-<seed>/<method>/"),
+        (["experiments.sliding_demand", "--run", str(tmp / "none")], "not found"),
+        (["experiments.sliding_demand", "--run", str(run), "--threshold", "0"], "--threshold"),
     ]
 
 
@@ -210,7 +212,7 @@ def test_help_of_the_tuner_and_other_clis_shows_defaults_without_markup(capsys):
 
     text = tuning.optimize.build_parser().format_help()
     # The tuner's options default to "keep the config's value": the help shows that value.
-    assert "(default: 120)" in text and "(default: 16)" in text and "(default: bucket)" in text
+    assert "(default: 135)" in text and "(default: 16)" in text and "(default: bucket)" in text
     assert "(default: None)" not in text
     assert "issue" not in text.lower() and "``" not in text
     for main in (tuning.compare.main, identify.main, worst_case.main):

@@ -5,17 +5,24 @@ import json
 
 import numpy as np
 
+import tuning
 from benchmarks.bench_tuning import QUICK
 from experiments import curve_failures, gain_swap, modal_damping
 from tuning import optimize
 
 
-def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsys):
+def _quick_run(tmp_path, run, **changes):
+    """A quick bucket tuning run (bench_tuning's QUICK table with ``changes``) into ``run``."""
     config = tmp_path / "quick.toml"
-    config.write_text("[tuning]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in QUICK.items()))
-    run = tmp_path / "bucket-0" / "adam"  # bench_tuning's layout
+    table = dict(QUICK, **changes)
+    config.write_text("[tuning]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in table.items()))
     argv = ["--axis", "bucket", "--config", str(config), "--out", str(run), "--no-progress"]
     assert optimize.main(argv) in (0, 3)
+    return run
+
+
+def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsys):
+    run = _quick_run(tmp_path, tmp_path / "bucket-0" / "adam")  # bench_tuning's layout
     # Every validation plant as a "limit-cycle plant": the tool's rerun of the whole set must
     # give the tuner's own validation sweep (another program: chunked, sharded, the summary).
     path = run / "validation.json"
@@ -109,18 +116,52 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
     assert "| bucket | adam seed 0 |" in out.read_text()
 
 
+def test_sliding_demand_reruns_the_runs_plants_with_the_eq19_metric(tmp_path, capsys):
+    """experiments.sliding_demand on a quick run: its sweep of the held-out plants gives the
+    tuner's own validation RMS errors, and a plant's demand is the metric of the tuner's own
+    vmapped simulate() of that plant (another program: unchunked, unsharded)."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxhydro as jh
+    from experiments import sliding_demand
+    from experiments._runs import run_setup
+
+    run = _quick_run(tmp_path, tmp_path / "run")
+    out = tmp_path / "demand.md"
+    argv = ["--run", str(run), "--plants", "val", "--threshold", "0.5", "--out", str(out)]
+    assert sliding_demand.main(argv) == 0
+    record = json.loads(out.with_suffix(".json").read_text())
+    validation = json.loads((run / "validation.json").read_text())
+    rms = np.asarray(record["tuned"]["rms_position_error_m"])
+    np.testing.assert_allclose(
+        rms.max(), validation["after"]["rms_position_error_m"]["max"], rtol=1e-9
+    )
+    _, setup = run_setup(
+        sliding_demand.build_parser(), run, json.loads((run / "config.json").read_text())
+    )
+    gains = jh.gains_from_dict(record["tuned"]["gains"])
+    gains = jax.tree.map(lambda x: jnp.asarray(x, setup.dtype), gains)
+    metric = jh.SlidingGainDemand(jh.NominalModel.from_plant(setup.nominal))
+    single = tuning.simulate_batch(
+        setup.val.take(jnp.asarray([0])), gains, setup.model, setup.val_options, (metric,)
+    )
+    demand = record["tuned"]["sliding_gain_demand_N_s"]
+    np.testing.assert_allclose(
+        demand[0], float(single.extra_metrics["sliding_gain_demand_N_s"][0]), rtol=1e-9
+    )
+    assert record["design rules"]["sliding_gain_demand_N_s"] != demand
+    text = out.read_text()
+    assert "| tuned |" in text and "D/K > 0.5" in text
+
+
 def test_pool_path_rebuilds_the_runs_pool_and_its_loss(tmp_path):
     """experiments.pool_path on a run whose minibatch is its whole pool (4 of 4 plants, no
     paired halves): the pool loss it computes at each step's gains is the loss the run's next
     step recorded for its minibatch at those gains (the same plants in another order)."""
     from experiments import pool_path
 
-    table = dict(QUICK, samples_train=4, batch=4, accept_factor=0.0)
-    config = tmp_path / "pool.toml"
-    config.write_text("[tuning]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in table.items()))
-    run = tmp_path / "run"
-    argv = ["--axis", "bucket", "--config", str(config), "--out", str(run), "--no-progress"]
-    assert optimize.main(argv) in (0, 3)
+    run = _quick_run(tmp_path, tmp_path / "run", samples_train=4, batch=4, accept_factor=0.0)
     out = tmp_path / "path.md"
     assert pool_path.main(["--run", str(run), "--steps", "0,1,2", "--out", str(out)]) == 0
     rows = json.loads(out.with_suffix(".json").read_text())["rows"]

@@ -18,6 +18,7 @@ SCRIPT = textwrap.dedent(
 
     config = tuning.config_from_dict(
         {"steps": 3, "batch": 4, "samples_train": 8, "samples_val": 4,
+         "early_batch": 0, "early_steps": 0,
          "train_duration_s": 0.4, "train_metric_start_s": 0.1, "val_duration_s": 0.5,
          "val_metric_start_s": 0.1, "val_steps": [], "report_sliding_samples": 1,
          "check_worst_case_starts": 2, "check_worst_case_steps": 1}

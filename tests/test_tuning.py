@@ -18,6 +18,8 @@ from tuning import optimize
 # A tiny run: 4 Adam steps of 4 plants over 0.4 s, validated on 8 plants over 0.5 s.
 TINY = {
     "steps": 4,
+    "early_batch": 0,  # no early phase (the default's 30 steps exceed the run)
+    "early_steps": 0,
     "batch": 4,
     "samples_train": 8,
     "samples_val": 8,
@@ -211,7 +213,7 @@ def test_gradient_matches_finite_differences_through_the_whole_loss():
 def test_sliding_penalty_adds_relu_of_the_demand_ratio_to_each_sample_cost():
     # onset 0.1: every plant's demand D exceeds 0.1 K, so the term is active on all of them.
     setup = _smooth_setup(sliding_weight=2.0, sliding_onset=0.1)
-    plain = _smooth_setup()
+    plain = _smooth_setup(sliding_weight=0.0)
     obj, batch = setup.objective, setup.pool
     assert plain.objective.sliding is None and obj.sliding.weight == 2.0
     theta = setup.param.init(jnp.float64)
@@ -617,18 +619,53 @@ def test_benchmarked_learning_rate_config_is_the_default():
     assert peak == pytest.approx(0.08, rel=1e-6)
 
 
+def test_benchmarked_sliding_config_is_the_default():
+    """The benchmark table (benchmarks/results/tuning.md) was run with
+    tuning/configs/early_batch_8_sliding.toml before its values became the default; a default
+    run must be that run, with the early phase and the sliding-demand penalty on."""
+    from pathlib import Path
+
+    from tuning._config import TuningConfig, load_config
+
+    root = Path(__file__).resolve().parents[1] / "tuning" / "configs"
+    assert load_config(root / "early_batch_8_sliding.toml") == TuningConfig()
+    default = TuningConfig()
+    assert (default.early_batch, default.early_steps, default.sliding_weight) == (8, 30, 1.0)
+    sliding = tuning.make_setup(tuning.config_from_dict(TINY)).objective.sliding
+    assert sliding is not None and sliding.weight == 1.0 and sliding.onset == 1.0
+
+
+def test_cli_early_steps_turns_the_early_phase_off_or_names_the_field(capsys):
+    parser = optimize.build_parser()
+    config = optimize.config_from_args(
+        parser.parse_args(["--steps", "20", "--early-steps", "0"]), parser
+    )
+    assert (config.steps, config.early_steps, config.early_batch) == (20, 0, 0)
+    config = optimize.config_from_args(parser.parse_args(["--early-steps", "10"]), parser)
+    assert (config.early_steps, config.early_batch) == (10, 8)
+    # --steps at or below the default early phase: an error that says how to turn it off.
+    with pytest.raises(SystemExit) as err:
+        optimize.config_from_args(parser.parse_args(["--steps", "20"]), parser)
+    assert err.value.code == 2
+    message = capsys.readouterr().err
+    assert "tuning.early_steps" in message and "--early-steps 0" in message
+
+
 def test_learning_curve_steps_dense_early_then_sparse():
-    """The default curve: every 5 steps to 40, then every 20, as many points as every 10
-    steps; val_steps = () falls back to val_every; the last step is never a curve point."""
+    """The default curve: at 80, 160, ..., 640 trajectories, then every 320 (the points of
+    120 steps x 16 validated every 5 steps to 40, then every 20, which the early phase's
+    8-plant steps reach at steps 10, 20, 30); val_steps = () falls back to val_every; the
+    last step is never a curve point."""
     config = tuning.TuningConfig()
     points = [k for k in range(config.steps + 1) if config.validates_at(k)]
-    assert points == [5, 10, 15, 20, 25, 30, 35, 40, 60, 80, 100]
-    every = len([k for k in range(1, config.steps) if k % config.val_every == 0])
-    assert len(points) == every
+    assert points == [10, 20, 30, 35, 40, 45, 50, 55, 75, 95, 115]
+    trajectories = [sum(config.batch_at(j) for j in range(k)) for k in points]
+    assert trajectories == [80, 160, 240, 320, 400, 480, 560, 640, 960, 1280, 1600]
+    assert sum(config.batch_at(j) for j in range(config.steps)) == 1920
     plain = config.replace(val_steps=())
-    assert [k for k in range(121) if plain.validates_at(k)] == list(range(10, 120, 10))
-    short = config.replace(steps=20)
-    assert [k for k in range(21) if short.validates_at(k)] == [5, 10, 15]
+    assert [k for k in range(136) if plain.validates_at(k)] == list(range(10, 135, 10))
+    short = config.replace(steps=40, val_steps=(5, 10, 15))
+    assert [k for k in range(41) if short.validates_at(k)] == [5, 10, 15]
 
 
 def test_config_errors_name_the_field(tmp_path):
@@ -661,8 +698,9 @@ def test_config_errors_name_the_field(tmp_path):
         ({"barrier_step": 1.5}, "tuning.barrier_step: must be a number in \\[0, 1\\]"),
         ({"barrier_step": True}, "tuning.barrier_step: expected float, got True"),
         ({"average_decay": 1.0}, "tuning.average_decay: must be a number in \\[0, 1\\)"),
-        ({"early_batch": 8}, "tuning.early_steps: early_batch and early_steps are both 0"),
-        ({"early_batch": 8, "early_steps": 120}, "tuning.early_steps: .* less than steps"),
+        ({"early_batch": 8, "early_steps": 0}, "tuning.early_steps: early_batch and early_steps"),
+        ({"early_batch": 0}, "tuning.early_steps: early_batch and early_steps are both 0"),
+        ({"early_batch": 8, "early_steps": 135}, "tuning.early_steps: .* less than steps"),
         ({"early_batch": 4096, "early_steps": 2}, "tuning.early_batch: .* exceeds samples_train"),
         ({"early_batch": 3, "early_steps": 2}, "tuning.early_batch: the paired acceptance test"),
         ({"early_batch": -1, "early_steps": 2}, "tuning.early_batch: must be an integer >= 0"),
@@ -785,9 +823,7 @@ def test_cli_error_paths_exit_2_with_one_line(tmp_path):
 def test_tuning_over_sampled_digging_tasks_holds_out_tasks():
     from tuning import TuningConfig, make_setup
 
-    config = TuningConfig(
-        axis="bucket", task="digging", samples_train=8, samples_val=4, steps=1, batch=4
-    )
+    config = tuning.config_from_dict(dict(TINY, task="digging", steps=1, samples_val=4))
     setup = make_setup(config)
     for scen, n in ((setup.pool, 8), (setup.val, 4)):
         assert scen.task is not None

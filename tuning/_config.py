@@ -54,17 +54,19 @@ class TuningConfig:
     # bucket reached 0.344 mm after 640 trajectories instead of 0.575 mm (tuning/README.md);
     # with per-plant outlier clipping a 16-plant gradient has median cosine 0.85 to a
     # 512-plant one at the design gains (32 plants: 0.93).
-    steps: int = 120
+    # 135 steps: 30 of the early phase's 8 plants, then 105 of 16 -- the 1920 trajectories
+    # of 120 x 16.
+    steps: int = 135
     batch: int = 16  # training plants per step (minibatch)
     # Early phase (Adam): the first early_steps steps take minibatches of early_batch plants
     # (0: off). At a fixed trajectory budget, more and noisier steps get further while the
-    # loss still falls steeply. Off: measured with 8 plants for 30 steps
-    # (tuning/configs/early_batch_8.toml), CMA-ES's final loss was reached sooner in 2 of 4
-    # runs (at the same curve point in the other 2), but on bucket seed 4 the later steps
-    # went on to gains with a limit-cycle plant (tuning/README.md, "Screens after the
-    # learning rate").
-    early_batch: int = 0
-    early_steps: int = 0
+    # loss still falls steeply. 8 plants for 30 steps since its table
+    # (tuning/configs/early_batch_8_sliding.toml, benchmarks/results/tuning.md), with the
+    # sliding-demand penalty: without it (tuning/configs/early_batch_8.toml) the later steps
+    # of bucket seed 4 went on to gains with a limit-cycle plant (tuning/README.md, "Screens
+    # after the learning rate", "Sliding demand").
+    early_batch: int = 8
+    early_steps: int = 30
     samples_train: int = 2048  # training pool the minibatches are drawn from
     samples_val: int = 4096  # held-out validation plants (another seed)
     # Edge-weighted training pool: this share of the pool's plants (chosen at random) has its
@@ -108,7 +110,9 @@ class TuningConfig:
     # early, where the loss falls fastest, sparse later, as many as every val_every steps
     # would give; () = every val_every steps. CMA-ES validates every val_every x batch
     # trajectories.
-    val_steps: tuple[int, ...] = (5, 10, 15, 20, 25, 30, 35, 40, 60, 80, 100)
+    # (With the early phase: 80, 160, 240 trajectories at steps 10, 20, 30, then every 80 to
+    # 640 and every 320: the curve points of 120 x 16 validated every 5 steps to 40, then 20.)
+    val_steps: tuple[int, ...] = (10, 20, 30, 35, 40, 45, 50, 55, 75, 95, 115)
     val_curve_samples: int = 512
     checkpoint_every: int = 10
     # Pool monitor (run_adam): robust loss of the whole training pool every monitor_every
@@ -122,7 +126,7 @@ class TuningConfig:
     # (tuning/configs/learning_rate_0.08.toml, benchmarks/results/tuning.md): with the
     # stability barrier's modal margins it reaches CMA-ES's final loss sooner than 0.05 did.
     learning_rate: float = 0.08
-    warmup_steps: int = 5
+    warmup_steps: int = 10  # over the first 80 trajectories (10 early steps of 8)
     final_lr_fraction: float = 0.1  # cosine decay to this fraction of the peak
     clip_norm: float = 1.0  # global-norm gradient clipping before Adam
     # Iterate averaging (Polyak-Ruppert, exponential): the gains validated and returned are
@@ -190,8 +194,10 @@ class TuningConfig:
     barrier_light_modal_scale: float = 0.25
     # Sliding-demand penalty (0: off): each training sample's cost gains
     # sliding_weight * relu(D/K - sliding_onset)^2, D the eq. 19 gain its own trajectory asks
-    # for (jaxhydro.SlidingGainDemand); see SlidingBarrier in tuning/_objective.py.
-    sliding_weight: float = 0.0
+    # for (jaxhydro.SlidingGainDemand); see SlidingBarrier in tuning/_objective.py. On since
+    # its table (tuning/configs/early_batch_8_sliding.toml, benchmarks/results/tuning.md):
+    # with it the early phase keeps K where the loaded heavy plants need it.
+    sliding_weight: float = 1.0
     sliding_onset: float = 1.0
     # Adversarial training: every adversarial_every steps (0: never), a worst-case search
     # (jaxhydro.worst_case) from adversarial_starts random plants of the pool, for
@@ -350,7 +356,12 @@ class TuningConfig:
         if bool(self.early_batch) != bool(self.early_steps):
             bad("early_steps", "early_batch and early_steps are both 0 (off) or both >= 1")
         if self.early_steps >= self.steps:
-            bad("early_steps", f"({self.early_steps}) must be less than steps ({self.steps})")
+            bad(
+                "early_steps",
+                f"({self.early_steps}) must be less than steps ({self.steps}); shorten the "
+                "early phase or turn it off (early_steps = early_batch = 0; the CLI's "
+                "--early-steps 0)",
+            )
         if self.early_batch > self.samples_train:
             bad("early_batch", f"({self.early_batch}) exceeds samples_train ({self.samples_train})")
         for name in ("batch", "early_batch") if self.early_batch else ("batch",):

@@ -234,9 +234,9 @@ class SlidingBarrier(eqx.Module):
 
     Why (tuning/README.md, "Sliding demand"): on the bucket (seed 4) every run whose K fell
     to <= 1.24e6 N/s had a held-out plant (heavy, soft oil, fast valve, loaded) in a limit
-    cycle, and none of the 2048 training plants cycled with those gains; the 116 training
-    plants with ``q > 0.8`` under those gains (35 under the default run's, K 1.56e6) carry
-    the signal the position costs did not.
+    cycle, and none of the 2048 training plants cycled with those gains; but 58 of them had
+    ``q > 1`` (31 with the previous default's gains, K 1.42e6; the held-out plant 4.3):
+    the signal the position costs did not carry (``python -m experiments.sliding_demand``).
     """
 
     metric: jh.SlidingGainDemand = eqx.field(static=True)

@@ -1,7 +1,7 @@
 """Robust gain tuning of one excavator axis: ``python -m tuning.optimize --axis bucket``.
 
     python -m tuning.optimize --axis {boom,stick,bucket} [--steps N] [--batch B]
-        [--samples-val N] [--seed S] [--config F] [--out DIR] [--resume]
+        [--early-steps E] [--samples-val N] [--seed S] [--config F] [--out DIR] [--resume]
         [--method {adam,cmaes}] [--dtype {float32,float64}] [--samples-train N]
 
 Minimises the robust loss (mean + lambda CVaR90 of a per-sample tracking/chattering/
@@ -67,7 +67,18 @@ _CONFIG_DEFAULTS = {
     f.name: f.default
     for f in dataclasses.fields(TuningConfig)
     if f.name
-    in ("axis", "steps", "batch", "samples_val", "samples_train", "seed", "method", "dtype", "task")
+    in (
+        "axis",
+        "steps",
+        "batch",
+        "early_steps",
+        "samples_val",
+        "samples_train",
+        "seed",
+        "method",
+        "dtype",
+        "task",
+    )
 }
 
 
@@ -87,6 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--steps", type=int, help="optimiser steps (CMA-ES: same trajectory budget)")
     p.add_argument("--batch", type=int, help="training plants per step")
+    p.add_argument(
+        "--early-steps",
+        type=int,
+        help="steps of the early phase's smaller minibatches (0: no early phase)",
+    )
     p.add_argument("--samples-val", type=int, help="held-out validation plants")
     p.add_argument("--samples-train", type=int, help="training pool size")
     p.add_argument("--seed", type=int, help="seed of the training pool (validation: seed + offset)")
@@ -141,6 +157,10 @@ def config_from_args(args, parser) -> TuningConfig:
             value = getattr(args, attr)
             if value is not None:
                 changes[field] = value
+        if args.early_steps is not None:
+            changes["early_steps"] = args.early_steps
+            if args.early_steps == 0:
+                changes["early_batch"] = 0
         if args.axis_file is not None:
             if args.axis is not None:
                 raise ValueError("--axis and --axis-file are exclusive; give one")
