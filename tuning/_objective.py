@@ -6,6 +6,9 @@ controller's nominal model, simulation options, loss configuration) and evaluate
     theta -> gains = design exp(theta) -> vmap(simulate_one) over the batch -> robust loss
                                                                               (+ barrier)
 
+with each sample's cost raised by the sliding-demand penalty (:class:`SlidingBarrier`) where
+its own trajectory asks for a larger sliding gain than K (eq. 19 along the run).
+
 Every per-sample simulation of the tuner goes through :func:`simulate_one` (training
 minibatches, CMA-ES candidates, the pool monitor, the worst-case search): the one place to
 extend when scenarios carry more than a plant (a task: reference, load).
