@@ -619,6 +619,25 @@ def test_benchmarked_learning_rate_config_is_the_default():
     assert peak == pytest.approx(0.08, rel=1e-6)
 
 
+def test_every_shipped_config_loads_and_the_screens_pin_their_defaults():
+    """Each tuning/configs/*.toml is a valid config; the screens run before the early phase
+    and the sliding-demand penalty became the default name the values they ran with (a
+    screen's command must rerun the screen, not today's default)."""
+    from pathlib import Path
+
+    from tuning._config import load_config
+
+    root = Path(__file__).resolve().parents[1] / "tuning" / "configs"
+    paths = sorted(root.glob("*.toml"))
+    assert len(paths) >= 20
+    current = {"early_batch_8_sliding.toml", "learning_rate_0.08.toml", "light_corner.toml"}
+    current |= {"modal_barrier.toml"}
+    for path in paths:
+        config = load_config(path)
+        if path.name not in current:
+            assert config.sliding_weight == 0.0, path.name
+
+
 def test_benchmarked_sliding_config_is_the_default():
     """The benchmark table (benchmarks/results/tuning.md) was run with
     tuning/configs/early_batch_8_sliding.toml before its values became the default; a default
