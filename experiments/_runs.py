@@ -39,11 +39,9 @@ def read_adam_run(parser, folder: Path) -> tuple[dict, dict]:
     return config_dict, history
 
 
-def run_setup(parser, folder: Path, config_dict: dict):
-    """``(config, setup)`` of the run in ``folder`` from its ``config.json`` contents: JAX on
-    every host device in float64, the run's :class:`tuning._run.Setup` (the same seed: the
-    same training pool, held-out plants and tasks). A config the tuner refuses is
-    ``parser.error``."""
+def start_jax() -> None:
+    """JAX as the tuner's CLI runs it: one host device per core (the XLA CPU options of
+    :func:`jaxhydro.configure_cpu`, which must come before JAX starts) and float64."""
     import jaxhydro as jh
 
     with warnings.catch_warnings():
@@ -52,6 +50,14 @@ def run_setup(parser, folder: Path, config_dict: dict):
     import jax
 
     jax.config.update("jax_enable_x64", True)
+
+
+def run_setup(parser, folder: Path, config_dict: dict):
+    """``(config, setup)`` of the run in ``folder`` from its ``config.json`` contents: JAX on
+    every host device in float64, the run's :class:`tuning._run.Setup` (the same seed: the
+    same training pool, held-out plants and tasks). A config the tuner refuses is
+    ``parser.error``."""
+    start_jax()
     from tuning._config import config_from_dict
     from tuning._run import make_setup
 

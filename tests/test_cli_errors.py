@@ -68,6 +68,13 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
         (["experiments.modal_damping", "--dir", str(tmp)], "no <axis>-<seed>/<method>/"),
         (["experiments.sliding_demand", "--run", str(tmp / "none")], "not found"),
         (["experiments.sliding_demand", "--run", str(run), "--threshold", "0"], "--threshold"),
+        (["experiments.early_curve", "--set", "adam_b1"], "expected NAME=VALUE"),
+        (["experiments.early_curve", "--set", "adam_b1=x"], "not a TOML value"),
+        (["experiments.early_curve", "--set", "bogus=1"], "unknown field(s) bogus"),
+        (["experiments.early_curve", "--set", "adam_b1=1.5"], "tuning.adam_b1"),
+        (["experiments.early_curve", "--stop", "0"], "--stop"),
+        (["experiments.early_curve", "--stop", "135"], "below tuning.steps"),
+        (["experiments.early_curve", "--compare", str(tmp / "none")], "not found"),
     ]
 
 

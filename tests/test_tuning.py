@@ -631,23 +631,27 @@ def test_every_shipped_config_loads_and_the_screens_pin_their_defaults():
     paths = sorted(root.glob("*.toml"))
     assert len(paths) >= 20
     current = {"early_batch_8_sliding.toml", "learning_rate_0.08.toml", "light_corner.toml"}
-    current |= {"modal_barrier.toml"}
+    current |= {"modal_barrier.toml", "adam_b1_0.7.toml"}
     for path in paths:
         config = load_config(path)
         if path.name not in current:
             assert config.sliding_weight == 0.0, path.name
 
 
-def test_benchmarked_sliding_config_is_the_default():
+def test_benchmarked_momentum_config_is_the_default():
     """The benchmark table (benchmarks/results/tuning.md) was run with
-    tuning/configs/early_batch_8_sliding.toml before its values became the default; a default
-    run must be that run, with the early phase and the sliding-demand penalty on."""
+    tuning/configs/adam_b1_0.7.toml before its values became the default; a default run must
+    be that run: momentum 0.7, the early phase and the sliding-demand penalty on. The previous
+    table's file (early_batch_8_sliding.toml) is the default with momentum 0.9."""
     from pathlib import Path
 
     from tuning._config import TuningConfig, load_config
 
     root = Path(__file__).resolve().parents[1] / "tuning" / "configs"
-    assert load_config(root / "early_batch_8_sliding.toml") == TuningConfig()
+    assert load_config(root / "adam_b1_0.7.toml") == TuningConfig()
+    assert TuningConfig().adam_b1 == 0.7
+    previous = load_config(root / "early_batch_8_sliding.toml")
+    assert previous == TuningConfig().replace(adam_b1=0.9)
     default = TuningConfig()
     assert (default.early_batch, default.early_steps, default.sliding_weight) == (8, 30, 1.0)
     sliding = tuning.make_setup(tuning.config_from_dict(TINY)).objective.sliding

@@ -61,7 +61,7 @@ class TuningConfig:
     # Early phase (Adam): the first early_steps steps take minibatches of early_batch plants
     # (0: off). At a fixed trajectory budget, more and noisier steps get further while the
     # loss still falls steeply. 8 plants for 30 steps since its table
-    # (tuning/configs/early_batch_8_sliding.toml, benchmarks/results/tuning.md), with the
+    # (tuning/configs/early_batch_8_sliding.toml, benchmarks/results/tuning_5b265b2.md), with the
     # sliding-demand penalty: without it (tuning/configs/early_batch_8.toml) the later steps
     # of bucket seed 4 went on to gains with a limit-cycle plant (tuning/README.md, "Screens
     # after the learning rate", "Sliding demand").
@@ -123,8 +123,8 @@ class TuningConfig:
     reject_factor: float = 2.0
     # Optimiser (Adam on the log-gains).
     # Peak, in log-gain units per step (8 % relative change). 0.08 since its table
-    # (tuning/configs/learning_rate_0.08.toml, benchmarks/results/tuning.md): with the
-    # stability barrier's modal margins it reaches CMA-ES's final loss sooner than 0.05 did.
+    # (tuning/configs/learning_rate_0.08.toml, benchmarks/results/tuning_272de76.md): with
+    # the stability barrier's modal margins it reaches CMA-ES's final loss sooner than 0.05 did.
     learning_rate: float = 0.08
     warmup_steps: int = 10  # over the first 80 trajectories (10 early steps of 8)
     final_lr_fraction: float = 0.1  # cosine decay to this fraction of the peak
@@ -135,7 +135,13 @@ class TuningConfig:
     # the average lags the iterates while they still descend and reached CMA-ES's final loss
     # later (tuning/README.md, "Screens after the learning rate").
     average_decay: float = 0.0
-    adam_b1: float = 0.9  # Adam's first-moment (momentum) decay, in [0, 1)
+    # Adam's first-moment (momentum) decay, in [0, 1). 0.7 since its table
+    # (tuning/configs/adam_b1_0.7.toml, benchmarks/results/tuning.md): with 0.9 the first
+    # steps' momentum carried bucket seed 3 into gains where its valve commands saturated up
+    # to 29 % of the time, and its curve lost about 20 steps; the boom and the stick end a
+    # little less accurate with 0.7 (tuning/README.md, "Adam momentum 0.7"). 0.8, measured on
+    # the previous default, moved as many runs down as up.
+    adam_b1: float = 0.7
     # Adam's second-moment decay, in [0, 1). 0.9 measured on every axis and seed: lower
     # held-out CVaR90 and max, the 5x reach of CMA-ES's loss in 9 of 15 runs instead of 10
     # (benchmarks/results/tuning_adam_b2_0.9.md): not the default yet.
@@ -190,12 +196,12 @@ class TuningConfig:
     # 0.3 x this (0: off); see StabilityBarrier. Without it, light, soft-oil held-out plants
     # latched into the end stops in the boom's early steps (L2 raised) and 10 of 15 benchmark
     # runs reached CMA-ES's final loss with 5x fewer trajectories; with it no curve plant fails
-    # and 12 of 15 do (benchmarks/results/tuning.md; tuning/README.md, "Light corner").
+    # and 12 of 15 do (benchmarks/results/tuning_9996cd7.md; tuning/README.md, "Light corner").
     barrier_light_modal_scale: float = 0.25
     # Sliding-demand penalty (0: off): each training sample's cost gains
     # sliding_weight * relu(D/K - sliding_onset)^2, D the eq. 19 gain its own trajectory asks
     # for (jaxhydro.SlidingGainDemand); see SlidingBarrier in tuning/_objective.py. On since
-    # its table (tuning/configs/early_batch_8_sliding.toml, benchmarks/results/tuning.md):
+    # its table (tuning/configs/early_batch_8_sliding.toml, benchmarks/results/tuning_5b265b2.md):
     # with it the early phase keeps K where the loaded heavy plants need it.
     sliding_weight: float = 1.0
     sliding_onset: float = 1.0

@@ -117,12 +117,9 @@ def save_checkpoint(out_dir: str | Path, payload: dict[str, Any], arrays) -> Non
     atomic_write_bytes(Path(out_dir) / CHECKPOINT_NAME, blob)
 
 
-def load_checkpoint(out_dir: str | Path, like):
-    """``(payload, arrays)`` from a checkpoint; ``arrays`` takes the structure of ``like``.
-
-    Raises :class:`ResumeError` when there is no checkpoint, it is truncated or corrupted, not
-    a jaxhydro checkpoint, of another format version, or does not fit ``like``.
-    """
+def _read_checkpoint(out_dir: str | Path):
+    """``(path, header, array bytes, corrupt)`` of a checkpoint whose header and checksum are
+    sound (:class:`ResumeError` otherwise); ``corrupt(why)`` builds the error for later checks."""
     path = Path(out_dir) / CHECKPOINT_NAME
     if not path.exists():
         legacy = Path(out_dir) / LEGACY_CHECKPOINT_NAME
@@ -163,6 +160,22 @@ def load_checkpoint(out_dir: str | Path, like):
         raise corrupt(f"truncated ({len(data)} of {header.get('arrays_bytes')} array bytes)")
     if hashlib.sha256(data).hexdigest() != header.get("arrays_sha256"):
         raise corrupt("corrupted (the array section's SHA-256 does not match)")
+    return path, header, data, corrupt
+
+
+def read_checkpoint_payload(out_dir: str | Path) -> dict[str, Any]:
+    """The JSON payload of a checkpoint (config, step, history, counters) without its arrays;
+    the same checks as :func:`load_checkpoint` but the fit to an optimiser state."""
+    return _read_checkpoint(out_dir)[1]["payload"]
+
+
+def load_checkpoint(out_dir: str | Path, like):
+    """``(payload, arrays)`` from a checkpoint; ``arrays`` takes the structure of ``like``.
+
+    Raises :class:`ResumeError` when there is no checkpoint, it is truncated or corrupted, not
+    a jaxhydro checkpoint, of another format version, or does not fit ``like``.
+    """
+    path, header, data, corrupt = _read_checkpoint(out_dir)
     like_leaves = jax.tree.leaves(like)
     saved = header.get("leaves", [])
     mismatch = len(saved) != len(like_leaves) or any(
