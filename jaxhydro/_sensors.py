@@ -22,7 +22,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend.random import threefry_2x32
 from jaxtyping import ArrayLike, PRNGKeyArray
 
 
@@ -57,15 +56,48 @@ def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
     float32 whatever ``dtype`` (then cast), so float32 and float64 runs of the same scenario
     see the same noise. One block per step costs half of ``normal(fold_in(key, step))``
     (which hashes twice). Keys of another PRNG implementation fall back to the latter.
+
+    The block is computed by :func:`threefry_2x32_unrolled`, bit for bit
+    ``jax.extend.random.threefry_2x32(key, (step, 0))`` (tested), whose CPU lowering is a
+    loop of its five rounds: a loop inside the sweep's step loop, which XLA does not fuse with
+    the step's arithmetic, and which cost about a third of a float32 sweep's time
+    (``benchmarks/bench_throughput.py``).
     """
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         if "threefry" not in str(jax.random.key_impl(key)):
             z = jax.random.normal(jax.random.fold_in(key, step), (2,), jnp.float32)
             return z[0].astype(dtype), z[1].astype(dtype)
         key = jax.random.key_data(key)
-    count = jnp.stack([jnp.asarray(step).astype(jnp.uint32), jnp.zeros((), jnp.uint32)])
-    z = normal_from_bits(threefry_2x32(key, count))
-    return z[0].astype(dtype), z[1].astype(dtype)
+    key = jnp.asarray(key, jnp.uint32)
+    count = jnp.asarray(step).astype(jnp.uint32)
+    w0, w1 = threefry_2x32_unrolled(key[..., 0], key[..., 1], count, jnp.zeros_like(count))
+    z0, z1 = normal_from_bits(w0), normal_from_bits(w1)
+    return z0.astype(dtype), z1.astype(dtype)
+
+
+# Threefry-2x32's rotation constants, rounds 1-4 and 5-8 (Salmon et al., "Parallel random
+# numbers: as easy as 1, 2, 3", SC 2011; the same as JAX's).
+_THREEFRY_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def threefry_2x32_unrolled(
+    key0: ArrayLike, key1: ArrayLike, count0: ArrayLike, count1: ArrayLike
+) -> tuple:
+    """Threefry-2x32 (20 rounds) of the key ``(key0, key1)`` and the counter ``(count0,
+    count1)``, all uint32 of one shape: the two output words, equal bit for bit to
+    ``jax.extend.random.threefry_2x32(jnp.stack([key0, key1]), jnp.stack([count0, count1]))``
+    (tested on random keys and counters), written out round by round so that XLA fuses it
+    with the arithmetic around it (:func:`pressure_noise`)."""
+    ks = (key0, key1, key0 ^ key1 ^ jnp.uint32(0x1BD11BDA))
+    x0, x1 = count0 + ks[0], count1 + ks[1]
+    for i in range(5):
+        for r in _THREEFRY_ROTATIONS[i % 2]:
+            x0 = x0 + x1
+            x1 = (x1 << jnp.uint32(r)) | (x1 >> jnp.uint32(32 - r))
+            x1 = x1 ^ x0
+        x0 = x0 + ks[(i + 1) % 3]
+        x1 = x1 + ks[(i + 2) % 3] + jnp.uint32(i + 1)
+    return x0, x1
 
 
 def normal_from_bits(bits: ArrayLike) -> ArrayLike:

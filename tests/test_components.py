@@ -318,6 +318,33 @@ def test_noise_statistics():
     np.testing.assert_array_equal(np.asarray(z32, np.float64), z[:50])
 
 
+def test_unrolled_threefry_is_jax_threefry_bit_for_bit():
+    """The noise's hash, written out round by round for speed, against JAX's own
+    jax.extend.random.threefry_2x32 (the reference), on random keys and counters, under jit
+    and vmap; and pressure_noise is that block's words through normal_from_bits, so the
+    noise stream is JAX's Threefry of (step, 0)."""
+    from jax.extend.random import threefry_2x32
+
+    from jaxhydro._sensors import normal_from_bits, threefry_2x32_unrolled
+
+    rng = np.random.default_rng(5)
+    words = jnp.asarray(rng.integers(0, 2**32, size=(4, 3000), dtype=np.uint32))
+    words = words.at[:, :4].set(jnp.asarray([[0, 0, 2**32 - 1, 2**32 - 1]] * 4, jnp.uint32).T)
+    ours = jax.jit(jax.vmap(threefry_2x32_unrolled))(*words)
+    ref = jax.vmap(lambda k0, k1, c0, c1: threefry_2x32(jnp.stack([k0, k1]), jnp.stack([c0, c1])))(
+        *words
+    )
+    np.testing.assert_array_equal(np.asarray(ours[0]), np.asarray(ref[:, 0]))
+    np.testing.assert_array_equal(np.asarray(ours[1]), np.asarray(ref[:, 1]))
+    key = jax.random.key(21)
+    steps = jnp.arange(0, 2**32 - 1, 2**22, dtype=jnp.uint32)
+    z = jax.jit(jax.vmap(lambda k: jnp.stack(jh.blocks.pressure_noise(key, k, jnp.float32))))(steps)
+    bits = jax.vmap(
+        lambda k: threefry_2x32(jax.random.key_data(key), jnp.stack([k, jnp.uint32(0)]))
+    )(steps)
+    np.testing.assert_array_equal(np.asarray(z), np.asarray(normal_from_bits(bits)))
+
+
 def test_noise_transform_is_finite_and_the_same_under_jit_for_every_word():
     from jaxhydro._sensors import normal_from_bits
 
