@@ -60,8 +60,8 @@ def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
     The block is computed by :func:`threefry_2x32_unrolled`, bit for bit
     ``jax.extend.random.threefry_2x32(key, (step, 0))`` (tested), whose CPU lowering is a
     loop of its five rounds: a loop inside the sweep's step loop, which XLA does not fuse with
-    the step's arithmetic, and which cost about a third of a float32 sweep's time
-    (``benchmarks/bench_throughput.py``).
+    the step's arithmetic; with it float32 sweeps ran 1.21x slower
+    (``benchmarks/results/throughput_threefry.md``).
     """
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         if "threefry" not in str(jax.random.key_impl(key)):
