@@ -7,8 +7,10 @@ step touches every sample's state in the chunk, so the chunk size trades vector 
 on the machine at hand: for each dtype and chunk size it runs the same N samples (the
 bucket at the default box), each configuration in a fresh process, and reports the
 throughput and the working set per chunk, and what :func:`jaxhydro.blocks.auto_chunk_size`
-picks on this host (a power of two whose state fills at most 1/8 of a core's L2 cache, the
-rule read off ``benchmarks/results/chunks_amd.md``).
+picks on this host (a power of two whose state fills at most ``L2_FRACTION`` of a core's L2
+cache, the rule read off ``benchmarks/results/chunks_amd_mof.md``). ``--substeps`` sets the
+RK4 substeps per period (default: jaxhydro's, 6; ``benchmarks/results/chunks_amd_x2.md`` is
+``--substeps 2``).
 """
 
 from __future__ import annotations
@@ -31,11 +33,13 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import jaxhydro as jh
 n, steps, dtype = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
-chunk, reps = int(sys.argv[4]), int(sys.argv[5])
+chunk, reps, substeps = int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])
 plant = jh.load_axis("bucket")
 gains = jh.design_gains(plant)
 scen = jh.sample_scenarios(jax.random.key(0), plant, n).astype(jnp.dtype(dtype))
-opts = jh.SimulationOptions(duration=steps * 0.002, metric_start=min(1.0, steps * 0.001))
+opts = jh.SimulationOptions(
+    duration=steps * 0.002, metric_start=min(1.0, steps * 0.001), substeps=substeps
+)
 jh.run_sweep(scen, gains, options=opts, chunk_size=chunk)
 walls = []
 for _ in range(reps):
@@ -47,7 +51,13 @@ print(json.dumps(dict(msteps_per_s=n * steps / w / 1e6)))
 """
 
 
-def _auto_line(n: int, dtypes: list[str], rates: dict) -> str:
+def _default_substeps() -> int:
+    import jaxhydro as jh
+
+    return jh.SimulationOptions().substeps
+
+
+def _auto_line(n: int, dtypes: list[str], rates: dict, substeps: int) -> str:
     """What :func:`jaxhydro.blocks.auto_chunk_size` picks on this host, against the rows."""
     import jaxhydro as jh
     from jaxhydro._sweep import l2_cache_bytes
@@ -55,7 +65,8 @@ def _auto_line(n: int, dtypes: list[str], rates: dict) -> str:
     parts = []
     for dtype in dtypes:
         itemsize = 4 if dtype == "float32" else 8
-        pick = jh.blocks.auto_chunk_size(n, jh.SimulationOptions(), itemsize=itemsize)
+        opts = jh.SimulationOptions(substeps=substeps)
+        pick = jh.blocks.auto_chunk_size(n, opts, itemsize=itemsize)
         text = f"{dtype} {pick}"
         if (dtype, pick) in rates:
             best = max(r for (d, _), r in rates.items() if d == dtype)
@@ -82,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunks", default="256,512,1024,2048,4096,8192")
     p.add_argument("--dtypes", default="float32,float64")
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument(
+        "--substeps", type=int, default=None, help="RK4 substeps per period (default: jaxhydro's)"
+    )
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     return p
@@ -97,13 +111,16 @@ def main(argv=None) -> int:
     except ValueError:
         parser.error(f"--chunks: expected comma-separated integers, got {args.chunks!r}")
     dtypes = args.dtypes.split(",")
+    substeps = args.substeps if args.substeps is not None else _default_substeps()
+    if substeps < 1:
+        parser.error(f"--substeps: expected an integer >= 1, got {substeps}")
     if not set(dtypes) <= {"float32", "float64"}:
         parser.error(f"--dtypes: choose from float32, float64, got {args.dtypes!r}")
     rows, best, errors, rates = [], {}, [], {}
     for dtype in dtypes:
         for chunk in chunks:
             cmd = [sys.executable, "-c", _WORKER, str(args.n), str(args.steps), dtype]
-            cmd += [str(chunk), str(args.repeats)]
+            cmd += [str(chunk), str(args.repeats), str(substeps)]
             proc = subprocess.run(
                 cmd, cwd=REPO, env=_env(), capture_output=True, text=True, check=False
             )
@@ -120,14 +137,15 @@ def main(argv=None) -> int:
     header = ["dtype", "chunk size", "state working set [KiB] (~40 values/sample)"]
     header += ["M sample-steps/s"]
     body = [
-        f"N = {args.n} bucket samples, default box, {args.steps} control steps, one device, "
+        f"N = {args.n} bucket samples, default box, {args.steps} control steps of RK4 x "
+        f"{substeps}, one device, "
         f"{OPTIONS_TEXT}, median of {args.repeats} calls after compile.",
         "",
         markdown_table(header, rows),
         "",
         "Best: " + ", ".join(f"{d} chunk {c} ({r:.3g})" for d, (c, r) in best.items()) + ".",
         "",
-        _auto_line(args.n, dtypes, rates),
+        _auto_line(args.n, dtypes, rates, substeps),
     ]
     command = f"python -m benchmarks.bench_chunks {' '.join(argv or sys.argv[1:])}"
     title = "Sweep throughput against the chunk size"

@@ -77,6 +77,11 @@ STATE_VALUES_PER_SAMPLE = 40
 # best again, 40 KiB 0.87x in float32, 80 KiB 0.71x in float64. 1/16 puts both dtypes at the
 # 20 KiB chunk. Below 64 samples the per-step overhead shows (chunk 32: 0.82-0.84x the best).
 L2_FRACTION = 1 / 16
+# Measured at the default RK4 x 6. At RK4 x 2 (``benchmarks/results/chunks_amd_x2.md``, two
+# rounds, noisy) float32 chunks of 512-1024 ran up to 1.2x chunk 128 and float64 was flat;
+# a rule with a 3x larger budget at x 2 (float32 512, float64 256), timed against this one
+# interleaved (``benchmarks/results/throughput_chunk_x2.md``), gave 1.03x in float32 and
+# 0.98x in float64: within the host's noise, so the rule does not depend on the substeps.
 # Per-core L2 assumed where the operating system does not report it: the smallest of current
 # x86 server and laptop cores.
 FALLBACK_L2_BYTES = 512 * 1024

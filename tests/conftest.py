@@ -1,13 +1,58 @@
-"""Test configuration: float64 everywhere, and no silent dtype or rank promotion."""
+"""Test configuration: float64 everywhere, and no silent dtype or rank promotion.
+
+One persistent XLA compilation cache per test session
+----------------------------------------------------
+Compiling dominates the suite's time (a training step's gradient through the closed loop
+takes 15-50 s of XLA compilation on a 2-core CPU, ``JAX_LOG_COMPILES=1``), and the same
+programs compile in several processes: the two xdist workers, the CLI and notebook
+subprocesses the tests start. The session's first process (the xdist controller, or the only
+process with ``-n 0``) makes an empty directory; every process of the session, and every
+subprocess (through ``JAX_COMPILATION_CACHE_DIR``, which they inherit), stores and loads its
+compiled programs there; the controller deletes it at the end. So every program is still
+compiled by this session (nothing comes from an earlier run or from the user's own cache,
+``~/.cache/jaxhydro``), and results are bit-identical with and without the cache (JAX keys
+entries by program, versions, flags and devices; ``tests/test_cache.py``).
+``JAXHYDRO_TEST_COMPILATION_CACHE=0`` turns it off (each process compiles everything itself).
+tests/test_cache.py and the tuning benchmark's runs use their own cache directories.
+"""
 
 import os
+import shutil
+import tempfile
 
 import jax
 
-# The CLIs turn on the persistent compilation cache (jaxhydro._cache); tests, and the CLI
-# subprocesses they start (which inherit this), compile what they test.
-# tests/test_cache.py turns it on explicitly where it tests it.
-os.environ["JAXHYDRO_COMPILATION_CACHE"] = "0"
+_SESSION_DIR_ENV = "JAXHYDRO_TEST_SESSION_CACHE_DIR"  # set by the session's first process
+_SWITCH_ENV = "JAXHYDRO_TEST_COMPILATION_CACHE"  # "0": no cache in the tests
+_MIN_COMPILE_TIME_S = "0.5"  # programs compiled faster than this are not stored
+
+
+def _session_cache_on() -> bool:
+    return os.environ.get(_SWITCH_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
+
+
+def pytest_configure(config):
+    if not _session_cache_on():
+        # The CLIs' own cache off too: tests and their subprocesses compile what they test.
+        os.environ["JAXHYDRO_COMPILATION_CACHE"] = "0"
+        return
+    path = os.environ.get(_SESSION_DIR_ENV)
+    if path is None:  # the session's first process: xdist workers inherit the variable
+        path = tempfile.mkdtemp(prefix="jaxhydro-test-xla-")
+        os.environ[_SESSION_DIR_ENV] = path
+        config.jaxhydro_session_cache_owner = path
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path  # subprocesses (CLIs, notebooks, scripts)
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = _MIN_COMPILE_TIME_S
+    os.environ.pop("JAXHYDRO_COMPILATION_CACHE", None)
+    jax.config.update("jax_compilation_cache_dir", path)  # this process
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(_MIN_COMPILE_TIME_S))
+
+
+def pytest_unconfigure(config):
+    path = getattr(config, "jaxhydro_session_cache_owner", None)
+    if path is not None:
+        shutil.rmtree(path, ignore_errors=True)
+
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")

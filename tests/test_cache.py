@@ -69,6 +69,19 @@ def test_user_jax_cache_dir_is_kept(tmp_path):
     assert not (tmp_path / "xla").exists()
 
 
+@pytest.fixture
+def no_session_cache():
+    """This process's JAX cache setting cleared (conftest points it at the session's cache):
+    ``configure_compilation_cache`` keeps a directory already set, as it must for a user's."""
+    import jax
+
+    saved = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    yield
+    jax.config.update("jax_compilation_cache_dir", saved)
+
+
+@pytest.mark.usefixtures("no_session_cache")
 def test_enable_false_and_environment_switch(monkeypatch, tmp_path):
     # Neither touches the JAX configuration, so they can run in this process.
     assert jh.configure_compilation_cache(tmp_path / "a", enable=False)["enabled"] is False
@@ -77,6 +90,7 @@ def test_enable_false_and_environment_switch(monkeypatch, tmp_path):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+@pytest.mark.usefixtures("no_session_cache")
 def test_uncreatable_directory_warns_and_disables(monkeypatch, tmp_path):
     monkeypatch.delenv("JAXHYDRO_COMPILATION_CACHE", raising=False)
     blocker = tmp_path / "file"

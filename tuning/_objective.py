@@ -362,12 +362,16 @@ class Objective(eqx.Module):
             limit = jnp.full_like(q_point, onset)
         else:
             limit = jnp.maximum(onset, q(ravel_pytree(reference)[0]))
-        v, q_v = vector, q_point
-        for i in range(iterations):
+
+        def linearised_step(_, carry):
+            v, q_v = carry
             jac = jax.jacrev(q)(v)
             v = vector - jac.T @ _least_distance_multipliers(jac, q_v - limit + jac @ (vector - v))
-            if i + 1 < iterations:
-                q_v = q(v)
+            return v, q(v)
+
+        # A loop, not Python-unrolled: one copy of the Jacobian and the KKT solves in the
+        # program (the unrolled form took ~30 s more to compile, JAX_LOG_COMPILES=1).
+        v, _ = jax.lax.fori_loop(0, iterations, linearised_step, (vector, q_point))
         moved = jnp.any(q_point > limit)
         return self.param.project(unflatten(jnp.where(moved, v, vector)))
 
@@ -466,19 +470,20 @@ def _least_distance_multipliers(jac, excess):
     gram = jac @ jac.T
     ridge = 1e-12 * (jnp.trace(gram) + 1.0)
     tol = 1e-9 * (1.0 + jnp.max(jnp.abs(excess)))
-    best_lam, best_norm = jnp.zeros_like(excess), jnp.asarray(jnp.inf, excess.dtype)
-    for subset in itertools.product((False, True), repeat=n):
-        mask = jnp.asarray(subset)
+
+    def candidate(mask):
         g = jnp.where(mask[:, None] & mask[None, :], gram, 0.0)
         g = g + jnp.diag(jnp.where(mask, ridge, 1.0))
         lam = jnp.where(mask, jnp.linalg.solve(g, jnp.where(mask, excess, 0.0)), 0.0)
         slack = excess - gram @ lam  # the linearised ratios' excess after the move
         valid = jnp.all(lam >= -tol) & jnp.all(jnp.where(mask, True, slack <= tol))
-        norm = jnp.where(valid, lam @ gram @ lam, jnp.inf)
-        better = norm < best_norm
-        best_lam = jnp.where(better, lam, best_lam)
-        best_norm = jnp.where(better, norm, best_norm)
-    return best_lam
+        return lam, jnp.where(valid, lam @ gram @ lam, jnp.inf)
+
+    # Every subset at once (a batch of 2^n small solves), the empty subset first: the first
+    # valid subset of least norm (argmin's first minimum), lam = 0 if none is valid.
+    masks = jnp.asarray(list(itertools.product((False, True), repeat=n)))
+    lams, norms = jax.vmap(candidate)(masks)
+    return lams[jnp.argmin(norms)]
 
 
 def _shard_over_batch(fn, n_batched: int):
