@@ -3,6 +3,8 @@ on a CPU and write their tables. Measurements themselves are not tests."""
 
 import re
 
+import pytest
+
 from benchmarks import bench_gpu, bench_throughput
 
 
@@ -68,6 +70,15 @@ def test_bench_chunks_quick(tmp_path):
     rows = _rows(out.read_text())
     assert [r[1] for r in rows] == ["4", "16"] and all(float(r[3]) > 0 for r in rows)
     assert "Best: float64 chunk" in out.read_text()
+    assert "control steps of RK4 x 6" in out.read_text()  # jaxhydro's default substeps
+
+
+def test_bench_chunks_rejects_bad_substeps(capsys):
+    from benchmarks import bench_chunks
+
+    with pytest.raises(SystemExit) as err:
+        bench_chunks.main(["--substeps", "0"])
+    assert err.value.code == 2 and "--substeps" in capsys.readouterr().err
 
 
 def test_bench_orifice_root_quick_reports_every_formulation(tmp_path):

@@ -150,3 +150,20 @@ def test_training_programs_are_the_same_for_every_seed():
         texts.append((update.jitted.lower(*args).as_text(), pop.jitted.lower(*pop_args).as_text()))
     assert texts[0][0] == texts[1][0]
     assert texts[0][1] == texts[1][1]
+
+
+def test_the_test_session_shares_one_fresh_cache():
+    """conftest: this process and its subprocesses use the session's own directory."""
+    import tempfile
+    from pathlib import Path
+
+    import jax
+
+    if os.environ.get("JAXHYDRO_TEST_COMPILATION_CACHE", "1") in ("0", "off", "false", "no"):
+        pytest.skip("the session cache is turned off")
+    session = os.environ["JAXHYDRO_TEST_SESSION_CACHE_DIR"]
+    assert jax.config.jax_compilation_cache_dir == session
+    assert os.environ["JAX_COMPILATION_CACHE_DIR"] == session  # what subprocesses inherit
+    assert Path(session).parent == Path(tempfile.gettempdir())
+    assert Path(session).name.startswith("jaxhydro-test-xla-")
+    assert Path(session).is_dir()
