@@ -25,6 +25,13 @@ RESULT_MARK = "@@BENCH-RESULT@@ "
 OUT_DIR = Path("runs") / "bench"
 
 
+def default_substeps() -> int:
+    """jaxhydro's default RK4 substeps per control period (``SimulationOptions().substeps``)."""
+    import jaxhydro as jh
+
+    return jh.SimulationOptions().substeps
+
+
 def default_out(name: str) -> Path:
     """``runs/bench/<name>.md`` (relative to the working directory)."""
     return OUT_DIR / f"{name}.md"

@@ -21,7 +21,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ._common import REPO, markdown_table, write_report
+from ._common import REPO, default_substeps, markdown_table, write_report
 from .bench_throughput import OPTIONS_TEXT, _env
 
 DEFAULT_OUT = Path("runs/bench/chunks.md")
@@ -49,12 +49,6 @@ for _ in range(reps):
 w = statistics.median(walls)
 print(json.dumps(dict(msteps_per_s=n * steps / w / 1e6)))
 """
-
-
-def _default_substeps() -> int:
-    import jaxhydro as jh
-
-    return jh.SimulationOptions().substeps
 
 
 def _auto_line(n: int, dtypes: list[str], rates: dict, substeps: int) -> str:
@@ -111,7 +105,7 @@ def main(argv=None) -> int:
     except ValueError:
         parser.error(f"--chunks: expected comma-separated integers, got {args.chunks!r}")
     dtypes = args.dtypes.split(",")
-    substeps = args.substeps if args.substeps is not None else _default_substeps()
+    substeps = args.substeps if args.substeps is not None else default_substeps()
     if substeps < 1:
         parser.error(f"--substeps: expected an integer >= 1, got {substeps}")
     if not set(dtypes) <= {"float32", "float64"}:

@@ -47,6 +47,7 @@ from ._common import (
     REPO,
     check_out_file,
     default_out,
+    default_substeps,
     emit,
     fmt,
     int_list,
@@ -544,7 +545,7 @@ def _report(args, argv, info, results, load_before, load_after) -> str:
         "",
         f"Workload: {args.axis} axis, default uncertainty (`sample_scenarios`, seed "
         f"{args.seed}), design-rule gains, {args.duration:g} s horizon = {steps} control "
-        f"steps of {CONTROL_PERIOD * 1e3:g} ms, RK4 x {_default_substeps()} substeps (the "
+        f"steps of {CONTROL_PERIOD * 1e3:g} ms, RK4 x {default_substeps()} substeps (the "
         "default); wall = median of "
         f"{args.repeats} runs after a first (compiling) run; compile = JAX's tracing + "
         "lowering + XLA compile time in that first run (jax.monitoring events).",
@@ -713,12 +714,6 @@ def main(argv=None) -> int:
     write_atomic(args.out, text)
     print(text)
     return 1 if any("error" in r for r in results) else 0
-
-
-def _default_substeps() -> int:
-    import jaxhydro as jh
-
-    return jh.SimulationOptions().substeps
 
 
 def yardstick_section(args, results) -> str:

@@ -25,6 +25,12 @@ DEFAULT_MIN_COMPILE_TIME_S = 1.0  # only programs that took this long to compile
 DEFAULT_MAX_BYTES = 512 * 2**20  # JAX evicts the least recently used entries beyond this
 
 
+def switched_off(name: str) -> bool:
+    """Whether the environment variable ``name`` turns something off: ``0``, ``off``,
+    ``false`` or ``no`` (any case); unset or anything else: on."""
+    return os.environ.get(name, "").strip().lower() in ("0", "off", "false", "no")
+
+
 def default_cache_dir() -> Path:
     """``$JAXHYDRO_CACHE_DIR``, else ``$XDG_CACHE_HOME/jaxhydro/xla`` (``~/.cache/...``)."""
     if os.environ.get(DIR_ENV):
@@ -66,7 +72,7 @@ def configure_compilation_cache(
         return {"enabled": True, "dir": str(user), "source": "user (JAX setting kept)"}
     if not enable:
         return {"enabled": False, "dir": None, "source": "disabled (argument)"}
-    if os.environ.get(DISABLE_ENV, "").strip().lower() in ("0", "off", "false", "no"):
+    if switched_off(DISABLE_ENV):
         return {"enabled": False, "dir": None, "source": f"disabled ({DISABLE_ENV})"}
     where = Path(path).expanduser() if path is not None else default_cache_dir()
     try:

@@ -22,17 +22,15 @@ import tempfile
 
 import jax
 
+from jaxhydro._cache import switched_off
+
 _SESSION_DIR_ENV = "JAXHYDRO_TEST_SESSION_CACHE_DIR"  # set by the session's first process
 _SWITCH_ENV = "JAXHYDRO_TEST_COMPILATION_CACHE"  # "0": no cache in the tests
 _MIN_COMPILE_TIME_S = "0.5"  # programs compiled faster than this are not stored
 
 
-def _session_cache_on() -> bool:
-    return os.environ.get(_SWITCH_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
-
-
 def pytest_configure(config):
-    if not _session_cache_on():
+    if switched_off(_SWITCH_ENV):
         # The CLIs' own cache off too: tests and their subprocesses compile what they test.
         os.environ["JAXHYDRO_COMPILATION_CACHE"] = "0"
         return

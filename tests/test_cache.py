@@ -159,7 +159,7 @@ def test_the_test_session_shares_one_fresh_cache():
 
     import jax
 
-    if os.environ.get("JAXHYDRO_TEST_COMPILATION_CACHE", "1") in ("0", "off", "false", "no"):
+    if _cache.switched_off("JAXHYDRO_TEST_COMPILATION_CACHE"):
         pytest.skip("the session cache is turned off")
     session = os.environ["JAXHYDRO_TEST_SESSION_CACHE_DIR"]
     assert jax.config.jax_compilation_cache_dir == session

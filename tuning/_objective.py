@@ -363,15 +363,16 @@ class Objective(eqx.Module):
         else:
             limit = jnp.maximum(onset, q(ravel_pytree(reference)[0]))
 
-        def linearised_step(_, carry):
-            v, q_v = carry
-            jac = jax.jacrev(q)(v)
-            v = vector - jac.T @ _least_distance_multipliers(jac, q_v - limit + jac @ (vector - v))
-            return v, q(v)
+        def linearised_step(_, v):
+            # q(v) and its Jacobian from one forward pass (what jax.jacrev computes).
+            q_v, pullback = jax.vjp(q, v)
+            (jac,) = jax.vmap(pullback)(jnp.eye(q_v.shape[0], dtype=q_v.dtype))
+            excess = q_v - limit + jac @ (vector - v)  # the linearised ratios at `vector`
+            return vector - jac.T @ _least_distance_multipliers(jac, excess)
 
         # A loop, not Python-unrolled: one copy of the Jacobian and the KKT solves in the
         # program (the unrolled form took ~30 s more to compile, JAX_LOG_COMPILES=1).
-        v, _ = jax.lax.fori_loop(0, iterations, linearised_step, (vector, q_point))
+        v = jax.lax.fori_loop(0, iterations, linearised_step, vector)
         moved = jnp.any(q_point > limit)
         return self.param.project(unflatten(jnp.where(moved, v, vector)))
 
