@@ -11,8 +11,10 @@ import json
 import os
 import platform
 import resource
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -234,3 +236,40 @@ def write_report(
     write_atomic(out, text)
     print(text)
     return 0 if not errors else 1
+
+
+def parse_dtypes(text: str) -> list[str] | None:
+    """``--dtypes`` as a list; None (after printing the error) for one that is not float32 or
+    float64."""
+    dtypes = text.split(",")
+    for d in dtypes:
+        if d not in ("float32", "float64"):
+            print(f"error: --dtypes: unknown dtype {d!r}", file=sys.stderr)
+            return None
+    return dtypes
+
+
+def checkout_baseline(rev: str | None) -> tuple[Path | None, Path | None] | None:
+    """A detached ``git worktree`` of ``rev`` (the "previous code" of a comparison) in a
+    temporary folder: ``(folder, checkout)``; ``(None, None)`` without a revision; None (after
+    printing git's error) for a revision git does not know. Undo with
+    :func:`remove_baseline`."""
+    if not rev:
+        return None, None
+    tmp = Path(tempfile.mkdtemp(prefix="jaxhydro-baseline-"))
+    path = tmp / "src"
+    cmd = ["git", "-C", str(REPO), "worktree", "add", "--detach", "-f", str(path), rev]
+    try:
+        subprocess.run(cmd, check=True, capture_output=True)
+    except subprocess.CalledProcessError as err:
+        print(f"error: --baseline-rev: {err.stderr.decode().strip()}", file=sys.stderr)
+        return None
+    return tmp, path
+
+
+def remove_baseline(path: Path | None) -> None:
+    """Remove a checkout of :func:`checkout_baseline` (nothing for None)."""
+    if path is not None:
+        cmd = ["git", "-C", str(REPO), "worktree", "remove", "--force", str(path)]
+        subprocess.run(cmd, check=False, capture_output=True)
+        shutil.rmtree(path.parent, ignore_errors=True)

@@ -29,7 +29,6 @@ import os
 import statistics
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 from jaxhydro._cpu import (
@@ -38,7 +37,15 @@ from jaxhydro._cpu import (
     SMALL_WHILE_LOOP_OPTION,
 )
 
-from ._common import REPO, load_average, markdown_table, write_report
+from ._common import (
+    REPO,
+    checkout_baseline,
+    load_average,
+    markdown_table,
+    parse_dtypes,
+    remove_baseline,
+    write_report,
+)
 
 DEFAULT_OUT = Path("runs/bench/throughput.md")
 DEFAULT_YARDSTICK = REPO.parent / "shared" / "bench" / "yardstick"
@@ -118,17 +125,6 @@ def _run_yardstick(directory: Path, args, dtype: str) -> dict:
     return {"error": [f"yardstick printed no {dtype} row"]}
 
 
-def _worktree(rev: str) -> tuple[Path, Path]:
-    tmp = Path(tempfile.mkdtemp(prefix="jaxhydro-baseline-"))
-    path = tmp / "src"
-    subprocess.run(
-        ["git", "-C", str(REPO), "worktree", "add", "--detach", "-f", str(path), rev],
-        check=True,
-        capture_output=True,
-    )
-    return tmp, path
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.bench_throughput",
@@ -157,22 +153,18 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.quick:
         args.n, args.steps, args.repeats, args.rounds = 8, 50, 1, 1
-    dtypes = args.dtypes.split(",")
-    for d in dtypes:
-        if d not in ("float32", "float64"):
-            print(f"error: --dtypes: unknown dtype {d!r}", file=sys.stderr)
-            return 2
+    dtypes = parse_dtypes(args.dtypes)
+    if dtypes is None:
+        return 2
     if args.out.exists() and args.out.is_dir():
         print(f"error: --out: {args.out} is a directory", file=sys.stderr)
         return 2
     kernels = ["run_sweep"]
-    tmp = baseline = None
-    if args.baseline_rev:
-        try:
-            tmp, baseline = _worktree(args.baseline_rev)
-        except subprocess.CalledProcessError as err:
-            print(f"error: --baseline-rev: {err.stderr.decode().strip()}", file=sys.stderr)
-            return 2
+    checkout = checkout_baseline(args.baseline_rev)
+    if checkout is None:
+        return 2
+    baseline = checkout[1]
+    if baseline is not None:
         kernels.append("baseline")
     yardstick = args.yardstick if (args.yardstick / "run.py").exists() else None
     if yardstick is not None:
@@ -193,12 +185,7 @@ def main(argv=None) -> int:
                     print(json.dumps({"round": r, "kernel": k, "dtype": d, **row}), flush=True)
                     results[(k, d)].append(row)
     finally:
-        if tmp is not None:
-            subprocess.run(
-                ["git", "-C", str(REPO), "worktree", "remove", "--force", str(baseline)],
-                check=False,
-                capture_output=True,
-            )
+        remove_baseline(baseline)
     header = ["kernel", "dtype", "M sample-steps/s (median)", "ratio run_sweep / kernel"]
     rows, errors = [], []
     for d in dtypes:

@@ -5,6 +5,12 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
+def fold_divisions(x) -> bool:
+    """Whether the plant's equations are evaluated with fewer divisions for values like ``x``:
+    in float32 (and narrower), not in float64 (:func:`~jaxhydro.blocks.plant_vector_field`)."""
+    return jnp.finfo(jnp.result_type(x)).bits <= 32
+
+
 def friction_force(velocity, plant):
     """Friction force opposing motion, excluding the viscous ``w v`` term [N].
 
@@ -13,8 +19,13 @@ def friction_force(velocity, plant):
     """
     fc = plant.coulomb_friction
     fs_excess = (plant.stribeck_ratio - 1.0) * fc
-    stribeck = jnp.exp(-((velocity / plant.stribeck_velocity) ** 2))
-    return (fc + fs_excess * stribeck) * jnp.tanh(velocity / plant.friction_smoothing_velocity)
+    if fold_divisions(velocity):  # products with reciprocals (plant_vector_field)
+        stribeck = jnp.exp(-((velocity * (1.0 / plant.stribeck_velocity)) ** 2))
+        smooth = jnp.tanh(velocity * (1.0 / plant.friction_smoothing_velocity))
+    else:
+        stribeck = jnp.exp(-((velocity / plant.stribeck_velocity) ** 2))
+        smooth = jnp.tanh(velocity / plant.friction_smoothing_velocity)
+    return (fc + fs_excess * stribeck) * smooth
 
 
 def total_friction(velocity, plant):

@@ -10,9 +10,9 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import ArrayLike
 
-from ._friction import total_friction
+from ._friction import fold_divisions, total_friction
 from ._params import PlantParams, chamber_volumes, hydraulic_force
-from ._valve import valve_flows
+from ._valve import valve_flow_fractions, valve_flows
 
 
 class PlantState(eqx.Module):
@@ -57,21 +57,49 @@ def plant_vector_field(
 
     ``task_load``: a task force opposing extension [N] (:mod:`jaxhydro._loads`), on top of
     the plant's constant ``external_load``.
+
+    **Divisions in float32.** A division costs many multiplications on a CPU. In float32
+    the field divides once per evaluation, where eqs. 1-3 as written divide seven times:
+    divisions by parameters become products with their reciprocals (``1 / m`` here,
+    ``1 / v_s`` and ``1 / v_eps`` in the friction: reciprocals of loop-invariant parameters are
+    computed once per run, since XLA hoists them out of the loop and the Runge-Kutta stages
+    share them), and the two flows' and the two chambers' quotients come from one division
+    (below). Float32 sweeps ran 1.14x faster (``benchmarks/results/throughput_divisions.md``);
+    the rates differ from the quotients' by rounding only (tested against the equations as
+    written, within 32 eps of the scale of their terms). Float64 keeps the quotients as
+    written, bit for bit the results of earlier versions: the tuner runs in float64, and its
+    published tables (``benchmarks/results/tuning.md``) reproduce to the last digit only with
+    the same rounding (with this form in float64 too, the default bucket run's result moved
+    from 0.259 to 0.255 mm).
     """
     y, v, p1, p2 = state.position, state.velocity, state.p_cap, state.p_rod
     v1, v2 = chamber_volumes(y, plant)
-    q1, q2 = valve_flows(spool, p1, p2, plant)
     leak = plant.leakage * (p1 - p2)
     force = hydraulic_force(p1, p2, plant)
-    accel = (
+    net_force = (
         force
         - total_friction(v, plant)
         - plant.external_load
         - task_load
         + end_stop_force(y, v, plant)
-    ) / plant.mass
-    dp1 = plant.bulk_modulus / v1 * (q1 - plant.area_cap * v - leak)
-    dp2 = plant.bulk_modulus / v2 * (-q2 + plant.area_rod * v + leak)
+    )
+    if not fold_divisions(p1):
+        q1, q2 = valve_flows(spool, p1, p2, plant)
+        accel = net_force / plant.mass
+        dp1 = plant.bulk_modulus / v1 * (q1 - plant.area_cap * v - leak)
+        dp2 = plant.bulk_modulus / v2 * (-q2 + plant.area_rod * v + leak)
+    else:
+        accel = net_force * (1.0 / plant.mass)
+        # Q1 = n1 / s1, Q2 = n2 / s2, so dp1 = beta / V1 (Q1 - A1 v - C_ip (p1 - p2)) =
+        # beta (n1 - (A1 v + leak) s1) / (V1 s1), dp2 likewise: the four quotients from one
+        # division by (V1 s1)(V2 s2), within float32's range (3.4e38) by far: below 4e32 m^6
+        # Pa^4 for chambers up to 0.02 m^3 (the shipped axes': ~1e-3) and pressure drops up
+        # to 1e9 Pa (relief: 2.1e7).
+        n1, s1, n2, s2 = valve_flow_fractions(spool, p1, p2, plant)
+        d1, d2 = v1 * s1, v2 * s2
+        scale = plant.bulk_modulus / (d1 * d2)
+        dp1 = (n1 - (plant.area_cap * v + leak) * s1) * (d2 * scale)
+        dp2 = (-n2 + (plant.area_rod * v + leak) * s2) * (d1 * scale)
     lower, upper = jnp.zeros_like(p1), plant.relief_pressure
     return PlantState(v, accel, _gate(dp1, p1, lower, upper), _gate(dp2, p2, lower, upper))
 

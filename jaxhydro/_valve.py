@@ -22,9 +22,27 @@ def regularised_sqrt(dp: ArrayLike, transition_pressure: ArrayLike):
     operation of the closed loop: float64 sweeps ran 2.3x slower with it
     (``python -m benchmarks.bench_orifice_root``, ``benchmarks/results/orifice_root.md``).
     """
+    numerator, s = regularised_sqrt_fraction(dp, transition_pressure)
+    return numerator / s
+
+
+def regularised_sqrt_fraction(dp: ArrayLike, transition_pressure: ArrayLike) -> tuple:
+    """:func:`regularised_sqrt` as the fraction ``(dp r^3, s)``, ``s = dp^2 + p_tr^2 > 0``,
+    ``r = s^(1/4)``: for callers that fold the division into one they make anyway
+    (:func:`~jaxhydro.blocks.plant_vector_field`)."""
     s = dp * dp + transition_pressure**2
     r = jnp.sqrt(jnp.sqrt(s))
-    return dp * (r * r * r) / s
+    return dp * (r * r * r), s
+
+
+def _orifice_drops(spool, p_cap, p_rod, plant):
+    """Pressure drops across the metering edges: u >= 0 connects supply to the cap side and
+    the rod side to tank; u < 0 the reverse [Pa]."""
+    ps, pt = plant.supply_pressure, plant.tank_pressure
+    extend = spool >= 0
+    dp1 = jnp.where(extend, ps - p_cap, p_cap - pt)
+    dp2 = jnp.where(extend, p_rod - pt, ps - p_rod)
+    return dp1, dp2
 
 
 def valve_flows(spool, p_cap, p_rod, plant):
@@ -33,13 +51,21 @@ def valve_flows(spool, p_cap, p_rod, plant):
     ``spool`` is the effective spool opening in volts (after saturation and spool lag).
     u >= 0 connects supply to the cap side and the rod side to tank; u < 0 the reverse.
     """
-    ps, pt, ptr = plant.supply_pressure, plant.tank_pressure, plant.transition_pressure
-    extend = spool >= 0
-    dp1 = jnp.where(extend, ps - p_cap, p_cap - pt)
-    dp2 = jnp.where(extend, p_rod - pt, ps - p_rod)
+    dp1, dp2 = _orifice_drops(spool, p_cap, p_rod, plant)
+    ptr = plant.transition_pressure
     q1 = plant.valve_flow_gain * spool * regularised_sqrt(dp1, ptr)
     q2 = plant.valve_flow_gain * spool * regularised_sqrt(dp2, ptr)
     return q1, q2
+
+
+def valve_flow_fractions(spool, p_cap, p_rod, plant) -> tuple:
+    """The flows of :func:`valve_flows` as fractions ``(n1, s1, n2, s2)``: ``Q1 = n1 / s1``,
+    ``Q2 = n2 / s2`` with ``s1, s2 > 0`` [m^3/s Pa^2, Pa^2] (equal up to rounding)."""
+    dp1, dp2 = _orifice_drops(spool, p_cap, p_rod, plant)
+    gain = plant.valve_flow_gain * spool
+    n1, s1 = regularised_sqrt_fraction(dp1, plant.transition_pressure)
+    n2, s2 = regularised_sqrt_fraction(dp2, plant.transition_pressure)
+    return gain * n1, s1, gain * n2, s2
 
 
 def spool_position(command, spool_start, elapsed, time_constant):

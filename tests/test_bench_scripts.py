@@ -97,3 +97,19 @@ def test_bench_orifice_root_quick_reports_every_formulation(tmp_path):
     a, b = ok.split(" / ")
     assert a == b  # the same samples succeed with either root
     assert [r[0] for r in rows if r[0] in ("jaxhydro's", "previous")] == ["jaxhydro's", "previous"]
+
+
+def test_bench_hlo_ops_counts_the_divisions_float32_folds(tmp_path):
+    """Eqs. 1-3 as written divide 7 times per evaluation of the plant's field (1/m, v/v_s,
+    v/v_eps, beta/V1, beta/V2, two roots); folded in float32, once: at RK4 x 1 (4 evaluations
+    per step) float32's loop body holds 6 x 4 divisions fewer than float64's."""
+    from benchmarks import bench_hlo_ops
+
+    out = tmp_path / "ops.md"
+    args = ["--substeps", "1", "--yardstick", str(tmp_path / "absent"), "--out", str(out)]
+    assert bench_hlo_ops.main(args) == 0
+    rows = {r[0]: r[1:] for r in _rows(out.read_text())}
+    f32, f64 = (int(x) for x in rows["divide"])
+    assert f64 - f32 == 6 * 4
+    assert int(rows["fusions (kernels) in the body"][0]) > 0
+    assert bench_hlo_ops.main(["--dtypes", "float16", "--out", str(out)]) == 2

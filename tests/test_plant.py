@@ -15,7 +15,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _reference_model import as_floats, assert_inside, flows, friction, rhs, rsqrt
+from _reference_model import (
+    as_floats,
+    assert_inside,
+    flows,
+    friction,
+    rhs,
+    rhs_bounded,
+    rsqrt,
+    stop_force,
+)
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
@@ -147,6 +156,73 @@ def test_end_stops_and_pressure_bounds():
     assert d.p_cap == 0.0 and d.p_rod == 0.0
     d = jh.blocks.plant_vector_field(_state([0.1, -0.05, 0.0, 21e6]), jnp.asarray(0.0), plant)
     assert d.p_cap > 0 and d.p_rod < 0
+
+
+def _hard_states(q, n, rng):
+    """Random states over the stroke (and 2 mm into each end stop), both flow directions and
+    every pressure in [0, relief], then the hard cases: chambers at 0 Pa and at the relief
+    pressure (the gates), a zero valve opening, pressure drops near zero across either
+    orifice, and pressures 50x the relief setting (stage values far off the physical range)."""
+    length, relief, ps = q["stroke"], q["relief_pressure"], q["supply_pressure"]
+    y = rng.uniform(-2e-3, length + 2e-3, n)
+    v = rng.uniform(-0.3, 0.3, n)
+    p1, p2 = rng.uniform(0.0, relief, n), rng.uniform(0.0, relief, n)
+    u = rng.uniform(-10.0, 10.0, n)
+    k = n // 8
+    p1[:k], p2[k : 2 * k] = 0.0, 0.0
+    p1[2 * k : 3 * k], p2[3 * k : 4 * k] = relief, relief
+    u[4 * k : 5 * k] = 0.0
+    p1[5 * k : 6 * k] = ps + rng.uniform(-1.0, 1.0, k)  # dp1 ~ 0 when extending
+    p2[5 * k : 6 * k] = q["tank_pressure"] + rng.uniform(-1.0, 1.0, k)  # dp2 ~ 0 likewise
+    p1[6 * k : 7 * k] = 50 * relief * rng.uniform(0.0, 1.0, k)
+    p2[6 * k : 7 * k] = 50 * relief * rng.uniform(0.0, 1.0, k)
+    return np.stack([y, v, p1, p2]), u
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_vector_field_matches_the_reference_equations_to_rounding(dtype):
+    """``plant_vector_field`` divides once per evaluation (reciprocals of parameters, one
+    division for both flows and both chambers): against eqs. 1-3 with their quotients as
+    written (``_reference_model.rhs_bounded``, float64 from the same rounded inputs) it may
+    differ by rounding only. Each rate is compared on the scale of its terms (the sum of
+    their magnitudes, where cancellation between them leaves the rounding of the terms):
+    within 32 eps of that scale, in float32 as in float64, over 4000 states including the
+    gates at 0 Pa and at relief, end-stop contact, a closed valve, zero pressure drops and
+    pressures of 1e9 Pa (finite in float32: the one division's denominator stays in range).
+    """
+    plant = jax.tree.map(lambda x: jnp.asarray(x, dtype), _plant(spool_time_constant=0.0))
+    q = as_floats(plant)  # the rounded parameters, as Python floats
+    x, u = _hard_states(q, 4000, np.random.default_rng(3))
+    x, u = x.astype(dtype), u.astype(dtype)
+    state = jh.blocks.PlantState(*(jnp.asarray(c) for c in x))
+    field = jax.jit(jax.vmap(jh.blocks.plant_vector_field, in_axes=(0, 0, None)))
+    got = _as_array(field(state, jnp.asarray(u), plant)).astype(np.float64)
+    assert got.dtype == np.float64 and np.all(np.isfinite(got))
+
+    xs, us = x.astype(np.float64), u.astype(np.float64)
+    want = np.stack([rhs_bounded(0.0, xs[:, i], q, lambda t, i=i: us[i]) for i in range(len(us))]).T
+    scale = np.empty_like(want)
+    for i in range(len(us)):
+        y, v, p1, p2 = xs[:, i]
+        q1, q2 = flows(us[i], p1, p2, q)
+        leak = abs(q["leakage"] * (p1 - p2))
+        forces = abs(q["area_cap"] * p1) + abs(q["area_rod"] * p2) + abs(friction(v, q))
+        forces += abs(q["external_load"]) + abs(stop_force(y, v, q))
+        vol1 = q["dead_volume_cap"] + q["area_cap"] * y
+        vol2 = q["dead_volume_rod"] + q["area_rod"] * (q["stroke"] - y)
+        beta = q["bulk_modulus"]
+        scale[:, i] = [
+            abs(v),
+            forces / q["mass"],
+            beta / vol1 * (abs(q1) + abs(q["area_cap"] * v) + leak),
+            beta / vol2 * (abs(q2) + abs(q["area_rod"] * v) + leak),
+        ]
+    err = np.abs(got - want) / np.where(scale > 0, scale, 1.0)
+    assert np.max(err) <= 32 * np.finfo(dtype).eps, np.max(err, axis=1) / np.finfo(dtype).eps
+    # The gates hold exactly: a chamber at a bound is never driven outward.
+    for i, p in ((2, xs[2]), (3, xs[3])):
+        assert not np.any((p <= 0) & (got[i] < 0))
+        assert not np.any((p >= q["relief_pressure"]) & (got[i] > 0))
 
 
 # --- open-loop trajectories against scipy Radau ----------------------------------------
