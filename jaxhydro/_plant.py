@@ -64,7 +64,7 @@ def plant_vector_field(
     ``1 / v_s`` and ``1 / v_eps`` in the friction: reciprocals of loop-invariant parameters are
     computed once per run, since XLA hoists them out of the loop and the Runge-Kutta stages
     share them), and the two flows' and the two chambers' quotients come from one division
-    (below). Float32 sweeps ran 1.14x faster (``benchmarks/results/throughput_divisions.md``);
+    (below). Float32 sweeps ran 1.26x faster (``benchmarks/results/throughput_divisions.md``);
     the rates differ from the quotients' by rounding only (tested against the equations as
     written, within 32 eps of the scale of their terms). Float64 keeps the quotients as
     written, bit for bit the results of earlier versions: the tuner runs in float64, and its
