@@ -4,11 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-
-def fold_divisions(x) -> bool:
-    """Whether the plant's equations are evaluated with fewer divisions for values like ``x``:
-    in float32 (and narrower), not in float64 (:func:`~jaxhydro.blocks.plant_vector_field`)."""
-    return jnp.finfo(jnp.result_type(x)).bits <= 32
+from ._params import fold_divisions
 
 
 def friction_force(velocity, plant):

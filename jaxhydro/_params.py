@@ -17,6 +17,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike
 
@@ -269,6 +270,12 @@ def hydraulic_natural_frequency(plant: PlantParams, position: ArrayLike | None =
     """
     y = plant.stroke / 2 if position is None else position
     return (hydraulic_stiffness(plant, y) / plant.mass) ** 0.5
+
+
+def fold_divisions(x) -> bool:
+    """Whether the plant's equations are evaluated with fewer divisions for values like ``x``:
+    in float32 (and narrower), not in float64 (:func:`~jaxhydro.blocks.plant_vector_field`)."""
+    return jnp.finfo(jnp.result_type(x)).bits <= 32
 
 
 def chamber_volumes(position, geometry):

@@ -10,8 +10,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import ArrayLike
 
-from ._friction import fold_divisions, total_friction
-from ._params import PlantParams, chamber_volumes, hydraulic_force
+from ._friction import total_friction
+from ._params import PlantParams, chamber_volumes, fold_divisions, hydraulic_force
 from ._valve import valve_flow_fractions, valve_flows
 
 
