@@ -15,8 +15,10 @@ Two measurements, both in this run:
    arithmetic over 13 decades of |dp|.
 2. End to end: :func:`jaxhydro.run_sweep` (bucket, default box, default integrator, one
    device, XLA small-while-loop option) with jaxhydro's formulation and with the previous one
-   (``dp sqrt(1 / sqrt(s))``, patched into the two modules that call it), each in a fresh
-   process, interleaved over ``--rounds``; the ratio is taken round by round.
+   (``dp sqrt(1 / sqrt(s))``, patched into the two modules that call it; in float32, whose
+   plant field takes the root as a fraction ``(dp r^3, s)`` and divides once for both flows
+   and chambers, as the fraction ``(previous root, 1)``), each in a fresh process,
+   interleaved over ``--rounds``; the ratio is taken round by round.
 """
 
 from __future__ import annotations
@@ -49,12 +51,21 @@ def previous_root(dp, ptr):
     return dp * jnp.sqrt(jnp.reciprocal(jnp.sqrt(dp * dp + ptr**2)))
 
 
+def previous_root_fraction(dp, ptr):
+    import jax.numpy as jnp
+
+    return previous_root(dp, ptr), jnp.ones_like(dp)
+
+
 def use_previous_root():
     import jaxhydro._controller
     import jaxhydro._valve
 
     jaxhydro._valve.regularised_sqrt = previous_root
     jaxhydro._controller.regularised_sqrt = previous_root
+    # float32's plant field takes the root as a fraction (one division for both flows and
+    # both chambers): the previous root over 1 there.
+    jaxhydro._valve.regularised_sqrt_fraction = previous_root_fraction
 """
 
 _MICRO = (

@@ -85,17 +85,20 @@ def test_bench_orifice_root_quick_reports_every_formulation(tmp_path):
     from benchmarks import bench_orifice_root
 
     out = tmp_path / "root.md"
-    assert bench_orifice_root.main(["--quick", "--dtypes", "float64", "--out", str(out)]) == 0
+    # float32: its plant field takes the root as a fraction, patched separately (the
+    # previous root over 1), so this is the dtype where the patch could miss.
+    assert bench_orifice_root.main(["--quick", "--dtypes", "float32", "--out", str(out)]) == 0
     text = out.read_text()
     rows = _rows(text)
     micro = [r for r in rows if r[0] in bench_orifice_root.FORMULATIONS]
-    assert [r[0] for r in micro] == list(bench_orifice_root.FORMULATIONS)  # float64 only
+    assert [r[0] for r in micro] == list(bench_orifice_root.FORMULATIONS)  # float32 only
     jaxhydro_row = micro[0]
     assert jaxhydro_row[3] == "1.00" and float(jaxhydro_row[4]) <= 6.0  # rounding bound
-    ((dtype, new, old, _ratio, ok, _rel),) = [r for r in rows if r[0] == "float64"]
+    ((dtype, new, old, _ratio, ok, rel),) = [r for r in rows if r[0] == "float32"]
     assert float(new) > 0 and float(old) > 0
     a, b = ok.split(" / ")
     assert a == b  # the same samples succeed with either root
+    assert float(rel) > 0  # the previous root ran: other rounding, other trajectories
     assert [r[0] for r in rows if r[0] in ("jaxhydro's", "previous")] == ["jaxhydro's", "previous"]
 
 
