@@ -57,8 +57,9 @@ QUICK = {
     "report_sliding_samples": 1,
     "cmaes_popsize": 4,
     "cmaes_batch": 1,
-    "check_worst_case_starts": 2,
-    "check_worst_case_steps": 1,
+    # No worst-case search (its ascent compiles a gradient of its own: ~30 s of a smoke run);
+    # tests/test_tuning.py runs it through the CLI.
+    "check_worst_case_starts": 0,
 }
 
 

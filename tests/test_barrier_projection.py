@@ -16,7 +16,7 @@ from jax.flatten_util import ravel_pytree
 from scipy.optimize import minimize
 
 import tuning
-from tuning._run import make_optimizer, make_setup, make_update, minibatch
+from tuning._run import make_optimizer, make_setup, make_update
 
 NAMES = ("damping", "force_loop", "modal", "modal_light", "observer")  # barrier_ratios, sorted
 
@@ -37,6 +37,31 @@ def boom():
     )
     setup = make_setup(config)
     return setup, *setup.param.partition(setup.param.init(setup.dtype))
+
+
+# Jitted update steps by (barrier_projection, barrier_step), shared by the tests below: a
+# training step's program takes ~20 s to trace and compile, and the plain step (no
+# projection, barrier_step = 0) is the same program in both tests. The learning rate is
+# 0.2 in every one; a negligible step comes from the update's lr_scale argument instead.
+_UPDATES: dict = {}
+
+
+def _one_step(setup, start, fixed, *, projection=False, barrier_step=0.0, lr_scale=1.0):
+    key = (projection, barrier_step)
+    if key not in _UPDATES:
+        config = dataclasses.replace(
+            setup.config,
+            barrier_projection=projection,
+            barrier_step=barrier_step,
+            learning_rate=0.2,
+            warmup_steps=0,
+        )
+        s = dataclasses.replace(setup, config=config)
+        optimizer, _ = make_optimizer(config)
+        _UPDATES[key] = (optimizer, make_update(s, optimizer))
+    optimizer, update = _UPDATES[key]
+    scale = jnp.asarray(lr_scale, setup.dtype)
+    return update(start, fixed, optimizer.init(start), setup.pool, jnp.asarray(0), scale)
 
 
 def _moved(trainable, **log_ratios):
@@ -144,15 +169,7 @@ def test_a_training_step_stays_at_the_onset_and_goes_past_without_the_projection
     start = _moved(design, K=0.5 * lift, phi=-0.5 * lift)
     results = {}
     for projection in (True, False):
-        config = dataclasses.replace(
-            setup.config, barrier_projection=projection, learning_rate=0.2, warmup_steps=0
-        )
-        s = dataclasses.replace(setup, config=config)
-        optimizer, _ = make_optimizer(config)
-        update = make_update(s, optimizer)
-        state = optimizer.init(start)
-        one = jnp.asarray(1.0, s.dtype)
-        new, _, _ = update(start, fixed, state, s.pool, jnp.asarray(0), one)
+        new, _, _ = _one_step(setup, start, fixed, projection=projection)
         results[projection] = np.asarray(obj.barrier_ratios(new, fixed))
     onset = obj.barrier.onset
     assert np.max(results[False]) > onset + 0.01  # the plain step goes past the onset
@@ -161,48 +178,40 @@ def test_a_training_step_stays_at_the_onset_and_goes_past_without_the_projection
 
 def test_barrier_step_moves_that_fraction_back_and_keeps_the_penalty_out_of_adam(boom):
     """``barrier_step = a``: from past the force loop's onset (log-linear in the gains), one
-    step with a negligible learning rate leaves ``log q_F`` at ``(1 - a) log q0 + a log
+    step of negligible size (lr_scale 1e-11) leaves ``log q_F`` at ``(1 - a) log q0 + a log
     onset`` (the straight line to the plane's projection); with a = 1 at the onset; and
-    Adam's moments see the tracking gradient alone (the full gradient minus the penalty's,
-    computed here on its own)."""
+    Adam's moments see the tracking gradient alone: the plain step's gradient (a = 0) minus
+    the penalty's, computed here on its own."""
     setup, design, fixed = boom
     obj = setup.objective
     onset = obj.barrier.onset
     q0 = float(obj.barrier_ratios(design, fixed)[NAMES.index("force_loop")])
     lift = math.log(0.8 / q0)
     start = _moved(design, K=0.5 * lift, phi=-0.5 * lift)
-    one = jnp.asarray(1.0, setup.dtype)
     got = {}
     for a in (0.0, 0.5, 1.0):
-        config = dataclasses.replace(
-            setup.config, barrier_step=a, learning_rate=1e-12, warmup_steps=0
-        )
-        s = dataclasses.replace(setup, config=config)
-        optimizer, _ = make_optimizer(config)
-        state = optimizer.init(start)
-        new, state, _ = make_update(s, optimizer)(start, fixed, state, s.pool, jnp.asarray(0), one)
-        got[a] = (float(obj.barrier_ratios(new, fixed)[NAMES.index("force_loop")]), state)
+        new, state, stats = _one_step(setup, start, fixed, barrier_step=a, lr_scale=1e-11)
+        q_f = float(obj.barrier_ratios(new, fixed)[NAMES.index("force_loop")])
+        got[a] = (q_f, state[1][0].mu, float(stats["grad_norm"]))
     assert got[0.0][0] == pytest.approx(0.8, rel=1e-9)  # the plain step: nowhere in one step
     assert got[0.5][0] == pytest.approx(math.sqrt(0.8 * onset), rel=1e-9)
     assert got[1.0][0] == pytest.approx(onset, rel=1e-9)
     # Adam's first moment after one step is (1 - b1) x the clipped gradient it was given.
-    batch = minibatch(
-        setup.pool,
-        make_update(setup, make_optimizer(setup.config)[0]).key,
-        0,
-        setup.config.batch,
-        None,
-        overlap=True,
+    # The plain step's: the full gradient, whose norm its stats report; so the full gradient
+    # is its moment / (1 - b1) / min(1, clip / norm).
+    b1, clip = setup.config.adam_b1, setup.config.clip_norm
+    mu0, norm0 = got[0.0][1], got[0.0][2]
+    clipped0 = jax.tree.map(lambda x: x / (1 - b1), mu0)
+    np.testing.assert_allclose(
+        float(jnp.linalg.norm(ravel_pytree(clipped0)[0])), min(norm0, clip), rtol=1e-12
     )
-    _, grad, _ = obj.value_and_grad(start, fixed, batch)
+    full = jax.tree.map(lambda x: x / min(1.0, clip / norm0), clipped0)
     g_pen = jax.grad(lambda t: obj.penalty(eqx.combine(t, fixed)))(start)
     assert float(jnp.linalg.norm(ravel_pytree(g_pen)[0])) > 1.0  # a steep penalty here
-    for a, tracking in ((0.0, False), (0.5, True)):
-        g = jax.tree.map(jnp.subtract, grad, g_pen) if tracking else grad
-        scale = min(1.0, setup.config.clip_norm / float(jnp.linalg.norm(ravel_pytree(g)[0])))
-        clipped = jax.tree.map(lambda x, c=scale: x * c, g)
-        mu = got[a][1][1][0].mu
-        expect = jax.tree.map(lambda x: (1 - setup.config.adam_b1) * x, clipped)
-        np.testing.assert_allclose(
-            ravel_pytree(mu)[0], ravel_pytree(expect)[0], rtol=1e-9, atol=1e-15
-        )
+    tracking = jax.tree.map(jnp.subtract, full, g_pen)
+    norm = float(jnp.linalg.norm(ravel_pytree(tracking)[0]))
+    assert got[0.5][2] == pytest.approx(norm, rel=1e-9)  # the step's reported gradient
+    expect = jax.tree.map(lambda x: (1 - b1) * x * min(1.0, clip / norm), tracking)
+    np.testing.assert_allclose(
+        ravel_pytree(got[0.5][1])[0], ravel_pytree(expect)[0], rtol=1e-9, atol=1e-15
+    )

@@ -21,7 +21,7 @@ SCRIPT = textwrap.dedent(
          "early_batch": 0, "early_steps": 0,
          "train_duration_s": 0.4, "train_metric_start_s": 0.1, "val_duration_s": 0.5,
          "val_metric_start_s": 0.1, "val_steps": [], "report_sliding_samples": 1,
-         "check_worst_case_starts": 2, "check_worst_case_steps": 1}
+         "check_worst_case_starts": 0}  # no worst-case search: not what is tested here
     )
     setup = tuning.make_setup(config)
     sharded = setup.objective
@@ -30,7 +30,10 @@ SCRIPT = textwrap.dedent(
     batch = minibatch(setup.pool, jax.random.key(3), 0, 4)
     out = {"devices": len(jax.devices()), "objective_sharded": sharded.sharded}
     for name, objective in (("sharded", sharded), ("single", single)):
-        loss, grad, info, costs = objective.value_grad_and_costs(trainable, fixed, batch)
+        # Jitted, as the tuner's update step runs it (run eagerly, the sharded gradient's
+        # shard_map took 60 s to trace on a 2-core host, jitted 25 s).
+        step = jax.jit(lambda t, f, b, o=objective: o.value_grad_and_costs(t, f, b))
+        loss, grad, info, costs = step(trainable, fixed, batch)
         out[name] = {
             "loss": float(loss),
             "grad": [float(g) for g in jax.tree.leaves(grad)],

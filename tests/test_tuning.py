@@ -233,12 +233,11 @@ def test_sliding_penalty_adds_relu_of_the_demand_ratio_to_each_sample_cost():
     assert float(loss) == pytest.approx(expected, rel=1e-12)
     plain_loss, _ = plain.objective.split_loss(trainable, fixed, batch)
     assert float(loss) > float(plain_loss)
-    # Reverse (per-sample, masked) and forward mode agree; d/dK against a central difference.
+    # The tuner's gradient (reverse mode, per sample, masked): d/dK against a central
+    # difference (forward and reverse mode agree on the whole loss: the test above).
     _, g_rev, _ = jax.jit(lambda t: obj.value_and_grad(t, fixed, batch, "reverse"))(trainable)
-    _, g_fwd, _ = jax.jit(lambda t: obj.value_and_grad(t, fixed, batch, "forward"))(trainable)
     vec, unravel = setup.param.flatten(trainable)
-    gr, gf = (np.asarray(setup.param.flatten(g)[0]) for g in (g_rev, g_fwd))
-    np.testing.assert_allclose(gr, gf, rtol=1e-8)
+    gr = np.asarray(setup.param.flatten(g_rev)[0])
     loss_fn = jax.jit(lambda t: obj.split_loss(t, fixed, batch)[0])
     probe = jax.tree.map(jnp.zeros_like, trainable)
     probe = eqx.tree_at(lambda g: g.K, probe, jnp.ones_like(trainable.K))
@@ -247,7 +246,7 @@ def test_sliding_penalty_adds_relu_of_the_demand_ratio_to_each_sample_cost():
     e = jnp.zeros_like(vec).at[k].set(h)
     fd = (float(loss_fn(unravel(vec + e))) - float(loss_fn(unravel(vec - e)))) / (2 * h)
     assert fd < 0  # a larger K lowers q
-    assert gf[k] == pytest.approx(fd, rel=1e-5)
+    assert gr[k] == pytest.approx(fd, rel=1e-5)
 
 
 # -- the CLI: outputs, compile once, resume, CMA-ES ----------------------------------------

@@ -127,8 +127,11 @@ def test_worst_case_cli_reports_and_rejects_a_bad_gains_file(tmp_path):
     )  # half the starts are the screen's worst, refined
     assert (out / "worst_case.png").exists() and (out / "worst_case.md").exists()
     assert set(report["worst_parameters"]) == set(jh.default_uncertainty("bucket").names)
-    # With sampled digging tasks: the same comparison over (plant, task) pairs.
-    assert cli.main([*argv[:-1], str(tmp_path / "dig"), "--task", "digging"]) == 0
+    # With sampled digging tasks: the same comparison over (plant, task) pairs (the screen
+    # alone, --steps 0: the ascent under tasks is tested above, without the CLI).
+    dig_argv = [*argv[:-1], str(tmp_path / "dig"), "--task", "digging"]
+    dig_argv[dig_argv.index("--steps") + 1] = "0"
+    assert cli.main(dig_argv) == 0
     dig = json.loads((tmp_path / "dig" / "worst_case.json").read_text())
     assert dig["task"] == "digging"
     assert (
