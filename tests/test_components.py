@@ -383,7 +383,7 @@ def test_noise_is_independent_of_chunking_and_really_used():
         quiet.noise_key,
         quiet.nominal,
     )
-    c = jh.run_sweep(quiet, GAINS, options=opts)
+    c = jh.run_sweep(quiet, GAINS, options=opts, chunk_size=1)  # a's program again
     assert np.all(
         np.asarray(a.metrics.control_total_variation_V)
         > np.asarray(c.metrics.control_total_variation_V)
