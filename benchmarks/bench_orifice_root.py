@@ -233,7 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=2, help="interleaved end-to-end rounds")
     p.add_argument("--dtypes", default="float32,float64")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
-    p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
+    p.add_argument(
+        "--quick", action="store_true", help="tiny sizes, tuner step on one device (smoke test)"
+    )
     return p
 
 
@@ -270,7 +272,9 @@ def main(argv=None) -> int:
     step: dict[str, list[dict]] = {}
     for _ in range(args.rounds):
         for variant in ("new", "old"):
-            row = _run(_STEP, [str(3 if not args.quick else 1), variant, str(int(args.quick))], 0)
+            # --quick: one host device (the sharded step's compile is most of a smoke run).
+            step_args = [str(3 if not args.quick else 1), variant, str(int(args.quick))]
+            row = _run(_STEP, step_args, 1 if args.quick else 0)
             _check_root(row, variant)
             print(json.dumps({"tuner step": variant, **row}), flush=True)
             step.setdefault(variant, []).append(row)

@@ -42,16 +42,24 @@ def test_bench_tuning_quick_writes_its_table(tmp_path, monkeypatch):
     # --cmaes-from: a second benchmark reruns Adam and takes the CMA-ES run that has its
     # configuration (wall time and exit code along), and says so in its table.
     # Its Adam run is the first benchmark's, copied (the real run is tested above; a second
-    # one would only compile everything again): the CMA-ES reuse is what is tested here.
+    # one would only compile everything again): the CMA-ES reuse is what is tested here. So
+    # is its comparison: of the same two runs (the real one ran above), copied.
     second = tmp_path / "second"
     args2 = ["--quick", "--axes", "bucket", "--dir", str(second)]
     real_run, calls = bench_tuning._run, []
+    first = tmp_path / "runs" / "bucket-0"
 
     def copy_adam(args, timeout):
         calls.append(args)
         if args[0] == "tuning.optimize" and "--method" not in args:
             out = Path(args[args.index("--out") + 1])
-            shutil.copytree(tmp_path / "runs" / "bucket-0" / "adam", out)
+            shutil.copytree(first / "adam", out)
+            return 0, 1.0, ""
+        if args[0] == "tuning.compare":
+            assert Path(args[args.index("--cmaes") + 1]).is_dir()  # the reused run is there
+            out = Path(args[args.index("--out") + 1])
+            for suffix in (".md", ".json", ".png"):
+                shutil.copy(first / f"comparison{suffix}", out.with_suffix(suffix))
             return 0, 1.0, ""
         return real_run(args, timeout)
 
