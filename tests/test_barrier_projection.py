@@ -47,7 +47,7 @@ _UPDATES: dict = {}
 
 
 def _one_step(setup, start, fixed, *, projection=False, barrier_step=0.0, lr_scale=1.0):
-    key = (projection, barrier_step)
+    key = (id(setup), projection, barrier_step)  # setup: the module's one fixture
     if key not in _UPDATES:
         config = dataclasses.replace(
             setup.config,
