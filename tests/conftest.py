@@ -14,6 +14,16 @@ compiled by this session (nothing comes from an earlier run or from the user's o
 entries by program, versions, flags and devices; ``tests/test_cache.py``).
 ``JAXHYDRO_TEST_COMPILATION_CACHE=0`` turns it off (each process compiles everything itself).
 tests/test_cache.py and the tuning benchmark's runs use their own cache directories.
+
+Two tiers
+---------
+The README's test command (what CI runs) skips the **slow tier**: the end-to-end runs whose
+parts each have a test of their own in the default tier. They are the quick modes of the
+benchmark and experiment scripts that regenerate the README's tables, the training step split
+over two host devices, and notebooks 03-05 (the tuning walkthrough, scaling,
+identification). Each is a whole subprocess or notebook that compiles its own training or
+sweep programs. ``--slow`` runs them too (the whole suite), ``--slow -m slow`` only them. A
+test joins the tier by ``@pytest.mark.slow``, a notebook by ``SLOW_NOTEBOOKS``.
 """
 
 import os
@@ -21,6 +31,7 @@ import shutil
 import tempfile
 
 import jax
+import pytest
 
 from jaxhydro._cache import switched_off
 
@@ -29,7 +40,38 @@ _SWITCH_ENV = "JAXHYDRO_TEST_COMPILATION_CACHE"  # "0": no cache in the tests
 _MIN_COMPILE_TIME_S = "0.5"  # programs compiled faster than this are not stored
 
 
+# Notebooks of the slow tier (nbmake items have no decorator): their API paths are tested in
+# test_tuning.py, test_sweep.py and test_estimation.py.
+SLOW_NOTEBOOKS = frozenset(
+    {"03_tuning_walkthrough.ipynb", "04_scaling.ipynb", "05_identification.ipynb"}
+)
+
+
+def pytest_addoption(parser):
+    parser.addoption(
+        "--slow",
+        action="store_true",
+        default=False,
+        help="also run the slow tier (end-to-end runs, benchmark quick modes, notebooks 03-05)",
+    )
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.suffix == ".ipynb" and item.path.name in SLOW_NOTEBOOKS:
+            item.add_marker(pytest.mark.slow)
+    if config.getoption("--slow"):
+        return
+    skip = pytest.mark.skip(reason="slow tier: run with --slow (tests/conftest.py)")
+    for item in items:
+        if item.get_closest_marker("slow") is not None:
+            item.add_marker(skip)
+
+
 def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "slow: the slow tier, skipped unless --slow is given (tests/conftest.py)"
+    )
     if switched_off(_SWITCH_ENV):
         # The CLIs' own cache off too: tests and their subprocesses compile what they test.
         os.environ["JAXHYDRO_COMPILATION_CACHE"] = "0"

@@ -26,6 +26,7 @@ def test_bench_gpu_quick_runs_on_cpu(tmp_path):
         assert float(r[6]) > 0 and float(r[8]) == 1.0  # throughput; every nominal-box run ok
 
 
+@pytest.mark.slow
 def test_bench_throughput_quick_against_the_yardstick(tmp_path):
     out = tmp_path / "tp.md"
     code = bench_throughput.main(["--quick", "--dtypes", "float64", "--out", str(out)])
@@ -38,6 +39,7 @@ def test_bench_throughput_quick_against_the_yardstick(tmp_path):
     assert re.search(r"RK4 x default substeps", text)
 
 
+@pytest.mark.slow
 def test_bench_train_step_quick_times_both_variants(tmp_path):
     from benchmarks import bench_train_step
 
@@ -62,6 +64,7 @@ def test_bench_scripts_reject_bad_arguments(tmp_path):
         raise AssertionError("bad --sizes accepted")
 
 
+@pytest.mark.slow
 def test_bench_chunks_quick(tmp_path):
     from benchmarks import bench_chunks
 
@@ -81,6 +84,7 @@ def test_bench_chunks_rejects_bad_substeps(capsys):
     assert err.value.code == 2 and "--substeps" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_bench_orifice_root_quick_reports_every_formulation(tmp_path):
     from benchmarks import bench_orifice_root
 
@@ -102,6 +106,7 @@ def test_bench_orifice_root_quick_reports_every_formulation(tmp_path):
     assert [r[0] for r in rows if r[0] in ("jaxhydro's", "previous")] == ["jaxhydro's", "previous"]
 
 
+@pytest.mark.slow
 def test_bench_hlo_ops_counts_the_divisions_float32_folds(tmp_path):
     """Eqs. 1-3 as written divide 7 times per evaluation of the plant's field (1/m, v/v_s,
     v/v_eps, beta/V1, beta/V2, two roots); folded in float32, once: at RK4 x 1 (4 evaluations

@@ -4,10 +4,13 @@ import json
 import shutil
 from pathlib import Path
 
+import pytest
+
 from benchmarks import bench_tuning
 from tuning._config import TuningConfig
 
 
+@pytest.mark.slow
 def test_bench_tuning_quick_writes_its_table(tmp_path, monkeypatch):
     out = tmp_path / "tuning.md"
     args = ["--quick", "--axes", "bucket", "--dir", str(tmp_path / "runs"), "--out", str(out)]

@@ -20,6 +20,7 @@ def _table_rows(text: str) -> list[list[str]]:
     return rows
 
 
+@pytest.mark.slow
 def test_bench_sweep_quick_writes_table(tmp_path, capsys):
     out = tmp_path / "sweep.md"
     # A stand-in for the yardstick's run.py (the real one lives outside the repository): the
@@ -64,6 +65,7 @@ def test_bench_simulate_quick_writes_table(tmp_path):
     assert "xla_cpu_small_while_loop_byte_threshold" in text
 
 
+@pytest.mark.slow
 def test_bench_integrators_quick_writes_table(tmp_path):
     out = tmp_path / "integrators.md"
     assert bench_integrators.main(["--quick", "--out", str(out)]) == 0
@@ -81,6 +83,7 @@ def test_bench_integrators_quick_writes_table(tmp_path):
     assert closed["rk4 x 2"][4] == "1.00"
 
 
+@pytest.mark.slow
 def test_bench_closed_loop_accuracy_small_run(tmp_path):
     out = tmp_path / "cla.md"
     argv = ["--samples", "3", "--check", "2", "--duration", "0.3", "--out", str(out)]

@@ -176,6 +176,7 @@ print(json.dumps({"rms": np.asarray(r.metrics.rms_position_error_m).tolist(),
 """
 
 
+@pytest.mark.slow
 def test_multi_output_fusion_changes_rounding_only():
     """The same float64 sweep (8 bucket plants, 0.4 s) with and without XLA's multi-output
     fusion: the same status, metrics equal to rounding (the option regroups the arithmetic,

@@ -12,6 +12,7 @@ from experiments import digging
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_digging_cli_writes_the_comparison(tmp_path, capsys):
     out = tmp_path / "dig"
     args = ["--axis", "bucket", "--samples", "3", "--duration", "2.5", "--out", str(out)]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from test_tuning import TINY as TUNING_TINY
 
 from experiments import early_curve
@@ -18,6 +19,7 @@ from tuning import optimize
 TINY = {**TUNING_TINY, "steps": 6}
 
 
+@pytest.mark.slow
 def test_early_curve_is_the_full_runs_curve_and_reads_the_reach(tmp_path):
     config = tmp_path / "tiny.toml"
     config.write_text("[tuning]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in TINY.items()))

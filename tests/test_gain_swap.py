@@ -4,6 +4,7 @@ python -m experiments.modal_damping on the same run."""
 import json
 
 import numpy as np
+import pytest
 
 import tuning
 from benchmarks.bench_tuning import QUICK
@@ -21,6 +22,7 @@ def _quick_run(tmp_path, run, **changes):
     return run
 
 
+@pytest.mark.slow
 def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsys):
     run = _quick_run(tmp_path, tmp_path / "bucket-0" / "adam")  # bench_tuning's layout
     # Every validation plant as a "limit-cycle plant": the tool's rerun of the whole set must
@@ -116,6 +118,7 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
     assert "| bucket | adam seed 0 |" in out.read_text()
 
 
+@pytest.mark.slow
 def test_sliding_demand_reruns_the_runs_plants_with_the_eq19_metric(tmp_path, capsys):
     """experiments.sliding_demand on a quick run: its sweep of the held-out plants gives the
     tuner's own validation RMS errors, and a plant's demand is the metric of the tuner's own
@@ -155,6 +158,7 @@ def test_sliding_demand_reruns_the_runs_plants_with_the_eq19_metric(tmp_path, ca
     assert "| tuned |" in text and "D/K > 0.5" in text
 
 
+@pytest.mark.slow
 def test_pool_path_rebuilds_the_runs_pool_and_its_loss(tmp_path):
     """experiments.pool_path on a run whose minibatch is its whole pool (4 of 4 plants, no
     paired halves): the pool loss it computes at each step's gains is the loss the run's next

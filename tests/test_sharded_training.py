@@ -5,6 +5,7 @@ whose update step compiles once."""
 import textwrap
 
 import numpy as np
+import pytest
 from _host_devices import run_json
 
 SCRIPT = textwrap.dedent(
@@ -53,6 +54,7 @@ SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sharded_gradient_equals_single_device_and_the_step_compiles_once():
     out = run_json(SCRIPT, devices=2, timeout=600)
     assert out["devices"] == 2 and out["objective_sharded"] is True

@@ -230,6 +230,7 @@ def test_sharded_equals_single_device():
     assert np.mean(multi == single) > 0.8
 
 
+@pytest.mark.slow
 def test_robustness_cli_smoke(tmp_path, capsys):
     from experiments import robustness
 

@@ -101,11 +101,8 @@ def test_worst_case_searches_each_start_under_its_own_task():
         worst_case(gains, nominal, unc, options=SHORT, starts=3, steps=0, task=tasks)
 
 
-def test_worst_case_cli_reports_and_rejects_a_bad_gains_file(tmp_path):
-    from experiments import worst_case as cli
-
-    out = tmp_path / "wc"
-    argv = [
+def _worst_case_cli_argv(out):
+    return [
         "--axis",
         "bucket",
         "--samples",
@@ -119,6 +116,14 @@ def test_worst_case_cli_reports_and_rejects_a_bad_gains_file(tmp_path):
         "--out",
         str(out),
     ]
+
+
+@pytest.mark.slow
+def test_worst_case_cli_reports(tmp_path):
+    from experiments import worst_case as cli
+
+    out = tmp_path / "wc"
+    argv = _worst_case_cli_argv(out)
     assert cli.main(argv) == 0
     report = json.loads((out / "worst_case.json").read_text())
     assert (
@@ -138,6 +143,12 @@ def test_worst_case_cli_reports_and_rejects_a_bad_gains_file(tmp_path):
         dig["search_worst_rms_position_error_m"] >= dig["random_worst_rms_position_error_m"] - 1e-12
     )
     assert dig["random_worst_rms_position_error_m"] != report["random_worst_rms_position_error_m"]
+
+
+def test_worst_case_cli_rejects_a_missing_task_and_a_bad_gains_file(tmp_path):
+    from experiments import worst_case as cli
+
+    argv = _worst_case_cli_argv(tmp_path / "wc")
     assert cli.main([*argv, "--task", str(tmp_path / "no-such-task.toml")]) == 2
     proc = subprocess.run(
         [sys.executable, "-m", "experiments.worst_case", "--gains", str(tmp_path / "none.json")],
