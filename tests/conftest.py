@@ -12,6 +12,10 @@ compiled programs there; the controller deletes it at the end. So every program 
 compiled by this session (nothing comes from an earlier run or from the user's own cache,
 ``~/.cache/jaxhydro``), and results are bit-identical with and without the cache (JAX keys
 entries by program, versions, flags and devices; ``tests/test_cache.py``).
+Every program is stored, however fast it compiled: the eager operations of the tests and the
+library (one small program per operation, shape and dtype) take 40-80 ms each to compile on a
+2-core host, 308 of them were 26 s of a 58 s run of test_references.py and test_tasks.py, and
+each worker and subprocess would otherwise compile them all again.
 ``JAXHYDRO_TEST_COMPILATION_CACHE=0`` turns it off (each process compiles everything itself).
 tests/test_cache.py and the tuning benchmark's runs use their own cache directories.
 
@@ -20,10 +24,12 @@ Two tiers
 The README's test command (what CI runs) skips the **slow tier**: the end-to-end runs whose
 parts each have a test of their own in the default tier. They are the quick modes of the
 benchmark and experiment scripts that regenerate the README's tables, the training step split
-over two host devices, and notebooks 03-05 (the tuning walkthrough, scaling,
-identification). Each is a whole subprocess or notebook that compiles its own training or
-sweep programs. ``--slow`` runs them too (the whole suite), ``--slow -m slow`` only them. A
-test joins the tier by ``@pytest.mark.slow``, a notebook by ``SLOW_NOTEBOOKS``.
+over two host devices, the runs of two training options that are off by default (adversarial
+training, iterate averaging), the worst-case search under sampled tasks, and notebooks 03-05
+(the tuning walkthrough, scaling, identification). Each compiles its own training or sweep
+programs, most in a subprocess or a notebook kernel. ``--slow`` runs them too (the whole
+suite), ``--slow -m slow`` only them. A test joins the tier by ``@pytest.mark.slow``, a
+notebook by ``SLOW_NOTEBOOKS``.
 """
 
 import os
@@ -37,7 +43,7 @@ from jaxhydro._cache import switched_off
 
 _SESSION_DIR_ENV = "JAXHYDRO_TEST_SESSION_CACHE_DIR"  # set by the session's first process
 _SWITCH_ENV = "JAXHYDRO_TEST_COMPILATION_CACHE"  # "0": no cache in the tests
-_MIN_COMPILE_TIME_S = "0.5"  # programs compiled faster than this are not stored
+_MIN_COMPILE_TIME_S = "0"  # every program is stored (the eager operations' too)
 
 
 # Notebooks of the slow tier (nbmake items have no decorator): their API paths are tested in
@@ -57,6 +63,9 @@ def pytest_addoption(parser):
 
 
 def pytest_collection_modifyitems(config, items):
+    missing = SLOW_NOTEBOOKS - {p.name for p in (config.rootpath / "notebooks").glob("*.ipynb")}
+    if missing:  # a renamed notebook would otherwise leave the slow tier unnoticed
+        raise pytest.UsageError(f"SLOW_NOTEBOOKS names no notebook: {sorted(missing)}")
     for item in items:
         if item.path.suffix == ".ipynb" and item.path.name in SLOW_NOTEBOOKS:
             item.add_marker(pytest.mark.slow)

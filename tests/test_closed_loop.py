@@ -265,8 +265,11 @@ def test_friction_compensation_reduces_error(paper_runs):
 def test_substeps_in_a_loop_equal_the_unrolled_substeps():
     plant = jh.load_axis("boom")
     gains = jh.design_gains(plant)
-    looped = jh.SimulationOptions(duration=0.5, metric_start=0.2, unroll_substeps=False)
-    unrolled = jh.SimulationOptions(duration=0.5, metric_start=0.2, unroll_substeps=True)
+    # 2 RK4 substeps (not the default 6): the same looped-vs-unrolled arithmetic, a third of
+    # the unrolled program to compile.
+    common = dict(duration=0.5, metric_start=0.2, substeps=2)
+    looped = jh.SimulationOptions(**common, unroll_substeps=False)
+    unrolled = jh.SimulationOptions(**common, unroll_substeps=True)
     a = jax.jit(lambda g: jh.simulate(plant, g, options=looped))(gains)
     b = jax.jit(lambda g: jh.simulate(plant, g, options=unrolled))(gains)
     for name in ("position", "p_cap", "p_rod", "u"):

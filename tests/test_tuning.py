@@ -391,6 +391,7 @@ def test_paired_acceptance_test_undoes_steps_that_fail_the_shared_plants(tmp_pat
     assert np.isfinite(run.after["rms_position_error_m"]["cvar90"])
 
 
+@pytest.mark.slow
 def test_iterate_averaging_validates_and_returns_the_weighted_geometric_mean(tmp_path):
     """average_decay = d: after step t the gains validated and returned are the iterates'
     geometric mean with weights d ** (t - i) (the log-gains' bias-corrected moving average),
@@ -859,6 +860,7 @@ def test_tuning_over_sampled_digging_tasks_holds_out_tasks():
         TuningConfig(task="swimming")
 
 
+@pytest.mark.slow
 def test_adversarial_training_and_the_worst_case_check_carry_the_tasks(tmp_path):
     """With a task distribution, the adversarial search runs each start under its pool
     plant's task, the buffer (plants and tasks) survives a checkpoint: an interrupted and

@@ -68,6 +68,7 @@ def test_projected_ascent_raises_the_error_and_stays_in_the_box():
         worst_case(gains, nominal, unc, options=SHORT, objective="nope")
 
 
+@pytest.mark.slow
 def test_worst_case_searches_each_start_under_its_own_task():
     """Starts carrying sampled digging tasks: each start's best value is the RMS error of an
     independent simulate of the returned scenario with its task (the task was used, and is
