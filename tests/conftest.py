@@ -12,10 +12,6 @@ compiled programs there; the controller deletes it at the end. So every program 
 compiled by this session (nothing comes from an earlier run or from the user's own cache,
 ``~/.cache/jaxhydro``), and results are bit-identical with and without the cache (JAX keys
 entries by program, versions, flags and devices; ``tests/test_cache.py``).
-Every program is stored, however fast it compiled: the eager operations of the tests and the
-library (one small program per operation, shape and dtype) take 40-80 ms each to compile on a
-2-core host, 308 of them were 26 s of a 58 s run of test_references.py and test_tasks.py, and
-each worker and subprocess would otherwise compile them all again.
 ``JAXHYDRO_TEST_COMPILATION_CACHE=0`` turns it off (each process compiles everything itself).
 tests/test_cache.py and the tuning benchmark's runs use their own cache directories.
 
@@ -25,11 +21,11 @@ The README's test command (what CI runs) skips the **slow tier**: the end-to-end
 parts each have a test of their own in the default tier. They are the quick modes of the
 benchmark and experiment scripts that regenerate the README's tables, the training step split
 over two host devices, the runs of two training options that are off by default (adversarial
-training, iterate averaging), the worst-case search under sampled tasks, and notebooks 03-05
-(the tuning walkthrough, scaling, identification). Each compiles its own training or sweep
-programs, most in a subprocess or a notebook kernel. ``--slow`` runs them too (the whole
-suite), ``--slow -m slow`` only them. A test joins the tier by ``@pytest.mark.slow``, a
-notebook by ``SLOW_NOTEBOOKS``.
+training, iterate averaging), the worst-case search under sampled tasks, and notebooks 02-05
+(sensitivity, the tuning walkthrough, scaling, identification). Each compiles its own
+training or sweep programs, most in a subprocess or a notebook kernel. ``--slow`` runs them
+too (the whole suite), ``--slow -m slow`` only them. A test joins the tier by
+``@pytest.mark.slow``, a notebook by ``SLOW_NOTEBOOKS``.
 """
 
 import os
@@ -43,13 +39,18 @@ from jaxhydro._cache import switched_off
 
 _SESSION_DIR_ENV = "JAXHYDRO_TEST_SESSION_CACHE_DIR"  # set by the session's first process
 _SWITCH_ENV = "JAXHYDRO_TEST_COMPILATION_CACHE"  # "0": no cache in the tests
-_MIN_COMPILE_TIME_S = "0"  # every program is stored (the eager operations' too)
+_MIN_COMPILE_TIME_S = "0.5"  # programs compiled faster than this are not stored
 
 
 # Notebooks of the slow tier (nbmake items have no decorator): their API paths are tested in
-# test_tuning.py, test_sweep.py and test_estimation.py.
+# test_gradients.py, test_tuning.py, test_sweep.py and test_estimation.py.
 SLOW_NOTEBOOKS = frozenset(
-    {"03_tuning_walkthrough.ipynb", "04_scaling.ipynb", "05_identification.ipynb"}
+    {
+        "02_sensitivity.ipynb",
+        "03_tuning_walkthrough.ipynb",
+        "04_scaling.ipynb",
+        "05_identification.ipynb",
+    }
 )
 
 
@@ -58,7 +59,7 @@ def pytest_addoption(parser):
         "--slow",
         action="store_true",
         default=False,
-        help="also run the slow tier (end-to-end runs, benchmark quick modes, notebooks 03-05)",
+        help="also run the slow tier (end-to-end runs, benchmark quick modes, notebooks 02-05)",
     )
 
 

@@ -175,7 +175,9 @@ def _smooth_setup(**changes):
 
 
 def test_gradient_matches_finite_differences_through_the_whole_loss():
-    setup = _smooth_setup()
+    # The sliding-demand penalty active on every plant (onset 0.1, see the test below), so
+    # that its gradient is checked with the rest of the loss's.
+    setup = _smooth_setup(sliding_weight=2.0, sliding_onset=0.1)
     assert setup.config.dtype == tuning.TuningConfig().dtype == "float64"
     obj = setup.objective
     # Four smooth plants and one that fails (NaN mass): masked, counted, no NaN leak.
@@ -233,20 +235,8 @@ def test_sliding_penalty_adds_relu_of_the_demand_ratio_to_each_sample_cost():
     assert float(loss) == pytest.approx(expected, rel=1e-12)
     plain_loss, _ = plain.objective.split_loss(trainable, fixed, batch)
     assert float(loss) > float(plain_loss)
-    # The tuner's gradient (reverse mode, per sample, masked): d/dK against a central
-    # difference (forward and reverse mode agree on the whole loss: the test above).
-    _, g_rev, _ = jax.jit(lambda t: obj.value_and_grad(t, fixed, batch, "reverse"))(trainable)
-    vec, unravel = setup.param.flatten(trainable)
-    gr = np.asarray(setup.param.flatten(g_rev)[0])
-    loss_fn = jax.jit(lambda t: obj.split_loss(t, fixed, batch)[0])
-    probe = jax.tree.map(jnp.zeros_like, trainable)
-    probe = eqx.tree_at(lambda g: g.K, probe, jnp.ones_like(trainable.K))
-    k = int(np.argmax(np.asarray(setup.param.flatten(probe)[0])))  # K's place in the vector
-    h = 1e-4
-    e = jnp.zeros_like(vec).at[k].set(h)
-    fd = (float(loss_fn(unravel(vec + e))) - float(loss_fn(unravel(vec - e)))) / (2 * h)
-    assert fd < 0  # a larger K lowers q
-    assert gr[k] == pytest.approx(fd, rel=1e-5)
+    # Its gradient: the test above checks the whole loss's, forward and reverse mode against
+    # central differences, with this penalty active on every plant.
 
 
 # -- the CLI: outputs, compile once, resume, CMA-ES ----------------------------------------
