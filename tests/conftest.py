@@ -17,8 +17,8 @@ tests/test_cache.py and the tuning benchmark's runs use their own cache director
 
 Two tiers
 ---------
-The README's test command (what CI runs) skips the **slow tier**: the end-to-end runs whose
-parts each have a test of their own in the default tier. They are the quick modes of the
+The README's test command (what CI runs) skips the **slow tier**: end-to-end runs, most of
+whose parts have a test of their own in the default tier. They are the quick modes of the
 benchmark and experiment scripts that regenerate the README's tables, the training step split
 over two host devices, the runs of two training options that are off by default (adversarial
 training, iterate averaging), the worst-case search under sampled tasks, and notebooks 02-05
@@ -26,6 +26,16 @@ training, iterate averaging), the worst-case search under sampled tasks, and not
 training or sweep programs, most in a subprocess or a notebook kernel. ``--slow`` runs them
 too (the whole suite), ``--slow -m slow`` only them. A test joins the tier by
 ``@pytest.mark.slow``, a notebook by ``SLOW_NOTEBOOKS``.
+
+What only the slow tier checks (run it before a change to these lands):
+- that each benchmark and experiment script runs end to end and writes its table;
+- the tuner's training step on two host devices: the single-device costs and gradients, and
+  one compile of the update step (the forward sweep's sharding is in the default tier,
+  test_sweep.py);
+- adversarial rounds inside ``run_adam`` and their plant buffer across a checkpoint (the
+  search itself, ``jaxhydro.worst_case``, is in the default tier), and iterate averaging;
+- the worst-case CLI's report (its error paths are in the default tier);
+- notebooks 02-05 as documents that run.
 """
 
 import os
