@@ -220,7 +220,8 @@ def test_sliding_penalty_adds_relu_of_the_demand_ratio_to_each_sample_cost():
     assert plain.objective.sliding is None and obj.sliding.weight == 2.0
     theta = setup.param.init(jnp.float64)
     trainable, fixed = setup.param.partition(theta)
-    loss, info = jax.jit(lambda t: obj.split_loss(t, fixed, batch))(trainable)
+    split = jax.jit(lambda t: obj.split_loss(t, fixed, batch))
+    loss, info = split(trainable)
     # Independently: each plant's run with the demand metric, the cost by hand, mean + CVaR.
     gains = setup.param.gains(theta)
     metric = jh.SlidingGainDemand(jh.NominalModel.from_plant(setup.nominal))
@@ -235,8 +236,17 @@ def test_sliding_penalty_adds_relu_of_the_demand_ratio_to_each_sample_cost():
     assert float(loss) == pytest.approx(expected, rel=1e-12)
     plain_loss, _ = plain.objective.split_loss(trainable, fixed, batch)
     assert float(loss) > float(plain_loss)
-    # Its gradient: the test above checks the whole loss's, forward and reverse mode against
-    # central differences, with this penalty active on every plant.
+    # d/dK by a central difference (the program above, no gradient compiled here): a larger
+    # K lowers q. The tuner's gradient of this loss: the test above checks it, forward and
+    # reverse mode against central differences, with this penalty active on every plant.
+    vec, unravel = setup.param.flatten(trainable)
+    probe = jax.tree.map(jnp.zeros_like, trainable)
+    probe = eqx.tree_at(lambda g: g.K, probe, jnp.ones_like(trainable.K))
+    k = int(np.argmax(np.asarray(setup.param.flatten(probe)[0])))  # K's place in the vector
+    h = 1e-4
+    e = jnp.zeros_like(vec).at[k].set(h)
+    fd = (float(split(unravel(vec + e))[0]) - float(split(unravel(vec - e))[0])) / (2 * h)
+    assert fd < 0
 
 
 # -- the CLI: outputs, compile once, resume, CMA-ES ----------------------------------------
