@@ -46,16 +46,27 @@ def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
     """Two independent standard normals for sample ``step`` of the run keyed by ``key``.
 
     One Threefry-2x32 block (JAX's own counter-based generator, ``jax.extend.random``) of the
-    key and the counter ``(step, 0)`` gives two 32-bit words; each becomes a uniform in
-    (-1, 1) from its top 23 bits and a normal by ``sqrt(2) erfinv(u)``, the transform of
-    ``jax.random.normal`` (:func:`normal_from_bits`). Distinct steps are distinct counters,
-    so the draws are independent across steps and channels (tested: mean, variance, lag-1
-    autocorrelation, cross correlation, Kolmogorov-Smirnov against the normal CDF); the
-    tails are cut at
-    ``sqrt(2) erfinv(1 - 2^-23) = 5.3`` standard deviations (probability 1e-7). Computed in
-    float32 whatever ``dtype`` (then cast), so float32 and float64 runs of the same scenario
-    see the same noise. One block per step costs half of ``normal(fold_in(key, step))``
-    (which hashes twice). Keys of another PRNG implementation fall back to the latter.
+    key and the counter ``(step, 0)`` gives two 32-bit words, whose top 23 bits each become
+    the normals, computed in float32 (then cast to ``dtype``):
+
+    - in a float64 run, each word gives a uniform ``u`` in (-1, 1) and a normal
+      ``sqrt(2) erfinv(u)``, the transform of ``jax.random.normal``
+      (:func:`normal_from_bits`; tails cut at ``sqrt(2) erfinv(1 - 2^-23) = 5.3`` standard
+      deviations, probability 1e-7);
+    - in a float32 run, the two words give both normals at once by the Box-Muller transform
+      (:func:`box_muller_from_bits`; tails cut at ``sqrt(2 ln 2^23) = 5.65``): a logarithm, a
+      square root and two short polynomials where ``erfinv`` costs a ``log1p`` and two
+      degree-8 polynomials per normal. Float32 sweeps ran 1.07x faster with it
+      (``benchmarks/results/noise_transform.md``); float64 runs, the tuner's and its
+      published tables among them, keep the transform of earlier versions and their results
+      bit for bit. So a float32 and a float64 run of one scenario see other noise of the same
+      distribution.
+
+    Distinct steps are distinct counters, so the draws are independent across steps and
+    channels (tested in both dtypes: mean, variance, lag-1 autocorrelation, cross
+    correlation, Kolmogorov-Smirnov against the normal CDF). One block per step costs half of
+    ``normal(fold_in(key, step))`` (which hashes twice). Keys of another PRNG implementation
+    fall back to the latter.
 
     The block is computed by :func:`threefry_2x32_unrolled`, bit for bit
     ``jax.extend.random.threefry_2x32(key, (step, 0))`` (tested), whose CPU lowering is a
@@ -71,6 +82,8 @@ def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
     key = jnp.asarray(key, jnp.uint32)
     count = jnp.asarray(step).astype(jnp.uint32)
     w0, w1 = threefry_2x32_unrolled(key[..., 0], key[..., 1], count, jnp.zeros_like(count))
+    if jnp.dtype(dtype) == jnp.float32:
+        return box_muller_from_bits(w0, w1)
     z0, z1 = normal_from_bits(w0), normal_from_bits(w1)
     return z0.astype(dtype), z1.astype(dtype)
 
@@ -113,6 +126,51 @@ def normal_from_bits(bits: ArrayLike) -> ArrayLike:
     k = (jnp.asarray(bits, jnp.uint32) >> jnp.uint32(9)).astype(jnp.int32)  # [0, 2^23)
     u = (2 * k + (1 - 2**23)).astype(jnp.float32) * jnp.float32(2.0**-23)  # exact
     return jnp.float32(np.sqrt(2.0)) * jax.lax.erf_inv(u)
+
+
+# Taylor coefficients of sin(x) / x and cos(x) in x^2, to x^8: on |x| <= pi/4 the
+# truncation errors are below 3e-9 and 2.5e-8, under float32's half ulp of 1 (6e-8).
+_SIN_COEFFS = (-1 / 6, 1 / 120, -1 / 5040, 1 / 362880)
+_COS_COEFFS = (-1 / 2, 1 / 24, -1 / 720, 1 / 40320)
+
+
+def _horner(x2, coeffs):
+    acc = jnp.float32(coeffs[-1])
+    for c in coeffs[-2::-1]:
+        acc = jnp.float32(c) + x2 * acc
+    return 1 + x2 * acc
+
+
+def box_muller_from_bits(bits0: ArrayLike, bits1: ArrayLike) -> tuple:
+    """Two independent standard normals (float32) from two 32-bit words, by Box-Muller.
+
+    The top 23 bits ``k0`` of ``bits0`` give the uniform ``u = (k0 + 1) 2^-23`` in (0, 1]
+    and the radius ``r = sqrt(-2 ln u)`` (at most ``sqrt(2 ln 2^23) = 5.65``); the top 23
+    bits ``k1`` of ``bits1`` the angle ``theta = 2 pi (k1 + 1/2) 2^-23``; the normals are
+    ``(r cos theta, r sin theta)``. The angle is reduced in integer arithmetic, exactly: its
+    top two bits are the quadrant ``q``, the other 21 the offset ``x`` in (-pi/4, pi/4) from
+    the quadrant's middle, so ``theta = q pi/2 + pi/4 + x``, where short polynomials give
+    ``sin x`` and ``cos x`` to float32's rounding, and ``cos(pi/4 + x) = (cos x - sin x) /
+    sqrt(2)``, ``sin(pi/4 + x) = (cos x + sin x) / sqrt(2)`` (the ``1/sqrt(2)`` taken into
+    ``r / sqrt(2) = sqrt(-ln u)``). Every uniform and offset is built from integers and
+    converted once, exactly (:func:`normal_from_bits`): no value is 0 or non-finite. Tested
+    against numpy's ``log``, ``cos`` and ``sin`` of the same words in float64.
+    """
+    k0 = (jnp.asarray(bits0, jnp.uint32) >> jnp.uint32(9)).astype(jnp.int32)  # [0, 2^23)
+    k1 = (jnp.asarray(bits1, jnp.uint32) >> jnp.uint32(9)).astype(jnp.int32)
+    u = (k0 + 1).astype(jnp.float32) * jnp.float32(2.0**-23)  # (0, 1], exact
+    half_radius = jnp.sqrt(-jnp.log(u))  # r / sqrt(2)
+    quadrant = k1 >> 21
+    offset = k1 & (2**21 - 1)  # theta - q pi/2 = (offset + 1/2) 2 pi 2^-23
+    x = (2 * offset + (1 - 2**21)).astype(jnp.float32) * jnp.float32(np.pi * 2.0**-23)
+    x2 = x * x
+    sin_x, cos_x = x * _horner(x2, _SIN_COEFFS), _horner(x2, _COS_COEFFS)
+    c, s = cos_x - sin_x, cos_x + sin_x  # sqrt(2) cos(pi/4 + x), sqrt(2) sin(pi/4 + x)
+    odd = (quadrant & 1) == 1  # a quarter turn: (cos, sin) -> (-sin, cos)
+    c, s = jnp.where(odd, -s, c), jnp.where(odd, c, s)
+    far = quadrant >= 2  # a half turn: (cos, sin) -> (-cos, -sin)
+    c, s = jnp.where(far, -c, c), jnp.where(far, -s, s)
+    return half_radius * c, half_radius * s
 
 
 class PressureNoiseSensor(AbstractSensor):

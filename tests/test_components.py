@@ -292,11 +292,14 @@ def test_settling_time_sees_a_slow_controller():
 # -- sensor noise ----------------------------------------------------------------------
 
 
-def test_noise_statistics():
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_noise_statistics(dtype):
+    # float64: sqrt(2) erfinv of each word; float32: Box-Muller of the block's two words.
     key = jax.random.key(11)
     steps = jnp.arange(20_000)
-    z = jax.vmap(lambda k: jnp.stack(jh.blocks.pressure_noise(key, k, jnp.float64)))(steps)
-    z = np.asarray(z)
+    z = jax.vmap(lambda k: jnp.stack(jh.blocks.pressure_noise(key, k, dtype)))(steps)
+    assert z.dtype == dtype
+    z = np.asarray(z, np.float64)
     n = z.shape[0]
     assert np.all(np.abs(z.mean(axis=0)) < 4 / np.sqrt(n))
     # Variance within 4 standard errors of 1 (var of a sample variance ~ 2/n).
@@ -305,27 +308,82 @@ def test_noise_statistics():
         lag1 = np.corrcoef(z[:-1, c], z[1:, c])[0, 1]
         assert abs(lag1) < 4 / np.sqrt(n)
     assert abs(np.corrcoef(z[:, 0], z[:, 1])[0, 1]) < 4 / np.sqrt(n)
-    # The distribution itself: Kolmogorov-Smirnov against the standard normal CDF.
+    # Box-Muller's pair is independent, not only uncorrelated: the squares are uncorrelated
+    # too (their correlation is 0 for independent normals; a shared radius would give > 0).
+    assert abs(np.corrcoef(z[:, 0] ** 2, z[:, 1] ** 2)[0, 1]) < 4 / np.sqrt(n)
+    # The distribution itself: Kolmogorov-Smirnov against the standard normal CDF, per
+    # channel and for the channels pooled (and kurtosis 3 within 4 standard errors, 24/n).
     from scipy import stats
 
-    for c in range(2):
-        assert stats.kstest(z[:, c], "norm").pvalue > 1e-3
+    for x in (z[:, 0], z[:, 1], z.ravel()):
+        assert stats.kstest(x, "norm").pvalue > 1e-3
+    assert abs(stats.kurtosis(z.ravel(), fisher=False) - 3) < 4 * np.sqrt(24 / (2 * n))
     # Another key gives other numbers.
-    other = jnp.stack(jh.blocks.pressure_noise(jax.random.key(12), 0, jnp.float64))
-    assert not np.allclose(np.asarray(other), z[0])
-    # The same draws in float32 (cast), so float32 and float64 sweeps see the same noise.
-    z32 = jax.vmap(lambda k: jnp.stack(jh.blocks.pressure_noise(key, k, jnp.float32)))(steps[:50])
-    np.testing.assert_array_equal(np.asarray(z32, np.float64), z[:50])
+    other = jnp.stack(jh.blocks.pressure_noise(jax.random.key(12), 0, dtype))
+    assert not np.allclose(np.asarray(other, np.float64), z[0])
+
+
+def test_float64_noise_is_the_float32_erfinv_draw_cast():
+    # float64 runs keep the transform of earlier versions, computed in float32 and cast
+    # (results of the published float64 tables unchanged bit for bit).
+    from jaxhydro._sensors import normal_from_bits, threefry_2x32_unrolled
+
+    key = jax.random.key(11)
+    steps = jnp.arange(50, dtype=jnp.uint32)
+    z = jax.vmap(lambda k: jnp.stack(jh.blocks.pressure_noise(key, k, jnp.float64)))(steps)
+    data = jax.random.key_data(key)
+    w0, w1 = threefry_2x32_unrolled(data[0], data[1], steps, jnp.zeros_like(steps))
+    ref = jnp.stack([normal_from_bits(w0), normal_from_bits(w1)], axis=1)
+    assert ref.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(z), np.asarray(ref, np.float64))
+
+
+def test_box_muller_against_numpy_and_over_every_word():
+    """The float32 transform against numpy's float64 log, cos and sin of the same words
+    (an independent evaluation of ``r cos theta``, ``r sin theta``), for random words and for
+    every value of the radius's 23 bits and of the angle's: finite, within 4 eps of the
+    radius, the extreme radius sqrt(2 ln 2^23), and a symmetric angle grid."""
+    from jaxhydro._sensors import box_muller_from_bits
+
+    eps = np.finfo(np.float32).eps
+
+    def reference(w0, w1):
+        k0 = (np.asarray(w0) >> 9).astype(np.float64)
+        k1 = (np.asarray(w1) >> 9).astype(np.float64)
+        r = np.sqrt(-2 * np.log((k0 + 1) * 2.0**-23))
+        theta = 2 * np.pi * (k1 + 0.5) * 2.0**-23
+        return r, r * np.cos(theta), r * np.sin(theta)
+
+    f = jax.jit(jax.vmap(box_muller_from_bits))
+    rng = np.random.default_rng(9)
+    w = rng.integers(0, 2**32, size=(2, 200_000), dtype=np.uint32)
+    every = (np.arange(2**23, dtype=np.uint32) << np.uint32(9)) | np.uint32(0x1FF)
+    for w0, w1 in ((w[0], w[1]), (every, rng.permutation(every)), (rng.permutation(every), every)):
+        z0, z1 = (np.asarray(x, np.float64) for x in f(jnp.asarray(w0), jnp.asarray(w1)))
+        assert np.all(np.isfinite(z0)) and np.all(np.isfinite(z1))
+        r, c, s = reference(w0, w1)
+        # errors relative to the radius (the scale of both coordinates), plus a tiny floor
+        assert np.max(np.abs(z0 - c) / (r + 1e-30)) < 4 * eps
+        assert np.max(np.abs(z1 - s) / (r + 1e-30)) < 4 * eps
+    radius = np.hypot(z0, z1)  # w0 = every word: every radius
+    assert radius.max() == pytest.approx(np.sqrt(2 * 23 * np.log(2)), rel=1e-6)
+    assert radius.min() == 0  # u = 1
+    # the angle grid is symmetric: the words k and 2^23 - 1 - k give mirrored angles
+    one = np.full(2**23, (2**22) << 9, np.uint32)  # a fixed radius word
+    a0, a1 = (np.asarray(x) for x in f(jnp.asarray(one), jnp.asarray(every)))
+    np.testing.assert_array_equal(a1, -a1[::-1])
+    np.testing.assert_array_equal(a0, a0[::-1])
 
 
 def test_unrolled_threefry_is_jax_threefry_bit_for_bit():
     """The noise's hash, written out round by round for speed, against JAX's own
     jax.extend.random.threefry_2x32 (the reference), on random keys and counters, under jit
-    and vmap; and pressure_noise is that block's words through normal_from_bits, so the
-    noise stream is JAX's Threefry of (step, 0)."""
+    and vmap; and pressure_noise is that block's words through box_muller_from_bits
+    (float32) and normal_from_bits (float64), so the noise stream is JAX's Threefry of
+    (step, 0)."""
     from jax.extend.random import threefry_2x32
 
-    from jaxhydro._sensors import normal_from_bits, threefry_2x32_unrolled
+    from jaxhydro._sensors import box_muller_from_bits, normal_from_bits, threefry_2x32_unrolled
 
     rng = np.random.default_rng(5)
     words = jnp.asarray(rng.integers(0, 2**32, size=(4, 3000), dtype=np.uint32))
@@ -338,11 +396,24 @@ def test_unrolled_threefry_is_jax_threefry_bit_for_bit():
     np.testing.assert_array_equal(np.asarray(ours[1]), np.asarray(ref[:, 1]))
     key = jax.random.key(21)
     steps = jnp.arange(0, 2**32 - 1, 2**22, dtype=jnp.uint32)
-    z = jax.jit(jax.vmap(lambda k: jnp.stack(jh.blocks.pressure_noise(key, k, jnp.float32))))(steps)
     bits = jax.vmap(
         lambda k: threefry_2x32(jax.random.key_data(key), jnp.stack([k, jnp.uint32(0)]))
     )(steps)
-    np.testing.assert_array_equal(np.asarray(z), np.asarray(normal_from_bits(bits)))
+    for dtype in (jnp.float32, jnp.float64):
+        z = jax.jit(jax.vmap(lambda k, d=dtype: jnp.stack(jh.blocks.pressure_noise(key, k, d))))(
+            steps
+        )
+        if dtype == jnp.float32:
+            # compiled alike (XLA:CPU contracts a product and a sum into one rounding
+            # under jit, eagerly not)
+            pair = jax.jit(jax.vmap(lambda b: jnp.stack(box_muller_from_bits(b[0], b[1]))))
+            np.testing.assert_array_equal(np.asarray(z), np.asarray(pair(bits)))
+        else:
+            # the float32 erfinv feeding a float64 cast rounds otherwise under jit than
+            # eagerly (a few float32 ulps of 1; the float64 program is the one of the
+            # versions before the float32 transform changed)
+            ref = np.asarray(normal_from_bits(bits), np.float64)
+            np.testing.assert_allclose(np.asarray(z), ref, rtol=0, atol=4e-7)
 
 
 def test_noise_transform_is_finite_and_the_same_under_jit_for_every_word():
