@@ -29,6 +29,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 from jaxhydro._cpu import (
@@ -112,16 +113,29 @@ def _run_sweep(cwd: Path, args, dtype: str, pythonpath: Path | None = None) -> d
 
 
 def _run_yardstick(directory: Path, args, dtype: str) -> dict:
+    """The yardstick's row for ``dtype``. run.py times float32, then float64, in one
+    process: stopped once it has printed the row asked for (a float32 row then costs no
+    float64 run, which on a shared host also keeps the rounds short)."""
     cmd = [sys.executable, "run.py", str(args.n), str(args.steps), str(args.repeats)]
-    proc = subprocess.run(
-        cmd, cwd=directory, env=_env(), capture_output=True, text=True, check=False
-    )
-    if proc.returncode != 0:
-        return {"error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
-    for line in proc.stdout.splitlines():
-        row = json.loads(line)
-        if row.get("dtype") == dtype:
-            return row
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(
+            cmd, cwd=directory, env=_env(), stdout=subprocess.PIPE, stderr=err, text=True
+        )
+        try:
+            for line in proc.stdout:
+                try:
+                    row = json.loads(line)
+                except ValueError:
+                    continue
+                if row.get("dtype") == dtype:
+                    return row
+        finally:
+            proc.kill()
+            proc.wait()
+        err.seek(0)
+        tail = err.read().strip().splitlines()[-1:]
+    if proc.returncode not in (0, -9):
+        return {"error": tail or ["failed"]}
     return {"error": [f"yardstick printed no {dtype} row"]}
 
 

@@ -9,8 +9,9 @@ uncertain plant quantity, so each sampled plant has its own noise level).
 counter-based generator (one Threefry block of the run's key and the counter ``k``,
 :func:`pressure_noise`): nothing is stored per step, memory is independent of the horizon,
 and a run's noise depends only on its key and the step index, so the same seed gives the
-same noise whatever the chunking or device count of a sweep, and float32 and float64 runs
-draw the same numbers. With no key (``noise_key=None`` in :func:`~jaxhydro.simulate`) no
+same noise whatever the chunking or device count of a sweep. Float32 and float64 runs turn the
+same random words into normals by two transforms (:func:`pressure_noise`), so they see other
+noise of the same distribution. With no key (``noise_key=None`` in :func:`~jaxhydro.simulate`) no
 noise is drawn at all.
 """
 
