@@ -19,6 +19,13 @@ loop threshold of :func:`jaxhydro.configure_cpu` and one host device. The table 
 median over rounds and every ratio to ``run_sweep`` computed round by round (then the
 median), so a busy moment inflates neither side. Writes ``--out`` (default
 ``runs/bench/throughput.md``; never a tracked file unless asked).
+
+``--paired`` times run_sweep and the yardstick's own kernel (its ``kernels.py`` and
+``model.py`` imported from ``--yardstick DIR`` and set up as its ``run.py`` does, never
+copied) in one process per round and dtype, call by call alternately, and gives their ratio
+as the median over all pairs of adjacent calls: on a host whose load changes over minutes,
+as this project's shared machines do, separate processes can each meet another load (their
+round-by-round ratios spread by 2x), adjacent calls seconds apart meet the same.
 """
 
 from __future__ import annotations
@@ -59,7 +66,7 @@ XLA_OPTIONS = (
 OPTIONS_TEXT = "XLA small-while-loop and multi-output-fusion options"
 
 # Runs with whichever jaxhydro is first on sys.path (this checkout, or a baseline revision's).
-_SWEEP_WORKER = r"""
+_SETUP = r"""
 import json, statistics, sys, time
 import jax
 jax.config.update("jax_enable_x64", True)
@@ -76,6 +83,10 @@ if noise == "none":
 scen = scen.astype(jnp.dtype(dtype))
 extra = {} if substeps == "default" else {"substeps": int(substeps)}
 opts = jh.SimulationOptions(duration=steps * 0.002, metric_start=min(1.0, steps * 0.001), **extra)
+"""
+_SWEEP_WORKER = (
+    _SETUP
+    + r"""
 t0 = time.perf_counter()
 r = jh.run_sweep(scen, gains, options=opts, chunk_size=None)
 first = time.perf_counter() - t0
@@ -89,6 +100,49 @@ ok = float((r.status == 0).mean())
 print(json.dumps(dict(first_call_s=first, wall_s=w, msteps_per_s=n * steps / w / 1e6, ok=ok,
                       rms_mean=float(r.metrics.rms_position_error_m.mean()))))
 """
+)
+
+
+# --paired: run_sweep (as _SWEEP_WORKER) and the yardstick's own kernel (its kernels.py and
+# model.py imported from the --yardstick folder, set up as its run.py does) compiled in one
+# process, then timed call by call alternately.
+_PAIRED_WORKER = (
+    _SETUP
+    + r"""
+yard = sys.argv[7]
+sys.path.insert(0, yard)
+import kernels as K, model as m
+P, Mo = K.sample(n, extras=True)
+dt = jnp.dtype(dtype)
+f = jax.jit(jax.vmap(K.make_sim(extras=True, n=2, dtype=dt, nsteps=steps), in_axes=(0, 0, None)))
+yargs = [{k: jnp.asarray(v, dt) for k, v in d.items()} for d in (P, Mo, m.GAINS0)]
+def sweep():
+    return jh.run_sweep(scen, gains, options=opts, chunk_size=None)
+def yardstick():
+    return jax.block_until_ready(f(*yargs))
+r = sweep(); yardstick()
+walls = {"run_sweep": [], "yardstick": []}
+for i in range(reps):
+    for name in (("run_sweep", "yardstick") if i % 2 == 0 else ("yardstick", "run_sweep")):
+        t0 = time.perf_counter()
+        (sweep if name == "run_sweep" else yardstick)()
+        walls[name].append(time.perf_counter() - t0)
+ratios = [y / s for s, y in zip(walls["run_sweep"], walls["yardstick"])]
+rate = {k: n * steps / statistics.median(w) / 1e6 for k, w in walls.items()}
+ok = float((r.status == 0).mean())
+print(json.dumps(dict(run_sweep=rate["run_sweep"], yardstick=rate["yardstick"],
+                      pair_ratios=ratios, ok=ok)))
+"""
+)
+
+
+def _run_paired(directory: Path, args, dtype: str) -> dict:
+    cmd = [sys.executable, "-c", _PAIRED_WORKER, str(args.n), str(args.steps), dtype]
+    cmd += [str(args.repeats), args.noise, str(args.substeps), str(directory.resolve())]
+    proc = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        return {"error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def _env():
@@ -158,6 +212,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--baseline-rev", default=None, help="git revision of the previous code")
     p.add_argument("--yardstick", type=Path, default=DEFAULT_YARDSTICK, help="run.py's folder")
+    p.add_argument(
+        "--paired",
+        action="store_true",
+        help="time run_sweep and the yardstick's kernel in one process per round and dtype, "
+        "call by call alternately; their ratio: the median over all pairs of adjacent calls",
+    )
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test")
     return p
@@ -183,12 +243,25 @@ def main(argv=None) -> int:
     yardstick = args.yardstick if (args.yardstick / "run.py").exists() else None
     if yardstick is not None:
         kernels.append("yardstick")
+    if args.paired and yardstick is None:
+        print(f"error: --paired: no run.py in {args.yardstick}", file=sys.stderr)
+        remove_baseline(baseline)
+        return 2
     load_before = load_average()
     results: dict = {(k, d): [] for k in kernels for d in dtypes}
+    pairs: dict = {d: [] for d in dtypes}
     try:
         for r in range(args.rounds):
             for d in dtypes:
                 order = kernels if r % 2 == 0 else kernels[::-1]
+                if args.paired:  # run_sweep and the yardstick from one process
+                    order = [k for k in order if k not in ("run_sweep", "yardstick")]
+                    both = _run_paired(yardstick, args, d)
+                    print(json.dumps({"round": r, "paired": True, "dtype": d, **both}), flush=True)
+                    for k in ("run_sweep", "yardstick"):
+                        row = both if "error" in both else {"msteps_per_s": both[k]}
+                        results[(k, d)].append(row)
+                    pairs[d] += both.get("pair_ratios", [])
                 for k in order:
                     if k == "run_sweep":
                         row = _run_sweep(REPO, args, d)
@@ -212,6 +285,8 @@ def main(argv=None) -> int:
                 for a, b in zip(results[("run_sweep", d)], runs, strict=True)
                 if "msteps_per_s" in a and "msteps_per_s" in b
             ]
+            if args.paired and k == "yardstick":
+                ratios = pairs[d]
             rows.append(
                 [
                     k,
@@ -220,11 +295,19 @@ def main(argv=None) -> int:
                     f"{statistics.median(ratios):.3f}" if ratios else "-",
                 ]
             )
+    paired_text = (
+        f" Paired: run_sweep and the yardstick's kernel (imported from its folder, set up as "
+        f"its run.py) in one process per round and dtype, timed call by call alternately; "
+        f"their ratio is the median over all {args.rounds * args.repeats} pairs of adjacent "
+        f"calls (the rates: medians over rounds of each process's median call)."
+        if args.paired
+        else ""
+    )
     body = [
         f"N = {args.n} bucket samples (default box, noise {args.noise}), {args.steps} control "
         f"steps, RK4 x {args.substeps} substeps (yardstick: its own RK4 x 2), median of "
         f"{args.repeats} calls after compile per process, {args.rounds} interleaved "
-        f"round(s); one host device, {OPTIONS_TEXT}."
+        f"round(s); one host device, {OPTIONS_TEXT}.{paired_text}"
         f" Baseline revision: {args.baseline_rev or '-'}; yardstick: "
         f"{'yes' if yardstick else 'not found'}. A ratio above 1: run_sweep is faster. "
         f"Load average before: {load_before}.",

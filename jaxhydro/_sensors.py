@@ -57,8 +57,9 @@ def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
     - in a float32 run, the two words give both normals at once by the Box-Muller transform
       (:func:`box_muller_from_bits`; tails cut at ``sqrt(2 ln 2^23) = 5.65``): a logarithm, a
       square root and two short polynomials where ``erfinv`` costs a ``log1p`` and two
-      degree-8 polynomials per normal. Float32 sweeps ran 1.07x faster with it
-      (``benchmarks/results/noise_transform.md``); float64 runs, the tuner's and its
+      degree-8 polynomials per normal. Float32 sweeps ran 1.21x faster with it, on a loaded
+      host (``benchmarks/results/noise_transform.md``, rounds 1.09-1.74x; float32's loop
+      body 1256 operations against 1300, ``hlo_ops_noise.md``); float64 runs, the tuner's and its
       published tables among them, keep the transform of earlier versions and their results
       bit for bit. So a float32 and a float64 run of one scenario see other noise of the same
       distribution.
@@ -153,9 +154,10 @@ def box_muller_from_bits(bits0: ArrayLike, bits1: ArrayLike) -> tuple:
     the quadrant's middle, so ``theta = q pi/2 + pi/4 + x``, where short polynomials give
     ``sin x`` and ``cos x`` to float32's rounding, and ``cos(pi/4 + x) = (cos x - sin x) /
     sqrt(2)``, ``sin(pi/4 + x) = (cos x + sin x) / sqrt(2)`` (the ``1/sqrt(2)`` taken into
-    ``r / sqrt(2) = sqrt(-ln u)``). Every uniform and offset is built from integers and
-    converted once, exactly (:func:`normal_from_bits`): no value is 0 or non-finite. Tested
-    against numpy's ``log``, ``cos`` and ``sin`` of the same words in float64.
+    ``r / sqrt(2) = sqrt(-ln u)``). The uniform and the offset are built from integers and
+    converted once, exactly (as in :func:`normal_from_bits`), so ``u`` is never 0 and every
+    normal is finite. Tested against numpy's float64 ``log``, ``cos`` and ``sin`` of the
+    same words, within 4 eps of the radius, over every value of either word's 23 bits.
     """
     k0 = (jnp.asarray(bits0, jnp.uint32) >> jnp.uint32(9)).astype(jnp.int32)  # [0, 2^23)
     k1 = (jnp.asarray(bits1, jnp.uint32) >> jnp.uint32(9)).astype(jnp.int32)

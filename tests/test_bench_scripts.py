@@ -39,6 +39,45 @@ def test_bench_throughput_quick_against_the_yardstick(tmp_path):
     assert re.search(r"RK4 x default substeps", text)
 
 
+def _fake_yardstick(folder):
+    # Stand-ins for the yardstick's kernels.py and model.py (the real ones live outside the
+    # repository): the interface --paired imports, a cheap jittable kernel.
+    folder.mkdir()
+    (folder / "run.py").write_text("raise SystemExit('--paired imports kernels.py')\n")
+    (folder / "model.py").write_text("GAINS0 = {'kp': 1.0}\n")
+    (folder / "kernels.py").write_text(
+        "import numpy as np\n"
+        "import jax.numpy as jnp\n"
+        "def sample(n, extras=False):\n"
+        "    return {'a': np.linspace(0, 1, n)}, {'b': np.ones(n)}\n"
+        "def make_sim(extras=False, n=2, dtype=jnp.float64, nsteps=10):\n"
+        "    def sim(P, Mo, G):\n"
+        "        return dict(sse=P['a'] * Mo['b'] * G['kp'] * nsteps)\n"
+        "    return sim\n"
+    )
+    return folder
+
+
+@pytest.mark.slow
+def test_bench_throughput_paired_times_both_kernels_in_one_process(tmp_path):
+    out = tmp_path / "tp.md"
+    yard = _fake_yardstick(tmp_path / "yard")
+    args = ["--quick", "--paired", "--dtypes", "float32", "--yardstick", str(yard)]
+    assert bench_throughput.main([*args, "--out", str(out)]) == 0
+    text = out.read_text()
+    rows = _rows(text)
+    assert [r[0] for r in rows] == ["run_sweep", "yardstick"]
+    assert float(rows[0][2]) > 0 and float(rows[1][2]) > 0 and float(rows[1][3]) > 0
+    assert "Paired:" in text and "median over all 1 pairs" in text
+
+
+def test_bench_throughput_paired_needs_the_yardstick(tmp_path, capsys):
+    out = tmp_path / "tp.md"
+    args = ["--paired", "--yardstick", str(tmp_path / "absent"), "--out", str(out)]
+    assert bench_throughput.main(args) == 2
+    assert "--paired: no run.py" in capsys.readouterr().err and not out.exists()
+
+
 @pytest.mark.slow
 def test_bench_train_step_quick_times_both_variants(tmp_path):
     from benchmarks import bench_train_step
