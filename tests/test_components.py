@@ -404,8 +404,8 @@ def test_unrolled_threefry_is_jax_threefry_bit_for_bit():
             steps
         )
         if dtype == jnp.float32:
-            # compiled alike (XLA:CPU contracts a product and a sum into one rounding
-            # under jit, eagerly not)
+            # compiled alike: XLA:CPU rounds the fused arithmetic otherwise under jit than
+            # op by op eagerly (1-2 float32 ulps apart)
             pair = jax.jit(jax.vmap(lambda b: jnp.stack(box_muller_from_bits(b[0], b[1]))))
             np.testing.assert_array_equal(np.asarray(z), np.asarray(pair(bits)))
         else:
