@@ -136,15 +136,6 @@ print(json.dumps(dict(run_sweep=rate["run_sweep"], yardstick=rate["yardstick"],
 )
 
 
-def _run_paired(directory: Path, args, dtype: str) -> dict:
-    cmd = [sys.executable, "-c", _PAIRED_WORKER, str(args.n), str(args.steps), dtype]
-    cmd += [str(args.repeats), args.noise, str(args.substeps), str(directory.resolve())]
-    proc = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, check=False)
-    if proc.returncode != 0:
-        return {"error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
-
-
 def _env():
     env = dict(os.environ)
     flags = env.get("XLA_FLAGS", "")
@@ -154,16 +145,27 @@ def _env():
     return env
 
 
-def _run_sweep(cwd: Path, args, dtype: str, pythonpath: Path | None = None) -> dict:
+def _run_worker(
+    code: str, cwd: Path, args, dtype: str, extra=(), pythonpath: Path | None = None
+) -> dict:
+    """A worker script in a fresh process: its last stdout line as JSON, or the error."""
     env = _env()
     if pythonpath is not None:
         env["PYTHONPATH"] = str(pythonpath)
-    cmd = [sys.executable, "-c", _SWEEP_WORKER, str(args.n), str(args.steps), dtype]
-    cmd += [str(args.repeats), args.noise, str(args.substeps)]
+    cmd = [sys.executable, "-c", code, str(args.n), str(args.steps), dtype]
+    cmd += [str(args.repeats), args.noise, str(args.substeps), *extra]
     proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         return {"error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _run_sweep(cwd: Path, args, dtype: str, pythonpath: Path | None = None) -> dict:
+    return _run_worker(_SWEEP_WORKER, cwd, args, dtype, pythonpath=pythonpath)
+
+
+def _run_paired(directory: Path, args, dtype: str) -> dict:
+    return _run_worker(_PAIRED_WORKER, REPO, args, dtype, extra=[str(directory.resolve())])
 
 
 def _run_yardstick(directory: Path, args, dtype: str) -> dict:
@@ -233,6 +235,10 @@ def main(argv=None) -> int:
     if args.out.exists() and args.out.is_dir():
         print(f"error: --out: {args.out} is a directory", file=sys.stderr)
         return 2
+    yardstick = args.yardstick if (args.yardstick / "run.py").exists() else None
+    if args.paired and yardstick is None:
+        print(f"error: --paired: no run.py in {args.yardstick}", file=sys.stderr)
+        return 2
     kernels = ["run_sweep"]
     checkout = checkout_baseline(args.baseline_rev)
     if checkout is None:
@@ -240,13 +246,8 @@ def main(argv=None) -> int:
     baseline = checkout[1]
     if baseline is not None:
         kernels.append("baseline")
-    yardstick = args.yardstick if (args.yardstick / "run.py").exists() else None
     if yardstick is not None:
         kernels.append("yardstick")
-    if args.paired and yardstick is None:
-        print(f"error: --paired: no run.py in {args.yardstick}", file=sys.stderr)
-        remove_baseline(baseline)
-        return 2
     load_before = load_average()
     results: dict = {(k, d): [] for k in kernels for d in dtypes}
     pairs: dict = {d: [] for d in dtypes}
