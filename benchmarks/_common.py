@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from jaxhydro._io import atomic_write_text as write_atomic  # noqa: F401 (re-export)
+from jaxhydro.io._files import atomic_write_text as write_atomic  # noqa: F401 (re-export)
 
 REPO = Path(__file__).resolve().parents[1]
 RESULT_MARK = "@@BENCH-RESULT@@ "
@@ -60,7 +60,7 @@ def check_out_file(parser, path: Path) -> Path:
 
 def int_list(parser, name: str, text: str, minimum: int = 1) -> list[int]:
     """``"1,64,1e3"`` -> ``[1, 64, 1000]``; ``parser.error`` naming ``name`` otherwise."""
-    from jaxhydro._cli import count_arg
+    from jaxhydro.io._cli import count_arg
 
     out = []
     for part in text.split(","):

@@ -6,7 +6,7 @@ step touches every sample's state in the chunk, so the chunk size trades vector 
 ~40 scalars per sample, should stay in the core's cache). This script measures that trade
 on the machine at hand: for each dtype and chunk size it runs the same N samples (the
 bucket at the default box), each configuration in a fresh process, and reports the
-throughput and the working set per chunk, and what :func:`jaxhydro.blocks.auto_chunk_size`
+throughput and the working set per chunk, and what :func:`jaxhydro.batch.auto_chunk_size`
 picks on this host (a power of two whose state fills at most ``L2_FRACTION`` of a core's L2
 cache, the rule read off ``benchmarks/results/chunks_amd_mof.md``). ``--substeps`` sets the
 RK4 substeps per period (default: jaxhydro's, 6; ``benchmarks/results/chunks_amd_x2.md`` is
@@ -52,15 +52,15 @@ print(json.dumps(dict(msteps_per_s=n * steps / w / 1e6)))
 
 
 def _auto_line(n: int, dtypes: list[str], rates: dict, substeps: int) -> str:
-    """What :func:`jaxhydro.blocks.auto_chunk_size` picks on this host, against the rows."""
+    """What :func:`jaxhydro.batch.auto_chunk_size` picks on this host, against the rows."""
     import jaxhydro as jh
-    from jaxhydro._sweep import l2_cache_bytes
+    from jaxhydro.batch._sweep import l2_cache_bytes
 
     parts = []
     for dtype in dtypes:
         itemsize = 4 if dtype == "float32" else 8
         opts = jh.SimulationOptions(substeps=substeps)
-        pick = jh.blocks.auto_chunk_size(n, opts, itemsize=itemsize)
+        pick = jh.batch.auto_chunk_size(n, opts, itemsize=itemsize)
         text = f"{dtype} {pick}"
         if (dtype, pick) in rates:
             best = max(r for (d, _), r in rates.items() if d == dtype)

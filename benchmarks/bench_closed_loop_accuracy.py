@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     ref_opts = opts(integrator="reference", substeps=1)
     ref, st_ref = rms(jh.run_sweep(scen, gains, options=ref_opts, chunk_size=1))
     t_ref = time.perf_counter() - t
-    ok = (st_fixed == jh.STATUS_OK) & (st_ref == jh.STATUS_OK)
+    ok = (st_fixed == jh.RESULTS.ok) & (st_ref == jh.RESULTS.ok)
     d = np.abs(fixed[ok] / ref[ok] - 1)
     index = np.flatnonzero(ok)
     worst = index[np.argsort(d)[::-1][: args.check]]

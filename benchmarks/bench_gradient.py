@@ -39,8 +39,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 import jaxhydro as jh  # noqa: E402
-from jaxhydro._cli import HelpFormatter, check_memory, sweep_memory_bytes  # noqa: E402
-from jaxhydro._io import atomic_write_text  # noqa: E402
+from jaxhydro.io._cli import HelpFormatter, check_memory, sweep_memory_bytes  # noqa: E402
+from jaxhydro.io._files import atomic_write_text  # noqa: E402
 from tuning._gains import GainParametrisation  # noqa: E402
 from tuning._objective import Objective, cast_floats  # noqa: E402
 

@@ -76,7 +76,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import jaxhydro as jh
-from jaxhydro import _sweep
+from jaxhydro.batch import _sweep as _sweep
 dtype, substeps = sys.argv[1], int(sys.argv[2])
 plant = jh.load_axis("bucket")
 scen = jh.sample_scenarios(jax.random.key(0), plant, 128).astype(jnp.dtype(dtype))

@@ -3,7 +3,8 @@
     python -m benchmarks.bench_identify [--out DIR] [--seeds 50] [--plants 10]
         [--segments 0.5,1,2,4] [--segment-seeds 4] [--quick]
 
-Synthetic 20 s logs of the bucket (``jh.simulate_log``: chirp + PRBS excitation of 2 V around a
+Synthetic 20 s logs of the bucket (``jh.estimation.simulate_log``:
+chirp + PRBS excitation of 2 V around a
 mild position hold, 0.05 MPa pressure noise, 10 um position quantisation of a position with
 2 um Gaussian noise (the default ``SensorNoise``), integrated with 4
 RK4 substeps per 2 ms where the fit uses 2) fitted by ``jh.estimate_parameters`` with the
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     import jaxhydro as jh
-    from jaxhydro import _estimation as est
+    from jaxhydro.estimation import _estimation as est
 
     nominal = jh.load_axis("bucket")
     dt = 0.002

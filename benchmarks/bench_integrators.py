@@ -196,7 +196,7 @@ def open_loop_table(jh, axes, methods, quick: bool):
         cmds = case_commands(case, quick)
         x0s = np.array(
             [
-                case_start(case, q, tuple(float(x) for x in jh.blocks.null_pressures(p)))
+                case_start(case, q, tuple(float(x) for x in jh.plant.null_pressures(p)))
                 for q, p in zip(qs, plants, strict=True)
             ]
         )
@@ -288,7 +288,7 @@ def closed_loop(jh, methods, n: int, n_ref: int, duration: float, repeats: int):
     ref = jh.run_sweep(sub, gains, options=opts(REFERENCE, duration), chunk_size=1)
     ref_wall = time.perf_counter() - t
     ref_rms = np.asarray(ref.metrics.rms_position_error_m)
-    ref_failed = int(np.sum(np.asarray(ref.status) != jh.STATUS_OK))
+    ref_failed = int(np.sum(np.asarray(ref.status) != jh.RESULTS.ok))
     for name in fixed:
         # samples whose run failed (status != OK: NaN metrics) are left out and counted
         d_fine = np.abs(rms[name] / rms[finest] - 1)

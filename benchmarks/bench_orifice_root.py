@@ -1,7 +1,7 @@
 """Cost of the orifice root per formulation: ``python -m benchmarks.bench_orifice_root``.
 
 The valve's signed, laminar-regularised root ``dp (dp^2 + p_tr^2)^(-1/4)``
-(:func:`jaxhydro.blocks.regularised_sqrt`, paper eq. 3) is evaluated four times per
+(:func:`jaxhydro.plant.regularised_sqrt`, paper eq. 3) is evaluated four times per
 right-hand side and twice more per control step by the controller's model. Written
 ``dp sqrt(1 / sqrt(s))`` or ``dp / sqrt(sqrt(s))`` (``s = dp^2 + p_tr^2``), XLA rewrites it into
 a reciprocal square root, which on a CPU costs several times a square root and a division in
@@ -58,14 +58,14 @@ def previous_root_fraction(dp, ptr):
 
 
 def use_previous_root():
-    import jaxhydro._controller
-    import jaxhydro._valve
+    import jaxhydro.control._gains
+    import jaxhydro.plant._valve
 
-    jaxhydro._valve.regularised_sqrt = previous_root
-    jaxhydro._controller.regularised_sqrt = previous_root
+    jaxhydro.plant._valve.regularised_sqrt = previous_root
+    jaxhydro.control._gains.regularised_sqrt = previous_root
     # float32's plant field takes the root as a fraction (one division for both flows and
     # both chambers): the previous root over 1 there.
-    jaxhydro._valve.regularised_sqrt_fraction = previous_root_fraction
+    jaxhydro.plant._valve.regularised_sqrt_fraction = previous_root_fraction
 """
 
 _MICRO = (
@@ -88,7 +88,7 @@ def div(d, c):
 def pw(d, c):
     return d * jnp.power(d * d + c * c, -0.25)
 
-FUNCS = {"new": jh.blocks.regularised_sqrt, "old": previous_root, "div": div, "pow": pw}
+FUNCS = {"new": jh.plant.regularised_sqrt, "old": previous_root, "div": div, "pow": pw}
 mags = np.logspace(-3, 10, 400)
 grid = np.concatenate([-mags[::-1], mags])
 with localcontext() as ctx:
@@ -148,8 +148,8 @@ for _ in range(2):
     r = jh.run_sweep(scen, gains, options=opts)
     best = min(best, time.perf_counter() - t0)
 ok = r.status == 0
-import jaxhydro._valve
-print(json.dumps(dict(root=jaxhydro._valve.regularised_sqrt.__name__,
+import jaxhydro.plant._valve
+print(json.dumps(dict(root=jaxhydro.plant._valve.regularised_sqrt.__name__,
                       msteps=n * steps / best / 1e6, ok=int(ok.sum()),
                       rms_mean=float(r.metrics.rms_position_error_m[ok].mean()))))
 """
@@ -189,8 +189,8 @@ for k in range(steps + 1):
     state = (out[0], state[1], out[1])
     losses.append(float(out[2]["loss"]))
 times = sorted(times[1:])
-import jaxhydro._valve
-print(json.dumps(dict(root=jaxhydro._valve.regularised_sqrt.__name__,
+import jaxhydro.plant._valve
+print(json.dumps(dict(root=jaxhydro.plant._valve.regularised_sqrt.__name__,
                       step_s=times[len(times) // 2], first_loss=losses[0])))
 """
 )

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxhydro._cli import HelpFormatter, Progress, check_memory, sweep_memory_bytes
+from jaxhydro.io._cli import HelpFormatter, Progress, check_memory, sweep_memory_bytes
 
 from ._common import (
     check_out_file,
@@ -160,7 +160,7 @@ def _parse(argv):
 
 
 def main(argv=None) -> int:
-    from jaxhydro._options import SimulationOptions  # the default integrator every call runs
+    from jaxhydro.loop._options import SimulationOptions  # the default integrator every call runs
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parse(argv)

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxhydro._cli import HelpFormatter, Progress, check_memory, sweep_memory_bytes
+from jaxhydro.io._cli import HelpFormatter, Progress, check_memory, sweep_memory_bytes
 
 from ._common import (
     REPO,
@@ -112,7 +112,7 @@ def _rk4_sweep(jax, jh, scen, gains, opts, sharded):
     n = scen.size
     dtype = jnp.result_type(scen.plant.mass)
     devices = jax.device_count() if sharded else 1
-    chunk = jh.blocks.auto_chunk_size(n, opts, np.dtype(dtype).itemsize, devices) * devices
+    chunk = jh.batch.auto_chunk_size(n, opts, np.dtype(dtype).itemsize, devices) * devices
     model = jax.tree.map(lambda x: jnp.asarray(x, dtype), jh.NominalModel.from_plant(scen.nominal))
     gains = jax.tree.map(lambda x: jnp.asarray(x, dtype), gains)
     key_impl = jax.random.key_impl(scen.noise_key)
@@ -170,7 +170,7 @@ def _rk4_sweep(jax, jh, scen, gains, opts, sharded):
             parts.append({k: np.asarray(v)[: stop - start] for k, v in metrics.items()})
             statuses.append(np.asarray(status)[: stop - start])
         metrics = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        return jh.Metrics(**metrics), np.concatenate(statuses)
+        return jh.loop.Metrics(**metrics), np.concatenate(statuses)
 
     return run, chunk
 
@@ -194,7 +194,7 @@ def _measure_jax(spec: dict) -> dict:
             out["last"] = (r.metrics, r.status)
 
         devices = jax.device_count() if sharded else 1
-        chunk = jh.blocks.auto_chunk_size(n, opts, dtype.itemsize, devices) * devices
+        chunk = jh.batch.auto_chunk_size(n, opts, dtype.itemsize, devices) * devices
     else:
         rk4, chunk = _rk4_sweep(jax, jh, scen, gains, opts, sharded)
 

@@ -39,7 +39,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from jaxhydro._cpu import (
+from jaxhydro.io._cpu import (
     DEFAULT_SMALL_WHILE_LOOP_BYTES,
     MULTI_OUTPUT_FUSION_OPTION,
     SMALL_WHILE_LOOP_OPTION,

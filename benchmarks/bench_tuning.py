@@ -63,7 +63,7 @@ QUICK = {
 }
 
 
-# The runs' persistent compilation cache (jaxhydro._cache), set by main(): None = the CLI's
+# The runs' persistent compilation cache (jaxhydro.io._cache), set by main(): None = the CLI's
 # default; else a dict of environment variables for every run.
 _CACHE_ENV: dict | None = None
 
@@ -381,7 +381,7 @@ def wall_by_cache(rows: list[dict]) -> str | None:
                 f"{under} under 5 min"
             )
     return (
-        "Adam wall time by the state of the persistent compilation cache (jaxhydro._cache; "
+        "Adam wall time by the state of the persistent compilation cache (jaxhydro.io._cache; "
         "one cache for every run of this command, emptied at its start): " + "; ".join(parts)
     )
 
@@ -517,7 +517,7 @@ def figure(rows: list[dict], run_dir: Path, path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from jaxhydro._io import atomic_savefig
+    from jaxhydro.io._files import atomic_savefig
 
     axes_names = list(dict.fromkeys(r["axis"] for r in rows))
     if not axes_names:

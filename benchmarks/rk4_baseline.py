@@ -17,7 +17,7 @@ import jaxhydro as jh
 
 
 def _rsqrt_flow(dp, ptr):
-    # regularised signed square root of the orifice model (jaxhydro.regularised_sqrt):
+    # regularised signed square root of the orifice model (jaxhydro.plant.regularised_sqrt):
     # dp (dp^2 + ptr^2)^(-1/4), written without a reciprocal square root (slow in float64)
     s = dp * dp + ptr * ptr
     r = jnp.sqrt(jnp.sqrt(s))
@@ -149,7 +149,7 @@ def simulate_rk4(
         else:
             # The same counter-based stream as jaxhydro's sensor (the noise generator is
             # shared so that both loops see the same noise; the loop is what is compared).
-            z = jnp.stack(jh.blocks.pressure_noise(noise_key, k, dtype))
+            z = jnp.stack(jh.loop.pressure_noise(noise_key, k, dtype))
             noise = z * p.pressure_noise_std
             n1, n2 = noise[0], noise[1]
         t = k.astype(dtype) * period
@@ -175,7 +175,7 @@ def simulate_rk4(
         x_next = rk4_period((y, v, p1, p2), u, s0)
         obs_next = (yh + period * dyh, vh + period * dvh, fh + period * dfh)
         s_next = spool(u, s0, period)
-        # metrics (as jaxhydro._metrics)
+        # metrics (as jaxhydro.loop._metrics)
         active = (t >= metric_start).astype(dtype)
         final = (t >= final_start).astype(dtype)
         e = y - yd
@@ -198,7 +198,7 @@ def simulate_rk4(
         return (x_next, obs_next, s_next, u, acc, status), None
 
     y0 = center + jnp.zeros((), dtype)
-    p10, p20 = jh.blocks.null_pressures(plant) if initial_pressures is None else initial_pressures
+    p10, p20 = jh.plant.null_pressures(plant) if initial_pressures is None else initial_pressures
     zero = jnp.zeros((), dtype)
     x0 = (y0, zero, jnp.asarray(p10, dtype) + zero, jnp.asarray(p20, dtype) + zero)
     obs0 = (y0, zero, jnp.asarray(m.external_load, dtype) + zero)

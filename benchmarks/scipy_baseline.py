@@ -131,7 +131,7 @@ def simulate_scipy(
     noise [Pa] added to the measured p1, p2 (as ``simulate`` draws it), or None.
 
     LSODA can stall on the discontinuous right-hand side where a chamber pressure sits at the
-    cavitation bound (the gate of ``jaxhydro._plant``: p = 0 with an outward rate), taking
+    cavitation bound (the gate of ``jaxhydro.plant._cylinder``: p = 0 with an outward rate), taking
     ever smaller steps. A period that needs more than ``max_evaluations_per_period``
     right-hand-side evaluations ends the run early: ``info`` gives ``steps`` (control periods
     completed), ``aborted_at`` (time [s] or None), ``failures`` (solve_ivp failures) and
@@ -181,7 +181,7 @@ def simulate_scipy(
         z = max(z, 1e-3 * a1 * math.sqrt(ps) / (m["dead_volume_cap"] + m["dead_volume_rod"]))
         u_raw = num / (m["c_gain"] * z)
         u = min(max(u_raw, -m["max_voltage"]), m["max_voltage"])
-        # metrics, sampled at t_k (as jaxhydro._metrics)
+        # metrics, sampled at t_k (as jaxhydro.loop._metrics)
         active, final = float(t >= metric_start), float(t >= final_start)
         e, ef = y - yd, a1 * p1 - a2 * p2 - f_d
         du = u - u_prev if k > 0 else 0.0

@@ -96,7 +96,7 @@ def emit_table(lines: list[str], out: Path | None, record: dict) -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     if out is not None:
-        from jaxhydro._io import atomic_write_json, atomic_write_text
+        from jaxhydro.io._files import atomic_write_json, atomic_write_text
 
         out.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out, text)

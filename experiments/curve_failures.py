@@ -18,7 +18,7 @@ validation task (:func:`jaxhydro.run_sweep`, the run's dtype) with the gains of 
   taken from the ``--reference`` step (default: the last curve point before it where no plant
   failed), and with every gain but one taken from it: which gain makes them fail;
 - the smallest damping ratio of the linearised closed loop
-  (:func:`jaxhydro.blocks.linearised_loop_matrix`) at each plant's own mass, valve gain, bulk
+  (:func:`jaxhydro.control.linearised_loop_matrix`) at each plant's own mass, valve gain, bulk
   modulus and viscous friction, and at the stability barrier's heavy and light corners
   (:class:`tuning._objective.StabilityBarrier`), for the reference step's gains and each
   step's.
@@ -83,9 +83,9 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
+    import jaxhydro
     import jaxhydro as jh
-    from jaxhydro import blocks as jhb
-    from jaxhydro._closed_loop import status_message
+    from jaxhydro.loop._closed_loop import status_message
     from tuning._objective import make_barrier
     from tuning._run import curve_size
 
@@ -98,7 +98,9 @@ def main(argv=None) -> int:
         return design if step == 0 else step_gains(history, step)
 
     def sweep(scenarios, values):
-        gains = jh.gains_from_dict({k: v for k, v in values.items() if not isinstance(v, str)})
+        gains = jh.control.gains_from_dict(
+            {k: v for k, v in values.items() if not isinstance(v, str)}
+        )
         gains = jax.tree.map(lambda x: jnp.asarray(x, setup.dtype), gains)
         result = jh.run_sweep(scenarios, gains, setup.model, options=setup.val_options)
         return np.asarray(result.status), np.asarray(result.metrics.rms_position_error_m)
@@ -160,13 +162,13 @@ def main(argv=None) -> int:
     )
     damping = {}
     for s in [reference, *steps]:
-        g = jh.gains_from_dict(gains_of(s))
+        g = jh.control.gains_from_dict(gains_of(s))
         row = {
             "heavy corner": float(barrier.modal_damping(g, "heavy")),
             "light corner": float(barrier.modal_damping(g, "light")),
         }
         for k, i in enumerate(index):
-            jac = jhb.linearised_loop_matrix(
+            jac = jaxhydro.control.linearised_loop_matrix(
                 g,
                 **linear_args,
                 mass_ratio=ratio(k, "mass"),
@@ -174,7 +176,7 @@ def main(argv=None) -> int:
                 bulk_ratio=ratio(k, "bulk_modulus"),
                 viscous_ratio=ratio(k, "viscous_friction"),
             )
-            row[f"plant {i}"] = float(jhb.modal_damping(jac))
+            row[f"plant {i}"] = float(jaxhydro.control.modal_damping(jac))
         damping[str(s)] = row
 
     cols = [name for name in RATIOS if name in plants[0]]

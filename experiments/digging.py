@@ -10,7 +10,7 @@ stiffness; ``paper``: the Section V sinusoid; ``point_to_point``: random rest-to
 and simulates them with each controller, all with the controller's nominal model:
 
 - ``sliding_mode``: the paper's controller (eq. 20-21) and observer, design-rule gains;
-- ``pid``: the PID-with-feedforward baseline (:func:`jaxhydro.design_pid`), same valve
+- ``pid``: the PID-with-feedforward baseline (:func:`jaxhydro.control.design_pid`), same valve
   saturation, the same observer for its velocity estimate;
 - ``tuned``: the paper's controller with the gains of ``--gains`` (e.g. the tuner's
   ``gains.json``), if given.
@@ -37,13 +37,18 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import jaxhydro as jh  # noqa: E402
-from jaxhydro._io import OutputDir, atomic_write_json, atomic_write_text  # noqa: E402
+from jaxhydro.io._files import OutputDir, atomic_write_json, atomic_write_text  # noqa: E402
 
 from . import _plotting as plotting  # noqa: E402
 
 TASKS = ("digging", "paper", "point_to_point")
 DURATIONS = {"digging": 12.0, "paper": 20.0, "point_to_point": 20.0}
-METRICS = (jh.MotionRestError(), jh.SettlingTime(), jh.PressureMetrics(), jh.HydraulicEnergy())
+METRICS = (
+    jh.loop.MotionRestError(),
+    jh.loop.SettlingTime(),
+    jh.loop.PressureMetrics(),
+    jh.loop.HydraulicEnergy(),
+)
 TABLE = (
     ("rms_position_error_m", "cvar90", 1e3, "CVaR90 RMS error [mm]"),
     ("rms_position_error_m", "p50", 1e3, "median RMS error [mm]"),
@@ -79,11 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
 def controllers(plant: jh.PlantParams, gains_path: Path | None) -> dict[str, jh.ControlSystem]:
     """The compared control systems by name (module docstring)."""
     out = {
-        "sliding_mode": jh.design_control_system(plant, "sliding_mode"),
-        "pid": jh.design_control_system(plant, "pid"),
+        "sliding_mode": jh.control.design_control_system(plant, "sliding_mode"),
+        "pid": jh.control.design_control_system(plant, "pid"),
     }
     if gains_path is not None:
-        out["tuned"] = jh.as_control_system(jh.load_gains(gains_path))
+        out["tuned"] = jh.control.as_control_system(jh.load_gains(gains_path))
     return out
 
 
@@ -91,7 +96,7 @@ def run(args) -> dict:
     plant = jh.load_axis(args.axis)
     duration = DURATIONS[args.task] if args.duration is None else args.duration
     options = jh.SimulationOptions(duration=duration, metric_start=1.0)
-    dist = jh.default_task_distribution(
+    dist = jh.loop.default_task_distribution(
         args.task, axis=args.axis if args.task == "digging" else None
     )
     key = jax.random.key(args.seed)

@@ -120,7 +120,7 @@ def main(argv=None) -> int:
     if args.compare is not None:
         targets = {s: cmaes_target(parser, args.compare, args.axis, s) for s in seeds}
     # The tuner CLI's persistent compilation cache: a later seed loads the compiled programs.
-    jh.configure_compilation_cache(enable=True)
+    jh.io.configure_compilation_cache(enable=True)
     points = [k for k in range(1, args.stop + 1) if base.validates_at(k)]
     head = " | ".join(f"step {k}" for k in points)
     lines = [

@@ -116,7 +116,9 @@ def main(argv=None) -> int:
     ]
     record = {"run": str(args.run), "plants": index}
     for label, values in variants.items():
-        gains = jh.gains_from_dict({k: v for k, v in values.items() if not isinstance(v, str)})
+        gains = jh.control.gains_from_dict(
+            {k: v for k, v in values.items() if not isinstance(v, str)}
+        )
         gains = jax.tree.map(lambda x: jnp.asarray(x, setup.dtype), gains)
         result = jh.run_sweep(scenarios, gains, setup.model, options=setup.val_options)
         rms = [x * 1e3 for x in rms_m(result)]

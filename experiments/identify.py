@@ -114,7 +114,7 @@ def _run(args, argv) -> int:
 
     jax.config.update("jax_enable_x64", True)
     import jaxhydro as jh
-    from jaxhydro import _estimation as est
+    from jaxhydro.estimation import _estimation as est
 
     unknown = [f for f in free if f not in est.ESTIMABLE]
     if unknown:
@@ -130,7 +130,7 @@ def _run(args, argv) -> int:
     command = "python -m experiments.identify " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
     )
-    from jaxhydro._io import OutputDir
+    from jaxhydro.io._files import OutputDir
 
     try:  # checked before any work; outputs staged and moved into place as a set
         outdir = OutputDir(out, command, overwrite=args.overwrite)
@@ -144,9 +144,9 @@ def _run(args, argv) -> int:
 
 def _fit_and_write(args, free, nominal, axis_name, out, outdir, command) -> int:
     import jaxhydro as jh
-    from jaxhydro import _estimation as est
-    from jaxhydro._io import atomic_write_json, atomic_write_text
-    from jaxhydro._logs import read_log_csv
+    from jaxhydro.estimation import _estimation as est
+    from jaxhydro.io._files import atomic_write_json, atomic_write_text
+    from jaxhydro.io._logs import read_log_csv
 
     logs = []
     for path in args.log:
@@ -312,7 +312,7 @@ def _report(result, logs, notes, args, out: Path, command: str) -> str:
         "| parameter | start | estimate | std error | rel. std error | identifiable |",
         "|---|---|---|---|---|---|",
     ]
-    from jaxhydro._params import UNITS
+    from jaxhydro.plant._params import UNITS
 
     for n in names:
         lines.append(

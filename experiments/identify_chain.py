@@ -8,7 +8,7 @@ What a user with a machine that is not the shipped nominal would do, and what it
 
 1. **The machine**: the bucket with the parameters of ``TRUE_FACTORS`` (a worn valve, soft
    oil, more Coulomb and less viscous friction, a heavier payload), unknown to the user.
-2. **A log**: ``jh.simulate_log`` of 20 s of chirp + PRBS excitation (0.05 MPa pressure
+2. **A log**: ``jh.estimation.simulate_log`` of 20 s of chirp + PRBS excitation (0.05 MPa pressure
    noise, 10 um quantisation), written as ``log.csv``.
 3. **Three commands**, run here as subprocesses exactly as a user types them:
    ``python -m experiments.identify --axis bucket --log log.csv`` (fitted axis and
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
     if not 0 < args.duration <= 600:
         parser.error(f"--duration: must lie in (0, 600] s, got {args.duration:g}")
-    from jaxhydro._io import OutputDir
+    from jaxhydro.io._files import OutputDir
 
     command = "python -m experiments.identify_chain " + shlex.join(
         sys.argv[1:] if argv is None else argv
@@ -119,10 +119,10 @@ def _chain(args, out: Path, final: Path, command: str) -> int:
     )
     # 2. the log
     dt = 0.002
-    _, u = jh.excitation_signal("chirp+prbs", args.duration, dt, amplitude=2.0, f1=6.0)
-    noise = jh.SensorNoise()
-    log = jh.simulate_log(true_plant, u, dt, key=jax.random.key(args.seed), noise=noise)
-    jh.write_log_csv(out / "log.csv", log)
+    _, u = jh.estimation.excitation_signal("chirp+prbs", args.duration, dt, amplitude=2.0, f1=6.0)
+    noise = jh.estimation.SensorNoise()
+    log = jh.estimation.simulate_log(true_plant, u, dt, key=jax.random.key(args.seed), noise=noise)
+    jh.io.write_log_csv(out / "log.csv", log)
 
     # 3. the user's three commands
     size = ["--steps", str(args.steps), "--samples-val", str(args.samples_val)]
@@ -178,7 +178,7 @@ def _chain(args, out: Path, final: Path, command: str) -> int:
     for name, (gains, model_plant) in controllers.items():
         res = jax.jit(jax.vmap(track, in_axes=(None, None, 0)))(gains, model_plant, keys)
         rms = np.asarray(res.metrics.rms_position_error_m)
-        ok = np.asarray(res.status) == jh.STATUS_OK
+        ok = np.asarray(res.status) == jh.RESULTS.ok
         rows[name] = {
             "mean": float(np.mean(rms[ok])) if ok.any() else float("nan"),
             "p95": float(np.percentile(rms[ok], 95)) if ok.any() else float("nan"),

@@ -5,7 +5,7 @@
 For every tuning run under ``DIR`` (``bench_tuning``'s layout: ``DIR/<axis>-<seed>/<method>/``
 with ``config.json``, ``gains.json`` and ``validation.json``), and for each axis's design-rule
 gains, computes the smallest damping ratio ``zeta_M`` of the linearised closed loop
-(:func:`jaxhydro.blocks.linearised_loop_matrix`, :func:`jaxhydro.blocks.modal_damping`) at the
+(:func:`jaxhydro.control.linearised_loop_matrix`, :func:`jaxhydro.control.modal_damping`) at the
 run's uncertainty box's heavy, fast-valve, soft-oil, low-friction corner (the corner of the
 stability barrier's modal margin, :class:`tuning._objective.StabilityBarrier`), that mode's
 frequency, and puts them beside the run's held-out result: CVaR90 and max of the RMS position
@@ -81,7 +81,9 @@ def main(argv=None) -> int:
         barrier = make_barrier(nominal, config.uncertainty_model(), config.train_options())
         barriers.setdefault(axis, (barrier, jh.design_gains(nominal)))
         gains = json.loads((run / "gains.json").read_text())
-        gains = jh.gains_from_dict({k: v for k, v in gains.items() if not isinstance(v, str)})
+        gains = jh.control.gains_from_dict(
+            {k: v for k, v in gains.items() if not isinstance(v, str)}
+        )
         zeta, freq = corner_damping(barrier, gains)
         val = json.loads((run / "validation.json").read_text())
         after = val["after"]["rms_position_error_m"]

@@ -42,8 +42,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxhydro as jh  # noqa: E402
-from jaxhydro._cli import HelpFormatter, Progress, check_memory, sweep_memory_bytes  # noqa: E402
-from jaxhydro._io import OutputDir, atomic_write_bytes  # noqa: E402
+from jaxhydro.io._cli import HelpFormatter, Progress, check_memory, sweep_memory_bytes  # noqa: E402
+from jaxhydro.io._files import OutputDir, atomic_write_bytes  # noqa: E402
 
 from . import _plotting as plotting  # noqa: E402
 
@@ -67,7 +67,7 @@ FIGURES = (
     "initial_pressures.png",
 )
 RUN_KEYS = (
-    *jh.METRIC_NAMES,
+    *jh.loop.METRIC_NAMES,
     "max_position_error_first_second_m",
     "rms_ratio_vs_nominal",
     "status",
@@ -109,7 +109,7 @@ def build_runs(plant: jh.PlantParams, duration: float) -> list[Run]:
     """The Section V runs for one axis (see the module docstring)."""
     opts = jh.SimulationOptions(duration=duration, metric_start=METRIC_START_S)
     opts_off = dataclasses.replace(opts, friction_compensation=False)
-    null = jh.blocks.null_pressures(plant)
+    null = jh.plant.null_pressures(plant)
     ps, pt = float(plant.supply_pressure), float(plant.tank_pressure)
     runs = [Run("nominal", "matched model, null initial pressures", plant, null, opts)]
     for scale in CGAIN_SCALES:
@@ -182,7 +182,7 @@ def run_metrics(result: jh.SimulationResult, run: Run) -> dict:
     out["max_position_error_first_second_m"] = _finite_or_none(
         np.max(err[t < run.options.metric_start])
     )
-    out["status"] = jh.status_message(int(result.status))
+    out["status"] = jh.loop.status_message(int(result.status))
     out["status_code"] = int(result.status)
     out["description"] = run.description
     return out
@@ -218,10 +218,10 @@ def summarise(runs, results, gains, model, plant, design, gains_source, axis, du
         # Without compensation, Coulomb friction F_c is resisted only by the position loop's
         # stiffness k_p (eq. 22), so the error while moving is about F_c / k_p.
         "friction_off_expected_error_m": float(plant.coulomb_friction) / float(gains.k_p),
-        "all_runs_ok": all(e["status_code"] == jh.STATUS_OK for e in per_run.values()),
+        "all_runs_ok": all(e["status_code"] == jh.RESULTS.ok for e in per_run.values()),
     }
     nominal_traj = results["nominal"].trajectory
-    sliding = jh.check_sliding_condition(gains, nominal_traj, model)
+    sliding = jh.control.check_sliding_condition(gains, nominal_traj, model)
     stroke = float(plant.stroke)
     return {
         "axis": axis,
@@ -235,7 +235,7 @@ def summarise(runs, results, gains, model, plant, design, gains_source, axis, du
             "period_s": 20.0,
         },
         "gains_source": gains_source,
-        "gains": jh.gains_to_dict(gains),
+        "gains": jh.control.gains_to_dict(gains),
         "design_report": design,
         "sliding_condition_eq19": sliding,
         "runs": per_run,
@@ -389,7 +389,7 @@ def make_figures(out: Path, results: dict, plant: jh.PlantParams, axis: str) -> 
 
     def true_friction(tr):
         # What the observer's Ff_hat estimates: friction except the modelled w v, plus load.
-        return np.asarray(jh.blocks.friction_force(jnp.asarray(tr.velocity), plant)) + float(
+        return np.asarray(jh.plant.friction_force(jnp.asarray(tr.velocity), plant)) + float(
             plant.external_load
         )
 
@@ -533,7 +533,7 @@ def main(argv: list[str] | None = None) -> int:
         # use the same controller as the full experiment.
         design = None
         if gains is None:
-            report = jh.design_report(plant, model)
+            report = jh.control.design_report(plant, model)
             gains = report.pop("gains")
             design = {k: float(v) for k, v in report.items()}
             gains_source = "design rules (jaxhydro.design_gains)"
@@ -570,7 +570,7 @@ def main(argv: list[str] | None = None) -> int:
     for line in ratio_lines(summary)[1:]:
         if not line.startswith("true C_gain"):
             print(line)
-    failed = [n for n, e in summary["runs"].items() if e["status_code"] != jh.STATUS_OK]
+    failed = [n for n, e in summary["runs"].items() if e["status_code"] != jh.RESULTS.ok]
     if failed:
         print(f"runs with a non-ok status: {', '.join(failed)}", file=sys.stderr)
         return 1

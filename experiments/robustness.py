@@ -54,10 +54,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxhydro as jh  # noqa: E402
-from jaxhydro._cli import HelpFormatter, check_memory, count_arg, sweep_memory_bytes  # noqa: E402
-from jaxhydro._io import OutputDir, atomic_write_bytes, atomic_write_text  # noqa: E402
-from jaxhydro._params import UNITS as PLANT_UNITS  # noqa: E402
-from jaxhydro._uncertainty import check_uncertainty_bounds  # noqa: E402
+from jaxhydro.batch._uncertainty import check_uncertainty_bounds  # noqa: E402
+from jaxhydro.io._cli import HelpFormatter, check_memory, count_arg, sweep_memory_bytes  # noqa: E402
+from jaxhydro.io._files import OutputDir, atomic_write_bytes, atomic_write_text  # noqa: E402
+from jaxhydro.plant._params import UNITS as PLANT_UNITS  # noqa: E402
 
 from . import _plotting as plotting  # noqa: E402
 
@@ -175,7 +175,7 @@ def _unit(name: str) -> str:
 def write_samples(outdir: OutputDir, result: jh.SweepResult, table: dict, factors: dict) -> None:
     """``samples.npz`` (arrays, SI) and ``samples.csv``: per-sample status, metrics, and each
     uncertain quantity's absolute value [SI unit] beside its factor on the nominal value."""
-    metrics = {k: np.asarray(getattr(result.metrics, k), np.float64) for k in jh.METRIC_NAMES}
+    metrics = {k: np.asarray(getattr(result.metrics, k), np.float64) for k in jh.loop.METRIC_NAMES}
     reasons = np.asarray(result.failure_reasons())
     status = np.asarray(result.status)
     buf = io.BytesIO()
@@ -214,10 +214,10 @@ def worst_indices(result: jh.SweepResult, k: int, metric="rms_position_error_m")
 
 def resimulate(scenarios, indices, gains, model, options):
     """Nominal plant (first) and the given samples, with trajectories, in one vmapped call."""
-    nominal = jh.nominal_scenario(scenarios.nominal).astype(jh.blocks.sweep_dtype(scenarios))
+    nominal = jh.batch.nominal_scenario(scenarios.nominal).astype(jh.batch.sweep_dtype(scenarios))
     batch = nominal.concatenate(scenarios.take(jnp.asarray(indices, int)))
     return jax.jit(
-        lambda b, g: jh.simulate_scenarios(b, g, model, options=options, save_trajectory=True)
+        lambda b, g: jh.batch.simulate_scenarios(b, g, model, options=options, save_trajectory=True)
     )(batch, gains)
 
 
@@ -508,7 +508,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as err:
             parser.error(f"--config: sampled plants: {err}")
         scenarios = scenarios.astype(dtype)
-        model = jh.blocks.nominal_model(scenarios)
+        model = jh.batch.nominal_model(scenarios)
 
         t0 = time.perf_counter()
         result = jh.run_sweep(
@@ -529,13 +529,19 @@ def main(argv: list[str] | None = None) -> int:
             scenarios, worst, jax.tree.map(lambda x: jnp.asarray(x, dtype), gains), model, options
         )
         nominal_metrics = {
-            k: float(np.asarray(getattr(traj.metrics, k))[0]) for k in jh.METRIC_NAMES
+            k: float(np.asarray(getattr(traj.metrics, k))[0]) for k in jh.loop.METRIC_NAMES
         }
-        summary["nominal"] = {"status": jh.status_message(int(traj.status[0])), **nominal_metrics}
+        summary["nominal"] = {
+            "status": jh.loop.status_message(int(traj.status[0])),
+            **nominal_metrics,
+        }
         summary["worst"] = [
             {
                 "index": int(i),
-                **{k: float(np.asarray(getattr(result.metrics, k))[i]) for k in jh.METRIC_NAMES},
+                **{
+                    k: float(np.asarray(getattr(result.metrics, k))[i])
+                    for k in jh.loop.METRIC_NAMES
+                },
                 "resimulated_rms_position_error_m": float(traj.metrics.rms_position_error_m[j + 1]),
                 "parameters": {k: float(v[i]) for k, v in table.items()},
             }
@@ -553,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
             "chunk_size": args.chunk_size,
             "uncertainty": uncertainty.to_dict(),
             "uncertainty_source": "default" if args.config is None else str(args.config),
-            "gains": jh.gains_to_dict(gains),
+            "gains": jh.control.gains_to_dict(gains),
             "gains_source": "design rules" if args.gains is None else str(args.gains),
             "controller_model": "NominalModel.from_plant(nominal plant)",
         }

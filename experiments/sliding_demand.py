@@ -8,7 +8,7 @@ Reads a finished tuning run (``python -m tuning.optimize``'s output folder: ``co
 (the same seed, so the same plants and tasks), and sweeps them over the run's full validation
 task (:func:`jaxhydro.run_sweep`, the run's dtype) with the run's tuned gains, its design-rule
 gains, and each ``--compare`` run's tuned gains, with the metric
-:class:`jaxhydro.SlidingGainDemand`: ``D``, the eq. 19 sliding gain each plant's own
+:class:`jaxhydro.loop.SlidingGainDemand`: ``D``, the eq. 19 sliding gain each plant's own
 closed-loop trajectory asks for (a power mean, p = 8, of the bound along the run). For each
 gain set it prints ``K``, how many plants have ``D/K`` above ``--threshold`` and above 1, the
 largest ``D/K`` (with that plant's index and RMS error), and the largest RMS error, as a
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     import jaxhydro as jh
 
     scenarios = setup.pool if args.plants == "pool" else setup.val
-    metric = jh.SlidingGainDemand(jh.NominalModel.from_plant(setup.nominal))
+    metric = jh.loop.SlidingGainDemand(jh.NominalModel.from_plant(setup.nominal))
     variants = {
         "tuned": tuned,
         "design rules": setup.param.gains_dict(setup.param.init(setup.dtype)),
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
         "",
         f"{scenarios.size} plants ({'training pool' if args.plants == 'pool' else 'held out'}),"
         f" {config.val_duration_s:g} s, {config.dtype}; D: the eq. 19 gain each plant's own "
-        "trajectory asks for (jaxhydro.SlidingGainDemand, power mean p = 8).",
+        "trajectory asks for (jaxhydro.loop.SlidingGainDemand, power mean p = 8).",
         "",
         f"| gains | K [N/s] | D/K > {args.threshold:g} | D/K > 1 | max D/K (plant, RMS [mm]) "
         "| max RMS [mm] | all valid |",
@@ -74,7 +74,9 @@ def main(argv=None) -> int:
     ]
     record = {"run": str(args.run), "plants": args.plants, "threshold": args.threshold}
     for label, values in variants.items():
-        gains = jh.gains_from_dict({k: v for k, v in values.items() if not isinstance(v, str)})
+        gains = jh.control.gains_from_dict(
+            {k: v for k, v in values.items() if not isinstance(v, str)}
+        )
         gains = jax.tree.map(lambda x: jnp.asarray(x, setup.dtype), gains)
         result = jh.run_sweep(
             scenarios, gains, setup.model, options=setup.val_options, metrics=(metric,)

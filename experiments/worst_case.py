@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
-    from jaxhydro._worst_case import worst_case
+    from jaxhydro.batch._worst_case import worst_case
 
     from ._plotting import save_figure
 
@@ -112,7 +112,7 @@ def main(argv=None) -> int:
     i_rand = int(np.argmax(rms))
     t_screen = time.perf_counter() - t0
     # Ascent: half from random points, half from the screen's worst.
-    from jaxhydro._worst_case import box_from_scenarios
+    from jaxhydro.batch._worst_case import box_from_scenarios
 
     half = args.starts // 2
     order = np.argsort(-rms)[:half]
@@ -148,7 +148,7 @@ def main(argv=None) -> int:
     worst = result.scenarios.take(slice(0, 1))
     both = worst.concatenate(screen.take(np.array([i_rand])))
     traj = jax.jit(
-        lambda s, g: jh.simulate_scenarios(s, g, model, options=options, save_trajectory=True)
+        lambda s, g: jh.batch.simulate_scenarios(s, g, model, options=options, save_trajectory=True)
     )(both, cast)
     out = args.out if args.out is not None else Path("runs/worst_case") / args.axis
     out.mkdir(parents=True, exist_ok=True)
@@ -168,7 +168,7 @@ def main(argv=None) -> int:
         "search_starts": args.starts,
         "search_steps": args.steps,
         "search_worst_rms_position_error_m": result.worst,
-        "search_worst_status": jh.status_message(int(np.asarray(traj.status)[0])),
+        "search_worst_status": jh.loop.status_message(int(np.asarray(traj.status)[0])),
         "search_values": [float(v) for v in result.value],
         "search_start_values": [float(v) for v in result.start_value],
         "search_invalid_found": result.invalid_found,

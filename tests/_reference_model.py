@@ -1,7 +1,7 @@
 """Independent NumPy implementation of the plant of docs/model.md, for scipy references.
 
 Written from ``docs/model.md`` ("Plant", paper eqs. 1-3) and the regularised-root
-formula documented in ``jaxhydro._valve.regularised_sqrt``, without importing any of
+formula documented in ``jaxhydro.plant._valve.regularised_sqrt``, without importing any of
 jaxhydro's model code: only the parameter values are shared. State ``[y, v, p1, p2]``
 (optionally with the spool opening ``s`` appended when the spool lag is modelled).
 

@@ -45,7 +45,7 @@ import tempfile
 import jax
 import pytest
 
-from jaxhydro._cache import switched_off
+from jaxhydro.io._cache import switched_off
 
 _SESSION_DIR_ENV = "JAXHYDRO_TEST_SESSION_CACHE_DIR"  # set by the session's first process
 _SWITCH_ENV = "JAXHYDRO_TEST_COMPILATION_CACHE"  # "0": no cache in the tests

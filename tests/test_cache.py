@@ -1,4 +1,4 @@
-"""The persistent compilation cache of the CLIs (jaxhydro._cache)."""
+"""The persistent compilation cache of the CLIs (jaxhydro.io._cache)."""
 
 import os
 
@@ -6,7 +6,7 @@ import pytest
 from _host_devices import run_json
 
 import jaxhydro as jh
-from jaxhydro import _cache
+from jaxhydro.io import _cache as _cache
 
 # One short closed-loop run, jitted; prints its metrics' exact bits, the cache hits and the
 # cache directory's entries. Run in a fresh process (the cache is process-wide JAX state).
@@ -19,7 +19,7 @@ jax.monitoring.register_event_listener(
     lambda name, **kw: hits.append(name) if name == "/jax/compilation_cache/cache_hits" else None
 )
 import jaxhydro as jh
-info = jh.configure_compilation_cache(sys.argv[1], min_compile_time_s=0.0)
+info = jh.io.configure_compilation_cache(sys.argv[1], min_compile_time_s=0.0)
 jax.config.update("jax_enable_x64", True)
 plant = jh.load_axis("bucket")
 gains = jh.design_gains(plant)
@@ -84,9 +84,9 @@ def no_session_cache():
 @pytest.mark.usefixtures("no_session_cache")
 def test_enable_false_and_environment_switch(monkeypatch, tmp_path):
     # Neither touches the JAX configuration, so they can run in this process.
-    assert jh.configure_compilation_cache(tmp_path / "a", enable=False)["enabled"] is False
+    assert jh.io.configure_compilation_cache(tmp_path / "a", enable=False)["enabled"] is False
     monkeypatch.setenv("JAXHYDRO_COMPILATION_CACHE", "off")
-    assert jh.configure_compilation_cache(tmp_path / "b")["enabled"] is False
+    assert jh.io.configure_compilation_cache(tmp_path / "b")["enabled"] is False
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
@@ -96,7 +96,7 @@ def test_uncreatable_directory_warns_and_disables(monkeypatch, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     with pytest.warns(RuntimeWarning, match="compilation cache disabled"):
-        info = jh.configure_compilation_cache(blocker / "xla")
+        info = jh.io.configure_compilation_cache(blocker / "xla")
     assert info["enabled"] is False
 
 
@@ -111,7 +111,7 @@ def test_default_directory(monkeypatch, tmp_path):
 @pytest.mark.parametrize("kwargs", [{"min_compile_time_s": -1.0}, {"max_bytes": 0}])
 def test_bad_arguments(kwargs, tmp_path):
     with pytest.raises(ValueError, match=next(iter(kwargs))):
-        jh.configure_compilation_cache(tmp_path, **kwargs)
+        jh.io.configure_compilation_cache(tmp_path, **kwargs)
 
 
 def test_tuning_cli_has_the_switch():

@@ -17,7 +17,7 @@ import pytest
 
 from benchmarks import bench_simulate, bench_sweep
 from experiments import paper_simulation, robustness
-from jaxhydro._cli import Progress, check_memory, count_arg, sweep_memory_bytes
+from jaxhydro.io._cli import Progress, check_memory, count_arg, sweep_memory_bytes
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -148,7 +148,7 @@ def test_robustness_refuses_boxes_with_invalid_plants(tmp_path, capsys, toml, fi
     ],
 )
 def test_robustness_argument_errors(tmp_path, capsys, monkeypatch, argv, name):
-    monkeypatch.setattr("jaxhydro._cli.available_memory_bytes", lambda: 16 * 2**30)
+    monkeypatch.setattr("jaxhydro.io._cli.available_memory_bytes", lambda: 16 * 2**30)
     monkeypatch.chdir(tmp_path)
     _write(tmp_path / "a_file", "x")
     out = tmp_path / "out"
@@ -160,7 +160,7 @@ def test_robustness_argument_errors(tmp_path, capsys, monkeypatch, argv, name):
 
 
 def test_memory_refusal_gives_an_estimate(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("jaxhydro._cli.available_memory_bytes", lambda: 16 * 2**30)
+    monkeypatch.setattr("jaxhydro.io._cli.available_memory_bytes", lambda: 16 * 2**30)
     line = _in_process(robustness.main, ["--samples", "5e7", "--out", str(tmp_path / "o")], capsys)
     assert "GiB" in line and "--samples 50000000" in line and "16 GiB available" in line
 
@@ -258,7 +258,7 @@ def test_memory_estimate_scales_with_samples_and_horizon():
 
 def test_progress_plain_lines_exclude_compilation(tmp_path, monkeypatch):
     clock = iter([0.0, 40.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0, 100.0])
-    monkeypatch.setattr("jaxhydro._cli.time.perf_counter", lambda: next(clock))
+    monkeypatch.setattr("jaxhydro.io._cli.time.perf_counter", lambda: next(clock))
     log = tmp_path / "log.txt"
     with open(log, "w") as f:  # a file, not a terminal: plain lines, no tqdm bar
         bar = Progress(4, "sweep", "sample", file=f, interval=5.0)
@@ -282,7 +282,7 @@ def test_progress_disabled_prints_nothing(capsys):
 
 def test_output_dir_needs_overwrite_for_a_second_run(tmp_path):
     # The convention: a second run into the same directory needs --overwrite.
-    from jaxhydro._io import OutputDir
+    from jaxhydro.io._files import OutputDir
 
     first = OutputDir(tmp_path / "o", "first")
     (first.file("summary.json")).write_text(json.dumps({"samples": 1}))

@@ -56,7 +56,7 @@ def _assert_same_trajectory(got, want, rel=SAME_TRAJECTORY):
 
 
 def _assert_same_metrics(got, want, rel=1e-10):
-    for k in jh.METRIC_NAMES:
+    for k in jh.loop.METRIC_NAMES:
         a, b = np.asarray(getattr(got.metrics, k)), np.asarray(getattr(want.metrics, k))
         np.testing.assert_allclose(a, b, rtol=max(rel, SAME_METRIC.get(k, 0.0)), err_msg=k)
 
@@ -78,7 +78,7 @@ def test_jit_matches_eager(bucket, short_runs):
     plant, model, gains = bucket
     eager = _run(plant, gains, model)
     jitted = short_runs[0](plant, gains)
-    assert int(eager.status) == int(jitted.status) == jh.STATUS_OK
+    assert int(eager.status) == int(jitted.status) == jh.RESULTS.ok
     _assert_same_trajectory(jitted, eager)
     _assert_same_metrics(jitted, eager)
     # Samples at the control instants t_k = k T.
@@ -118,7 +118,7 @@ def test_vmap_matches_python_loop(bucket, short_runs):
     batched = batched_run(_batch(plants), _batch([gains] * N_BATCH))
     loop = [single(p, gains) for p in plants]
     np.testing.assert_array_equal(np.asarray(batched.status), [int(r.status) for r in loop])
-    assert np.all(np.asarray(batched.status) == jh.STATUS_OK)
+    assert np.all(np.asarray(batched.status) == jh.RESULTS.ok)
     for i, r in enumerate(loop):
         _assert_same_metrics(_item(batched, i), r)
         _assert_same_trajectory(_item(batched, i), r)
@@ -144,9 +144,9 @@ def test_nonfinite_input_flags_only_its_sample(bucket, short_runs):
     result = batched_run(plants, gain_batch)
     status = np.asarray(result.status)
     for i in range(N_BATCH):
-        assert (status[i] != jh.STATUS_OK) == (i in bad), (i, status[i])
-    assert "non-finite" in jh.status_message(int(status[3]))
-    assert jh.status_message(0) == "ok"
+        assert (status[i] != jh.RESULTS.ok) == (i in bad), (i, status[i])
+    assert "non-finite" in jh.loop.status_message(int(status[3]))
+    assert jh.loop.status_message(0) == "ok"
     # The good samples are untouched by their neighbours' NaNs.
     for i in (0, 2, 7, 63):
         _assert_same_metrics(_item(result, i), single(_item(plants, i), gains))
@@ -157,7 +157,7 @@ def test_steps_and_diffeqsolve_agree(bucket, short_runs):
     steps = short_runs[0](plant, gains)
     solve_options = jh.SimulationOptions(duration=0.5, metric_start=0.2, integrator="diffeqsolve")
     solve = jax.jit(lambda p, g: _run(p, g, model, solve_options))(plant, gains)
-    assert int(steps.status) == int(solve.status) == jh.STATUS_OK
+    assert int(steps.status) == int(solve.status) == jh.RESULTS.ok
     # Same fixed-step method and step grid, two code paths: only rounding may differ.
     _assert_same_trajectory(steps, solve, rel=1e-10)
     _assert_same_metrics(steps, solve)
@@ -200,7 +200,7 @@ def test_default_integration_matches_adaptive_reference(bucket, accuracy_runners
     plant = _scaled(bucket[0], **_CORNERS[case])
     default_run, reference_run = accuracy_runners
     got, want = default_run(plant), reference_run(plant)
-    assert int(got.status) == int(want.status) == jh.STATUS_OK
+    assert int(got.status) == int(want.status) == jh.RESULTS.ok
     rms = float(want.metrics.rms_position_error_m)
     dy = np.max(np.abs(np.asarray(got.trajectory.position - want.trajectory.position)))
     dp = max(
@@ -232,9 +232,9 @@ def _smooth_control_variation(plant, periods):
     the pressure drops of the null pressures gives the command amplitudes; a smooth command
     swinging between them varies by 2 (u_ext + u_ret) per reference period.
     """
-    q = {k: float(getattr(plant, k)) for k in jh.PLANT_FIELDS}
+    q = {k: float(getattr(plant, k)) for k in jh.plant.PLANT_FIELDS}
     v_peak = 0.4 * q["stroke"] * 0.1 * math.pi
-    p1, p2 = (float(x) for x in jh.blocks.null_pressures(plant))
+    p1, p2 = (float(x) for x in jh.plant.null_pressures(plant))
     u_ext = q["area_cap"] * v_peak / (q["valve_flow_gain"] * math.sqrt(q["supply_pressure"] - p1))
     u_ret = q["area_rod"] * v_peak / (q["valve_flow_gain"] * math.sqrt(q["supply_pressure"] - p2))
     return 2.0 * (u_ext + u_ret) * periods
@@ -244,7 +244,7 @@ def test_nominal_tracking_meets_requirements(bucket, paper_runs):
     plant = bucket[0]
     result = paper_runs[True]
     m = result.metrics.to_dict()
-    assert int(result.status) == jh.STATUS_OK
+    assert int(result.status) == jh.RESULTS.ok
     assert m["rms_position_error_m"] <= 1e-3  # issue 2: 1 mm RMS after 1 s
     assert m["saturation_fraction"] == 0.0
     # 19 s of a 20 s period sinusoid: ~7 V for a smooth command. Allow 3x for friction
@@ -258,7 +258,7 @@ def test_nominal_tracking_meets_requirements(bucket, paper_runs):
 def test_friction_compensation_reduces_error(paper_runs):
     on = float(paper_runs[True].metrics.rms_position_error_m)
     off = float(paper_runs[False].metrics.rms_position_error_m)
-    assert int(paper_runs[False].status) == jh.STATUS_OK
+    assert int(paper_runs[False].status) == jh.RESULTS.ok
     assert off > 2.0 * on, (on, off)
 
 

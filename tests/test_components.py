@@ -29,7 +29,7 @@ def _run(plant=PLANT, gains=GAINS, **kwargs):
 # -- extension classes, as a user would write them ----------------------------------------
 
 
-class HoldReference(jh.AbstractReference):
+class HoldReference(jh.loop.AbstractReference):
     """A quintic rest-to-rest move from y0 to y0 + distance over [0, t1], then held."""
 
     y0: float
@@ -47,7 +47,7 @@ class HoldReference(jh.AbstractReference):
         return y, v, a, j
 
 
-class SpringLoad(jh.AbstractLoad):
+class SpringLoad(jh.plant.AbstractLoad):
     """F = k (y - y0): a linear spring opposing extension beyond y0 [N]."""
 
     stiffness: float
@@ -57,17 +57,17 @@ class SpringLoad(jh.AbstractLoad):
         return self.stiffness * (position - self.y0)
 
 
-class ConstantCommand(jh.AbstractController):
+class ConstantCommand(jh.control.AbstractController):
     """u = u0 whatever happens (open loop)."""
 
     u0: float
 
     def __call__(self, inputs, state, model, options):
         u = jnp.clip(self.u0 + jnp.zeros_like(inputs.t), -model.max_voltage, model.max_voltage)
-        return jh.ControlOutput(u, u, inputs.force, jnp.zeros_like(u)), state
+        return jh.control.ControlOutput(u, u, inputs.force, jnp.zeros_like(u)), state
 
 
-class PeakCommand(jh.AbstractMetric):
+class PeakCommand(jh.loop.AbstractMetric):
     """max |u| over the whole horizon [V]."""
 
     @property
@@ -84,10 +84,10 @@ class PeakCommand(jh.AbstractMetric):
         return {"peak_command_V": acc}
 
 
-class BiasedObserver(jh.AbstractObserver):
+class BiasedObserver(jh.control.AbstractObserver):
     """The paper's observer with a constant bias on its speed estimate [m/s]."""
 
-    inner: jh.SlidingObserver
+    inner: jh.control.SlidingObserver
     bias: float
 
     def init(self, position, model):
@@ -99,7 +99,7 @@ class BiasedObserver(jh.AbstractObserver):
 
 
 def _paper_system(gains=GAINS):
-    return jh.as_control_system(gains)
+    return jh.control.as_control_system(gains)
 
 
 # -- one new class each ------------------------------------------------------------------
@@ -109,7 +109,7 @@ def test_custom_reference_load_and_metric_run_unchanged():
     ref = HoldReference(0.1, 0.05, 0.5)
     load = SpringLoad(2.0e4, 0.1)
     r = _run(reference=ref, load=load, metrics=(PeakCommand(),))
-    assert int(r.status) == jh.STATUS_OK
+    assert int(r.status) == jh.RESULTS.ok
     traj = r.trajectory
     t = np.asarray(traj.t)
     np.testing.assert_allclose(traj.reference, np.asarray(ref(t)[0]), rtol=0, atol=1e-15)
@@ -126,7 +126,9 @@ def test_load_enters_the_force_balance():
     # carry gravity load + task load (quasi-static balance, friction zero at rest).
     ref = HoldReference(0.15, 0.0, 1.0)
     extra = 3000.0
-    r = _run(reference=ref, load=jh.ConstantLoad(extra), options=jh.SimulationOptions(duration=2.0))
+    r = _run(
+        reference=ref, load=jh.plant.ConstantLoad(extra), options=jh.SimulationOptions(duration=2.0)
+    )
     force_end = float(r.trajectory.force[-1])
     assert force_end == pytest.approx(float(PLANT.external_load) + extra, rel=1e-3)
 
@@ -137,7 +139,7 @@ def test_custom_controller_and_extra_metric_in_sweeps():
     opts = jh.SimulationOptions(duration=0.2, metric_start=0.05)
     sweep = jh.run_sweep(scen, system, options=opts, metrics=(PeakCommand(),), chunk_size=2)
     np.testing.assert_allclose(sweep.extra_metrics["peak_command_V"], 1.0)
-    batch = jh.simulate_scenarios(scen, system, options=opts, metrics=(PeakCommand(),))
+    batch = jh.batch.simulate_scenarios(scen, system, options=opts, metrics=(PeakCommand(),))
     np.testing.assert_allclose(batch.extra_metrics["peak_command_V"], 1.0)
     summary = jh.summarize(sweep)
     assert summary["peak_command_V"]["max"] == pytest.approx(1.0)
@@ -161,7 +163,7 @@ def test_task_and_reference_are_exclusive():
 def test_directional_controller_with_equal_sets_is_the_paper_controller_exactly():
     paper = _run()
     system = jh.ControlSystem(
-        jh.DirectionalSlidingModeController.from_gains(GAINS), _paper_system().observer
+        jh.control.DirectionalSlidingModeController.from_gains(GAINS), _paper_system().observer
     )
     directional = _run(gains=system)
     for name in ("position", "p_cap", "p_rod", "u", "force_desired"):
@@ -173,7 +175,7 @@ def test_directional_controller_with_equal_sets_is_the_paper_controller_exactly(
 def test_directional_controller_switches_with_the_reference_direction():
     # The paper sinusoid extends for t < 5 s and retracts for 5 s < t < 15 s.
     opts = jh.SimulationOptions(duration=8.0, metric_start=1.0)
-    soft = jh.DirectionalSlidingModeController(
+    soft = jh.control.DirectionalSlidingModeController(
         GAINS.K, GAINS.phi, GAINS.k_p, GAINS.k_v, 0.3 * GAINS.k_p, 0.3 * GAINS.k_v
     )
     # Off the nominal valve gain, where the position loop has errors to correct (at the
@@ -195,13 +197,13 @@ def test_directional_controller_switches_with_the_reference_direction():
 
 def test_pid_law_and_anti_windup_against_the_formula():
     model = jh.NominalModel.from_plant(PLANT)
-    pid = jh.PIDController(k_p=200.0, k_i=50.0, k_d=3.0, k_ff=40.0)
-    est = jh.ObserverEstimate(0.1, 0.01, 0.0, 0.0, 0.0)
-    meas = jh.Measurement(0.1, 5e6, 5e6)
+    pid = jh.control.PIDController(k_p=200.0, k_i=50.0, k_d=3.0, k_ff=40.0)
+    est = jh.control.ObserverEstimate(0.1, 0.01, 0.0, 0.0, 0.0)
+    meas = jh.control.Measurement(0.1, 5e6, 5e6)
     opts = jh.SimulationOptions()
 
     def call(y_d, v_d, integral):
-        inputs = jh.ControllerInput(0.0, 1, (y_d, v_d, 0.0, 0.0), meas, 1234.0, est)
+        inputs = jh.control.ControllerInput(0.0, 1, (y_d, v_d, 0.0, 0.0), meas, 1234.0, est)
         return pid(inputs, jnp.asarray(integral), model, opts)
 
     out, integral = call(0.102, 0.03, 1e-4)
@@ -218,10 +220,10 @@ def test_pid_law_and_anti_windup_against_the_formula():
 @pytest.mark.parametrize("axis", jh.AXES)
 def test_design_rule_pid_tracks_without_limit_cycle(axis):
     plant = jh.load_axis(axis)
-    system = jh.design_control_system(plant, "pid")
+    system = jh.control.design_control_system(plant, "pid")
     opts = jh.SimulationOptions(duration=6.0)
     r = _run(plant, system, options=opts)
-    assert int(r.status) == jh.STATUS_OK
+    assert int(r.status) == jh.RESULTS.ok
     assert float(r.metrics.rms_position_error_m) < 2e-3
     # No chattering: the command's total variation stays that of a smooth reference.
     assert float(r.metrics.control_total_variation_V) < 50.0
@@ -229,7 +231,7 @@ def test_design_rule_pid_tracks_without_limit_cycle(axis):
 
 def test_unknown_controller_kind_is_a_value_error():
     with pytest.raises(ValueError, match="controller"):
-        jh.design_control_system(PLANT, "lqr")
+        jh.control.design_control_system(PLANT, "lqr")
 
 
 # -- metrics against the trajectory ------------------------------------------------------
@@ -237,7 +239,12 @@ def test_unknown_controller_kind_is_a_value_error():
 
 def test_task_metrics_against_the_saved_trajectory():
     ref = HoldReference(0.1, 0.05, 0.4)  # moves for 0.4 s, then rests
-    metrics = (jh.MotionRestError(), jh.PressureMetrics(), jh.HydraulicEnergy(), jh.SettlingTime())
+    metrics = (
+        jh.loop.MotionRestError(),
+        jh.loop.PressureMetrics(),
+        jh.loop.HydraulicEnergy(),
+        jh.loop.SettlingTime(),
+    )
     r = _run(reference=ref, metrics=metrics)
     tr, m = r.trajectory, r.extra_metrics
     t = np.asarray(tr.t)
@@ -278,11 +285,11 @@ def test_task_metrics_against_the_saved_trajectory():
 def test_settling_time_sees_a_slow_controller():
     ref = HoldReference(0.1, 0.08, 0.25)
     slow = jh.ControlSystem(
-        jh.SlidingModeController(GAINS.K, GAINS.phi, 0.02 * GAINS.k_p, 0.14 * GAINS.k_v),
+        jh.control.SlidingModeController(GAINS.K, GAINS.phi, 0.02 * GAINS.k_p, 0.14 * GAINS.k_v),
         _paper_system().observer,
     )
-    fast = _run(reference=ref, metrics=(jh.SettlingTime(),))
-    lazy = _run(gains=slow, reference=ref, metrics=(jh.SettlingTime(),))
+    fast = _run(reference=ref, metrics=(jh.loop.SettlingTime(),))
+    lazy = _run(gains=slow, reference=ref, metrics=(jh.loop.SettlingTime(),))
     assert (
         float(lazy.extra_metrics["settling_time_s"])
         > float(fast.extra_metrics["settling_time_s"]) + 0.05
@@ -297,7 +304,7 @@ def test_noise_statistics(dtype):
     # float64: sqrt(2) erfinv of each word; float32: Box-Muller of the block's two words.
     key = jax.random.key(11)
     steps = jnp.arange(20_000)
-    z = jax.vmap(lambda k: jnp.stack(jh.blocks.pressure_noise(key, k, dtype)))(steps)
+    z = jax.vmap(lambda k: jnp.stack(jh.loop.pressure_noise(key, k, dtype)))(steps)
     assert z.dtype == dtype
     z = np.asarray(z, np.float64)
     n = z.shape[0]
@@ -319,18 +326,18 @@ def test_noise_statistics(dtype):
         assert stats.kstest(x, "norm").pvalue > 1e-3
     assert abs(stats.kurtosis(z.ravel(), fisher=False) - 3) < 4 * np.sqrt(24 / (2 * n))
     # Another key gives other numbers.
-    other = jnp.stack(jh.blocks.pressure_noise(jax.random.key(12), 0, dtype))
+    other = jnp.stack(jh.loop.pressure_noise(jax.random.key(12), 0, dtype))
     assert not np.allclose(np.asarray(other, np.float64), z[0])
 
 
 def test_float64_noise_is_the_float32_erfinv_draw_cast():
     # float64 runs keep the transform of earlier versions, computed in float32 and cast
     # (results of the published float64 tables unchanged bit for bit).
-    from jaxhydro._sensors import normal_from_bits, threefry_2x32_unrolled
+    from jaxhydro.loop._sensors import normal_from_bits, threefry_2x32_unrolled
 
     key = jax.random.key(11)
     steps = jnp.arange(50, dtype=jnp.uint32)
-    z = jax.vmap(lambda k: jnp.stack(jh.blocks.pressure_noise(key, k, jnp.float64)))(steps)
+    z = jax.vmap(lambda k: jnp.stack(jh.loop.pressure_noise(key, k, jnp.float64)))(steps)
     data = jax.random.key_data(key)
     w0, w1 = threefry_2x32_unrolled(data[0], data[1], steps, jnp.zeros_like(steps))
     ref = jnp.stack([normal_from_bits(w0), normal_from_bits(w1)], axis=1)
@@ -343,7 +350,7 @@ def test_box_muller_against_numpy_and_over_every_word():
     (an independent evaluation of ``r cos theta``, ``r sin theta``), for random words and for
     every value of the radius's 23 bits and of the angle's: finite, within 4 eps of the
     radius, the extreme radius sqrt(2 ln 2^23), and a symmetric angle grid."""
-    from jaxhydro._sensors import box_muller_from_bits
+    from jaxhydro.loop._sensors import box_muller_from_bits
 
     eps = np.finfo(np.float32).eps
 
@@ -383,7 +390,11 @@ def test_unrolled_threefry_is_jax_threefry_bit_for_bit():
     (step, 0)."""
     from jax.extend.random import threefry_2x32
 
-    from jaxhydro._sensors import box_muller_from_bits, normal_from_bits, threefry_2x32_unrolled
+    from jaxhydro.loop._sensors import (
+        box_muller_from_bits,
+        normal_from_bits,
+        threefry_2x32_unrolled,
+    )
 
     rng = np.random.default_rng(5)
     words = jnp.asarray(rng.integers(0, 2**32, size=(4, 3000), dtype=np.uint32))
@@ -400,7 +411,7 @@ def test_unrolled_threefry_is_jax_threefry_bit_for_bit():
         lambda k: threefry_2x32(jax.random.key_data(key), jnp.stack([k, jnp.uint32(0)]))
     )(steps)
     for dtype in (jnp.float32, jnp.float64):
-        z = jax.jit(jax.vmap(lambda k, d=dtype: jnp.stack(jh.blocks.pressure_noise(key, k, d))))(
+        z = jax.jit(jax.vmap(lambda k, d=dtype: jnp.stack(jh.loop.pressure_noise(key, k, d))))(
             steps
         )
         if dtype == jnp.float32:
@@ -417,7 +428,7 @@ def test_unrolled_threefry_is_jax_threefry_bit_for_bit():
 
 
 def test_noise_transform_is_finite_and_the_same_under_jit_for_every_word():
-    from jaxhydro._sensors import normal_from_bits
+    from jaxhydro.loop._sensors import normal_from_bits
 
     # every value of the 23 bits used (the low 9 bits are dropped), under jit + vmap, where
     # XLA fuses the arithmetic: an earlier float construction gave -inf for the word 0
@@ -443,7 +454,7 @@ def test_noise_is_independent_of_chunking_and_really_used():
     b = jh.run_sweep(scen, GAINS, options=opts, chunk_size=3)
     # Equal to rounding (other vector widths compile to other kernels); another noise
     # realisation would change these metrics by percent.
-    for name in jh.METRIC_NAMES:
+    for name in jh.loop.METRIC_NAMES:
         np.testing.assert_allclose(
             getattr(a.metrics, name), getattr(b.metrics, name), rtol=1e-12, err_msg=name
         )
@@ -462,11 +473,11 @@ def test_noise_is_independent_of_chunking_and_really_used():
 
 
 def test_position_quantisation():
-    sensor = jh.PressureNoiseSensor(position_resolution=1e-3)
-    meas = sensor(jh.blocks.PlantState(0.12345, 0.0, 1e6, 1e6), PLANT, None, 0)
+    sensor = jh.loop.PressureNoiseSensor(position_resolution=1e-3)
+    meas = sensor(jh.plant.PlantState(0.12345, 0.0, 1e6, 1e6), PLANT, None, 0)
     assert float(meas.position) == pytest.approx(0.123, abs=1e-15)
     with pytest.raises(ValueError, match="position_resolution"):
-        jh.PressureNoiseSensor(position_resolution=-1.0)
+        jh.loop.PressureNoiseSensor(position_resolution=-1.0)
 
 
 # -- physical validity -------------------------------------------------------------------
@@ -478,20 +489,20 @@ def _status(r) -> int:
 
 def test_pulled_out_of_the_stroke_is_flagged():
     soft_stops = eqx.tree_at(lambda p: p.end_stop_stiffness, PLANT, 1.0e4)
-    pull = jh.ConstantLoad(-2.0e5)  # pulls the rod out, far beyond what soft stops hold
+    pull = jh.plant.ConstantLoad(-2.0e5)  # pulls the rod out, far beyond what soft stops hold
     r = _run(soft_stops, reference=HoldReference(0.28, 0.0, 1.0), load=pull)
-    assert _status(r) & jh.STATUS_LEFT_STROKE
-    assert "left the stroke" in jh.status_message(_status(r))
+    assert _status(r) & jh.RESULTS.left_stroke
+    assert "left the stroke" in jh.loop.status_message(_status(r))
 
 
 def test_cavitating_chamber_is_flagged_as_pinned():
     # Valve closed, a load pulls the piston out against the end stop: the cap chamber
     # expands and sits at 0 Pa for the rest of the run.
     closed = jh.ControlSystem(ConstantCommand(0.0), _paper_system().observer)
-    pull = jh.ConstantLoad(-2.0e4)
+    pull = jh.plant.ConstantLoad(-2.0e4)
     r = _run(gains=closed, reference=HoldReference(0.25, 0.0, 1.0), load=pull)
     assert float(r.trajectory.p_cap[-1]) == 0.0
-    assert _status(r) & jh.STATUS_PRESSURE_PINNED
+    assert _status(r) & jh.RESULTS.pressure_pinned
 
 
 def test_implausible_observer_is_flagged():
@@ -499,28 +510,28 @@ def test_implausible_observer_is_flagged():
         _paper_system().controller, BiasedObserver(_paper_system().observer, 50.0)
     )
     r = _run(gains=biased)
-    assert _status(r) & jh.STATUS_OBSERVER_IMPLAUSIBLE
+    assert _status(r) & jh.RESULTS.observer_implausible
 
 
 def test_no_tracking_is_flagged_as_large_error():
     idle = jh.ControlSystem(ConstantCommand(0.0), _paper_system().observer)
     r = _run(gains=idle, options=jh.SimulationOptions(duration=5.0))
-    assert _status(r) & jh.STATUS_LARGE_ERROR
-    assert not _status(r) & jh.STATUS_NONFINITE
+    assert _status(r) & jh.RESULTS.large_error
+    assert not _status(r) & jh.RESULTS.nonfinite_state
 
 
 def test_absurd_bulk_modulus_is_not_ok():
     # The issue's case: bulk modulus x1e4 ran "ok" with a 10 km RMS error before.
     stiff = eqx.tree_at(lambda p: p.bulk_modulus, PLANT, 1e4 * PLANT.bulk_modulus)
     r = _run(stiff)
-    assert _status(r) != jh.STATUS_OK
+    assert _status(r) != jh.RESULTS.ok
 
 
 def test_nominal_runs_stay_ok_on_every_axis():
     for axis in jh.AXES:
         plant = jh.load_axis(axis)
         r = _run(plant, jh.design_gains(plant), options=jh.SimulationOptions(duration=3.0))
-        assert _status(r) == jh.STATUS_OK, (axis, jh.status_message(_status(r)))
+        assert _status(r) == jh.RESULTS.ok, (axis, jh.loop.status_message(_status(r)))
 
 
 # -- tasks in scenarios ------------------------------------------------------------------

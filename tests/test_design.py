@@ -57,15 +57,15 @@ def test_sliding_gain_bound_hand_computed():
     #   = (5/3)(13e5/3 + 1e4) + (2/3)(2e5 + 11e5/3) = 11e5 + 5e4/3.
     expected = 11e5 + 5e4 / 3
     state = (POINT["position"], POINT["velocity"], POINT["p_cap"], POINT["p_rod"])
-    alpha = jh.blocks.drift_uncertainty_bound(*state, model, jh.SlidingConditionBox())
+    alpha = jh.control.drift_uncertainty_bound(*state, model, jh.control.SlidingConditionBox())
     np.testing.assert_allclose(float(alpha), 13e5 / 3, rtol=1e-12)
-    bound = _bound(model, jh.SlidingConditionBox())
+    bound = _bound(model, jh.control.SlidingConditionBox())
     np.testing.assert_allclose(bound, expected, rtol=1e-12)
 
 
 def _bound(model, box, point=POINT):
     return float(
-        jh.sliding_gain_bound(
+        jh.control.sliding_gain_bound(
             point["position"],
             point["velocity"],
             point["p_cap"],
@@ -111,9 +111,9 @@ def _worst_sliding_rate(k, point, model, box, n=21):
 @pytest.mark.parametrize(
     "box",
     [
-        jh.SlidingConditionBox(),
-        jh.SlidingConditionBox(c_gain_min=0.9, c_gain_max=3.0, eta=0.0),
-        jh.SlidingConditionBox(bulk_modulus_min=1.0, bulk_modulus_max=1.0, leakage_max=1.0),
+        jh.control.SlidingConditionBox(),
+        jh.control.SlidingConditionBox(c_gain_min=0.9, c_gain_max=3.0, eta=0.0),
+        jh.control.SlidingConditionBox(bulk_modulus_min=1.0, bulk_modulus_max=1.0, leakage_max=1.0),
     ],
 )
 def test_bound_keeps_sliding_condition_over_box(box):
@@ -122,7 +122,7 @@ def test_bound_keeps_sliding_condition_over_box(box):
         k = _bound(model, box, point)
         assert _worst_sliding_rate(k, point, model, box) <= 1e-9 * k
     # Tight for the default box (both maxima at C = 0.6 C_hat): 1 % less K violates it.
-    box = jh.SlidingConditionBox()
+    box = jh.control.SlidingConditionBox()
     k = _bound(model, box)
     assert _worst_sliding_rate(0.99 * k, POINT, model, box) > 0
 
@@ -139,7 +139,9 @@ def test_bound_is_monotone_in_the_box():
 
     def bound(**box):
         return np.asarray(
-            jh.sliding_gain_bound(y, v, p1, p2, rate, model, jh.SlidingConditionBox(**box))
+            jh.control.sliding_gain_bound(
+                y, v, p1, p2, rate, model, jh.control.SlidingConditionBox(**box)
+            )
         )
 
     narrow = dict(
@@ -176,7 +178,7 @@ def test_design_gains_positive_and_meet_their_rules(axis):
     plant = jh.load_axis(axis)
     model = jh.NominalModel.from_plant(plant)
     gains = jh.design_gains(plant)
-    d = jh.gains_to_dict(gains)
+    d = jh.control.gains_to_dict(gains)
     for name, value in d.items():
         assert math.isfinite(value) and value > 0, (name, value)
     m, w = float(plant.mass), float(plant.viscous_friction)
@@ -192,7 +194,7 @@ def test_design_gains_positive_and_meet_their_rules(axis):
     # K above the eq. 19 bound along the reference (the design takes 1.5x its maximum; it
     # samples the reference more finely than here, so it can only find a larger maximum).
     y, v, p1, p2, rate = _reference_states(plant)
-    k_needed = float(np.max(jh.sliding_gain_bound(y, v, p1, p2, rate, model)))
+    k_needed = float(np.max(jh.control.sliding_gain_bound(y, v, p1, p2, rate, model)))
     assert 1.5 * k_needed <= d["K"] <= 1.5 * k_needed * (1 + 1e-4)
 
 
@@ -225,7 +227,7 @@ def test_design_position_force_loop_is_stable_over_c_gain_box(axis, ratio):
     claims stability over the whole C_gain box: check the eigenvalues directly.
     """
     plant = jh.load_axis(axis)
-    d = jh.gains_to_dict(jh.design_gains(plant))
+    d = jh.control.gains_to_dict(jh.design_gains(plant))
     m, lam_f = float(plant.mass), d["K"] / d["phi"]
     y = _reference_states(plant)[0]
     a1, a2, big_l = float(plant.area_cap), float(plant.area_rod), float(plant.stroke)
@@ -249,17 +251,17 @@ def test_check_sliding_condition_large_and_tiny_gain():
     y, v, p1, p2, rate = _reference_states(plant)
     traj = SimpleNamespace(position=y, velocity_hat=v, p_cap=p1, p_rod=p2, force_desired_rate=rate)
     design = jh.design_gains(plant)
-    d = jh.gains_to_dict(design)
-    big = jh.check_sliding_condition(jh.Gains(**{**d, "K": 1e9}), traj, model)
+    d = jh.control.gains_to_dict(design)
+    big = jh.control.check_sliding_condition(jh.Gains(**{**d, "K": 1e9}), traj, model)
     assert big["satisfied"] and big["satisfied_fraction"] == 1.0
     # Any K below eta / c_gain_min = 1.67e4 N/s fails everywhere.
-    tiny = jh.check_sliding_condition(jh.Gains(**{**d, "K": 1e3}), traj, model)
+    tiny = jh.control.check_sliding_condition(jh.Gains(**{**d, "K": 1e3}), traj, model)
     assert not tiny["satisfied"] and tiny["satisfied_fraction"] == 0.0
-    assert tiny["K_required_max"] > jh.SlidingConditionBox().eta / 0.6
+    assert tiny["K_required_max"] > jh.control.SlidingConditionBox().eta / 0.6
     # The design K holds along its own reference; the bound's median K only half the time.
-    assert jh.check_sliding_condition(design, traj, model)["satisfied"]
-    required = np.asarray(jh.sliding_gain_bound(y, v, p1, p2, rate, model))
-    half = jh.check_sliding_condition(
+    assert jh.control.check_sliding_condition(design, traj, model)["satisfied"]
+    required = np.asarray(jh.control.sliding_gain_bound(y, v, p1, p2, rate, model))
+    half = jh.control.check_sliding_condition(
         jh.Gains(**{**d, "K": float(np.median(required))}), traj, model
     )
     assert 0.4 < half["satisfied_fraction"] < 0.6 and not half["satisfied"]
@@ -275,7 +277,7 @@ def test_sliding_gain_demand_is_the_power_mean_of_the_bound_along_the_saved_traj
     plant = jh.load_axis("bucket")
     model = jh.NominalModel.from_plant(plant)
     gains = jh.design_gains(plant)
-    metric = jh.SlidingGainDemand(model, power=8.0)
+    metric = jh.loop.SlidingGainDemand(model, power=8.0)
     # A heavier plant started with a pressure imbalance: the demand moves off the reference's.
     heavy = eqx.tree_at(lambda p: p.mass, plant, 1.8 * float(plant.mass))
     p0 = (jnp.asarray(0.6 * float(plant.supply_pressure)), jnp.asarray(0.2e6))
@@ -283,7 +285,7 @@ def test_sliding_gain_demand_is_the_power_mean_of_the_bound_along_the_saved_traj
     run = jh.simulate(heavy, gains, model, options=options, metrics=(metric,), initial_pressures=p0)
     tr = run.trajectory
     bound = np.asarray(
-        jh.sliding_gain_bound(
+        jh.control.sliding_gain_bound(
             tr.position, tr.velocity_hat, tr.p_cap, tr.p_rod, tr.force_desired_rate, model
         )
     )
@@ -295,7 +297,7 @@ def test_sliding_gain_demand_is_the_power_mean_of_the_bound_along_the_saved_traj
     )
     # Between the mean and the peak, and the scale only keeps it in range.
     assert bound[scored].mean() < expected < bound[scored].max()
-    other = jh.SlidingGainDemand(model, power=8.0, scale=3.0e4)
+    other = jh.loop.SlidingGainDemand(model, power=8.0, scale=3.0e4)
     again = jh.simulate(
         heavy, gains, model, options=options, metrics=(other,), initial_pressures=p0
     )
@@ -314,7 +316,7 @@ def test_sliding_gain_demand_gradient_matches_finite_differences():
     plant = jh.load_axis("bucket")
     model = jh.NominalModel.from_plant(plant)
     design = jh.design_gains(plant)
-    metric = jh.SlidingGainDemand(model)
+    metric = jh.loop.SlidingGainDemand(model)
     options = jh.SimulationOptions(duration=0.6, metric_start=0.1)
 
     def demand(log_kp):
@@ -335,8 +337,8 @@ def test_sliding_gain_demand_gradient_matches_finite_differences():
 def test_sliding_gain_demand_configuration_errors_name_the_field():
     model = jh.NominalModel.from_plant(jh.load_axis("bucket"))
     with pytest.raises(ValueError, match="SlidingGainDemand.power"):
-        jh.SlidingGainDemand(model, power=0.5)
+        jh.loop.SlidingGainDemand(model, power=0.5)
     with pytest.raises(ValueError, match="SlidingGainDemand.scale"):
-        jh.SlidingGainDemand(model, scale=0.0)
+        jh.loop.SlidingGainDemand(model, scale=0.0)
     # Static configuration: hashable, so run_sweep can cache its compiled function on it.
-    assert hash(jh.SlidingGainDemand(model)) == hash(jh.SlidingGainDemand(model))
+    assert hash(jh.loop.SlidingGainDemand(model)) == hash(jh.loop.SlidingGainDemand(model))

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import jaxhydro as jh
-from jaxhydro._estimation import (
+from jaxhydro.estimation._estimation import (
     DEFAULT_FREE,
     SensorNoise,
     estimate_parameters,
@@ -27,7 +27,7 @@ from jaxhydro._estimation import (
     simulate_log,
     uncertainty_from_estimate,
 )
-from jaxhydro._logs import write_log_csv
+from jaxhydro.io._logs import write_log_csv
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 0.002

@@ -77,8 +77,8 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
     assert modal_damping.main(["--dir", str(tmp_path), "--out", str(out)]) == 0
     rows = json.loads(out.with_suffix(".json").read_text())["rows"]
     assert [(r["axis"], r["method"]) for r in rows] == [("bucket", "adam"), ("bucket", "design")]
+    import jaxhydro
     import jaxhydro as jh
-    from jaxhydro import blocks as jhb
     from tuning._config import config_from_dict
     from tuning._objective import make_barrier
 
@@ -88,14 +88,14 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
     barrier = make_barrier(
         jh.load_axis("bucket"), cfg.uncertainty_model(), cfg.train_options(), modal_scale=0.1
     )
-    tuned = jh.gains_from_dict(record["tuned"]["gains"])
+    tuned = jh.control.gains_from_dict(record["tuned"]["gains"])
     np.testing.assert_allclose(rows[0]["zeta_m"], float(barrier.modal_damping(tuned)), rtol=1e-9)
     assert rows[0]["zeta_m"] != rows[1]["zeta_m"]
     assert rows[0]["cvar90_m"] == validation["after"]["rms_position_error_m"]["cvar90"]
 
     def design_damping(mass_ratio, valve_ratio):
         """The design gains' linear damping at a corner of the default box (soft oil, least w)."""
-        jac = jhb.linearised_loop_matrix(
+        jac = jaxhydro.control.linearised_loop_matrix(
             jh.design_gains(jh.load_axis("bucket")),
             mass=barrier.mass,
             viscous_friction=barrier.viscous_friction,
@@ -105,7 +105,7 @@ def test_gain_swap_reruns_the_runs_own_plants_and_swaps_one_gain(tmp_path, capsy
             bulk_ratio=0.5,
             viscous_ratio=0.5,
         )
-        return float(jhb.modal_damping(jac))
+        return float(jaxhydro.control.modal_damping(jac))
 
     zeta_design = design_damping(2.0, 1.4)
     np.testing.assert_allclose(rows[1]["zeta_m"], zeta_design, rtol=1e-9)
@@ -143,9 +143,9 @@ def test_sliding_demand_reruns_the_runs_plants_with_the_eq19_metric(tmp_path, ca
     _, setup = run_setup(
         sliding_demand.build_parser(), run, json.loads((run / "config.json").read_text())
     )
-    gains = jh.gains_from_dict(record["tuned"]["gains"])
+    gains = jh.control.gains_from_dict(record["tuned"]["gains"])
     gains = jax.tree.map(lambda x: jnp.asarray(x, setup.dtype), gains)
-    metric = jh.SlidingGainDemand(jh.NominalModel.from_plant(setup.nominal))
+    metric = jh.loop.SlidingGainDemand(jh.NominalModel.from_plant(setup.nominal))
     single = tuning.simulate_batch(
         setup.val.take(jnp.asarray([0])), gains, setup.model, setup.val_options, (metric,)
     )

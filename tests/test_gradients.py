@@ -44,7 +44,7 @@ def setup():
 
 def _gain_sets(plant):
     design = jh.design_gains(plant)
-    d = jh.gains_to_dict(design)
+    d = jh.control.gains_to_dict(design)
     # A smooth off-design set: every gain moved, force-loop slope K/phi up 1.6x (still
     # (K/phi) T C_max/C_hat ~ 0.8 < 1, no chattering).
     factors = {"K": 1.3, "phi": 0.8, "k_p": 0.7, "k_v": 1.2, "L1": 0.9, "L2": 1.1}
@@ -62,15 +62,15 @@ def test_gain_gradient_matches_central_differences(setup, which):
     value_and_grad, value = setup
     gains = _as_arrays(_gain_sets(jh.load_axis("bucket"))[which])
     (base, result), g = value_and_grad(gains)
-    assert int(result.status) == jh.STATUS_OK
+    assert int(result.status) == jh.RESULTS.ok
     assert float(result.metrics.control_total_variation_V) < 20.0  # smooth, not chattering
     base = float(base)
-    for name in jh.GAIN_NAMES:
+    for name in jh.control.GAIN_NAMES:
         x = float(getattr(gains, name))
         h = FD_STEP * abs(x)
 
         def at(delta, name=name, x=x):
-            moved = jh.Gains(**{**jh.gains_to_dict(gains), name: x + delta})
+            moved = jh.Gains(**{**jh.control.gains_to_dict(gains), name: x + delta})
             return float(value(_as_arrays(moved)))
 
         fd = (at(h) - at(-h)) / (2 * h)

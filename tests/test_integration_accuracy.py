@@ -26,7 +26,6 @@ from _reference_model import as_floats, held_run, stop_force
 import jaxhydro as jh
 from benchmarks import bench_integrators as bi
 
-blocks = jh.blocks
 TOL = 1e-3  # of stroke / of P_S
 REST_TOL = 1e-2  # relative, end-stop resting pressures
 VARIANTS = [(a, c, lag) for a in jh.AXES for c in bi.CORNERS for lag in (0.0, bi.LAG)]
@@ -45,7 +44,7 @@ def _case(case: str):
     x0s, refs = [], []
     for p in plants:
         q = as_floats(p)
-        x0 = bi.case_start(case, q, tuple(float(x) for x in blocks.null_pressures(p)))
+        x0 = bi.case_start(case, q, tuple(float(x) for x in jh.plant.null_pressures(p)))
         x0s.append(x0)
         refs.append(held_run(q, x0, cmds, bi.PERIOD))
     return np.array(x0s), cmds, np.stack(refs)
@@ -130,30 +129,30 @@ def test_reference_mode_matches_scipy(case):
 
 
 def test_pressure_stiffness_is_the_jacobian_diagonal():
-    from jaxhydro._integrate import pressure_stiffness
+    from jaxhydro.plant._period import pressure_stiffness
 
     plant = jax.tree.map(lambda x: jnp.asarray(x, float), jh.load_axis("boom"))
     for u in (-7.0, 0.3, 10.0):
         for p1, p2 in ((13.99e6, 1e3), (5e6, 6e6), (2e4, 13.9e6)):
-            state = blocks.PlantState(*(jnp.asarray(x) for x in (0.1, 0.02, p1, p2)))
+            state = jh.plant.PlantState(*(jnp.asarray(x) for x in (0.1, 0.02, p1, p2)))
 
             def field(p, state=state, u=u):
-                s = blocks.PlantState(state.position, state.velocity, p[0], p[1])
-                d = blocks.plant_vector_field(s, jnp.asarray(u), plant)
+                s = jh.plant.PlantState(state.position, state.velocity, p[0], p[1])
+                d = jh.plant.plant_vector_field(s, jnp.asarray(u), plant)
                 return jnp.stack([d.p_cap, d.p_rod])
 
             jac = jax.jacfwd(field)(jnp.array([p1, p2]))
             got = pressure_stiffness(state, jnp.asarray(u), plant)
             np.testing.assert_allclose(np.array(got), np.diag(jac), rtol=1e-10)
     # the laminar orifice mode at a vanishing drop: beta k_v u_max / (V_L sqrt(p_tr))
-    state = blocks.PlantState(*(jnp.asarray(x) for x in (0.0, 0.0, 14e6, 0.0)))
+    state = jh.plant.PlantState(*(jnp.asarray(x) for x in (0.0, 0.0, 14e6, 0.0)))
     l1, _ = pressure_stiffness(state, jnp.asarray(10.0), plant)
     lam = 1e9 * float(plant.valve_flow_gain) * 10 / (1e-4 * 2e5**0.5)
     np.testing.assert_allclose(-float(l1), lam, rtol=1e-3)  # + leakage
 
 
 def test_phi_functions():
-    from jaxhydro._integrate import _phi123
+    from jaxhydro.plant._period import _phi123
 
     z = np.array([-30.0, -3.0, -1.0000001, -0.9999999, -0.5, -1e-3, -1e-9, 0.0])
     got = np.array([np.asarray(x) for x in _phi123(jnp.asarray(z))])
@@ -183,12 +182,12 @@ def test_etdrk4_without_stiff_part_is_rk4():
 
     plant = eqx.tree_at(lambda p: p.leakage, jh.load_axis("stick"), 0.0)
     plant = jax.tree.map(lambda x: jnp.asarray(x, float), plant)
-    state = blocks.PlantState(*(jnp.asarray(x) for x in (0.1, 0.05, 4e6, 3e6)))
-    args = blocks.PeriodArgs(jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(0.0), plant)
+    state = jh.plant.PlantState(*(jnp.asarray(x) for x in (0.1, 0.05, 4e6, 3e6)))
+    args = jh.plant.PeriodArgs(jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(0.0), plant)
     outs = []
     for solver in ("etdrk4", "rk4"):
         opts = jh.SimulationOptions(solver=solver, substeps=2)
-        outs.append(blocks.integrate_period(state, 0.0, 0.002, args, opts)[0])
+        outs.append(jh.plant.integrate_period(state, 0.0, 0.002, args, opts)[0])
     for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-13)
 
@@ -198,14 +197,14 @@ def test_end_stop_force_is_continuous_and_never_pulls():
     q = as_floats(plant)
     for y in (-1e-3, -1e-7, 0.0, 0.1, q["stroke"], q["stroke"] + 1e-7, q["stroke"] + 2e-3):
         for v in (-0.3, -1e-3, 0.0, 2e-3, 0.3):
-            got = float(blocks.end_stop_force(jnp.asarray(y), jnp.asarray(v), plant))
+            got = float(jh.plant.end_stop_force(jnp.asarray(y), jnp.asarray(v), plant))
             np.testing.assert_allclose(got, stop_force(y, v, q), rtol=1e-13, atol=1e-12)
             if y < 0:
                 assert got >= 0.0  # pushes (never pulls) into the stroke
             if y > q["stroke"]:
                 assert got <= 0.0
     # continuous at first contact: 1e-7 m of penetration at 0.3 m/s gives at most 2 k d
-    f = float(blocks.end_stop_force(jnp.asarray(-1e-7), jnp.asarray(-0.3), plant))
+    f = float(jh.plant.end_stop_force(jnp.asarray(-1e-7), jnp.asarray(-0.3), plant))
     assert 0 < f <= 2 * q["end_stop_stiffness"] * 1e-7
 
 
@@ -220,7 +219,7 @@ def test_default_is_differentiable_through_an_impact():
     options = jh.SimulationOptions(
         control_period=bi.PERIOD, duration=0.02, metric_start=0.0, substeps=1
     )
-    p1, p2 = (float(x) for x in blocks.null_pressures(plant))
+    p1, p2 = (float(x) for x in jh.plant.null_pressures(plant))
 
     @jax.jit
     def final_rod_pressure(gain_factor):
@@ -228,11 +227,11 @@ def test_default_is_differentiable_through_an_impact():
 
         def period(state, k):
             t0 = k * bi.PERIOD
-            args = blocks.PeriodArgs(jnp.asarray(10.0), jnp.asarray(10.0), t0, p)
-            return blocks.integrate_period(state, t0, bi.PERIOD, args, options)[0], None
+            args = jh.plant.PeriodArgs(jnp.asarray(10.0), jnp.asarray(10.0), t0, p)
+            return jh.plant.integrate_period(state, t0, bi.PERIOD, args, options)[0], None
 
         # 1 mm from the stop at 0.1 m/s: the impact falls inside the 10 periods
-        state = blocks.PlantState(*(jnp.asarray(x) for x in (q["stroke"] - 1e-3, 0.1, p1, p2)))
+        state = jh.plant.PlantState(*(jnp.asarray(x) for x in (q["stroke"] - 1e-3, 0.1, p1, p2)))
         state = jax.lax.scan(period, state, jnp.arange(10.0))[0]
         return state.p_rod / 1e5, state.position
 

@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxhydro
 import jaxhydro as jh
-from jaxhydro import blocks as jhb
 
 # Bucket gains of a tuning run (Adam, seed 3, before the modal margin) whose held-out plants
 # at this corner went into a 3-4 mm limit cycle; input data here, not an output under test.
@@ -37,13 +37,13 @@ def _bucket():
     nominal = dict(
         mass=float(plant.mass),
         viscous_friction=float(plant.viscous_friction),
-        hydraulic_stiffness=float(jhb.hydraulic_stiffness(plant, 0.5 * plant.stroke)),
+        hydraulic_stiffness=float(jaxhydro.plant.hydraulic_stiffness(plant, 0.5 * plant.stroke)),
     )
     return plant, nominal
 
 
 def _gains(**kw):
-    return jh.gains_from_dict({**CYCLING, **kw})
+    return jh.control.gains_from_dict({**CYCLING, **kw})
 
 
 @pytest.mark.parametrize("axis", ["bucket", "boom", "stick"])
@@ -51,8 +51,10 @@ def test_nominal_spectrum_is_position_force_and_observer_poles(axis):
     plant = jh.load_axis(axis)
     g = jh.design_gains(plant)
     m, w = float(plant.mass), float(plant.viscous_friction)
-    kh = float(jhb.hydraulic_stiffness(plant, 0.5 * plant.stroke))
-    J = jhb.linearised_loop_matrix(g, mass=m, viscous_friction=w, hydraulic_stiffness=kh)
+    kh = float(jaxhydro.plant.hydraulic_stiffness(plant, 0.5 * plant.stroke))
+    J = jaxhydro.control.linearised_loop_matrix(
+        g, mass=m, viscous_friction=w, hydraulic_stiffness=kh
+    )
     got = np.sort_complex(np.linalg.eigvals(np.asarray(J)))
     kp, kv, K, phi, L1, L2, M, gamma = (
         float(getattr(g, n)) for n in ("k_p", "k_v", "K", "phi", "L1", "L2", "M", "gamma")
@@ -75,7 +77,9 @@ def test_modal_damping_gradient_matches_finite_differences():
 
     def zeta(log_l2, log_kp):
         g = eqx.tree_at(lambda g: (g.L2, g.k_p), base, (jnp.exp(log_l2), jnp.exp(log_kp)))
-        return jhb.modal_damping(jhb.linearised_loop_matrix(g, **nominal, **CORNER))
+        return jaxhydro.control.modal_damping(
+            jaxhydro.control.linearised_loop_matrix(g, **nominal, **CORNER)
+        )
 
     x = (jnp.log(7000.0), jnp.log(2.2e6))
     grad = jax.grad(zeta, argnums=(0, 1))(*x)
@@ -104,7 +108,7 @@ def test_negative_modal_damping_is_the_nonlinear_loops_limit_cycle():
     model = jh.NominalModel.from_plant(plant)
     out = {}
     for name, gains in (("cycling", _gains()), ("halved L2", _gains(L2=4711.0))):
-        J = np.asarray(jhb.linearised_loop_matrix(gains, **nominal, **CORNER))
+        J = np.asarray(jaxhydro.control.linearised_loop_matrix(gains, **nominal, **CORNER))
         s = np.linalg.eigvals(J)
         i = np.argmin(-s.real / np.abs(s))
         r = jh.simulate(corner, gains, model)
@@ -148,7 +152,11 @@ def test_barrier_modal_margin():
     assert float(barrier(design)) == 0.0  # the design rules are far inside
     # q_M = 1 - zeta_M / 0.1, zeta_M from the linearised loop at the box corner
     for gains in (design, _gains()):
-        zeta = float(jhb.modal_damping(jhb.linearised_loop_matrix(gains, **nominal, **CORNER)))
+        zeta = float(
+            jaxhydro.control.modal_damping(
+                jaxhydro.control.linearised_loop_matrix(gains, **nominal, **CORNER)
+            )
+        )
         assert float(barrier.ratios(gains)["modal"]) == pytest.approx(1 - zeta / 0.1, rel=1e-9)
     # the cycling gains are past the edge (zeta_M < 0) and the barrier's gradient lowers L2
     assert float(barrier.ratios(_gains())["modal"]) > 1.0
@@ -190,7 +198,7 @@ def test_barrier_light_corner_margin():
     nominal = dict(
         mass=float(plant.mass),
         viscous_friction=float(plant.viscous_friction),
-        hydraulic_stiffness=float(jhb.hydraulic_stiffness(plant, 0.5 * plant.stroke)),
+        hydraulic_stiffness=float(jaxhydro.plant.hydraulic_stiffness(plant, 0.5 * plant.stroke)),
     )
 
     def gains(values):
@@ -203,7 +211,11 @@ def test_barrier_light_corner_margin():
     ratios = {}
     for name, values in (("11", BOOM_STEP_11), ("12", BOOM_STEP_12), ("120", BOOM_STEP_120)):
         g = gains(values)
-        zeta = float(jhb.modal_damping(jhb.linearised_loop_matrix(g, **nominal, **light)))
+        zeta = float(
+            jaxhydro.control.modal_damping(
+                jaxhydro.control.linearised_loop_matrix(g, **nominal, **light)
+            )
+        )
         q = barrier.ratios(g)
         assert float(q["modal_light"]) == pytest.approx(1 - zeta / 0.25, rel=1e-9)
         # the heavy corner's margin is the same with and without the light one

@@ -25,7 +25,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import jaxhydro as jh
-from jaxhydro._params import PLANT_FIELDS
+from jaxhydro.plant._params import PLANT_FIELDS
 
 # JAXHYDRO_HYPOTHESIS_EXAMPLES=2000 for a longer hunt (CI keeps the fast default).
 SETTINGS = settings(
@@ -43,12 +43,22 @@ AXIS = _shipped("bucket.toml")
 UNCERTAINTY = _shipped("uncertainty_default.toml")
 TASKS = _shipped("tasks_default.toml")
 SOILS = _shipped("soil.toml")
-GAINS = jh.gains_to_dict(jh.design_gains(jh.load_axis("bucket")))
+GAINS = jh.control.gains_to_dict(jh.design_gains(jh.load_axis("bucket")))
 
 # --- strategies ---------------------------------------------------------------------------------
 
 _names = st.sampled_from(
-    [*PLANT_FIELDS, *jh.GAIN_NAMES, "value", "unit", "lo", "hi", "mode", "distribution", "x"]
+    [
+        *PLANT_FIELDS,
+        *jh.control.GAIN_NAMES,
+        "value",
+        "unit",
+        "lo",
+        "hi",
+        "mode",
+        "distribution",
+        "x",
+    ]
 )
 _keys = st.one_of(_names, st.text(max_size=6))
 _toml_scalars = st.one_of(
@@ -170,7 +180,7 @@ def _check_file(load, text: str | bytes | None, suffix: str, valid, name="input"
         else:
             path.write_text(text, encoding="utf-8")
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", jh.PlausibilityWarning)
+            warnings.simplefilter("ignore", jh.plant.PlausibilityWarning)
             try:
                 obj = load(path)
             except ValueError as err:
@@ -182,7 +192,7 @@ def _check_file(load, text: str | bytes | None, suffix: str, valid, name="input"
 def _check_dict(build, data, names, valid) -> None:
     """``build(data)``: a valid object, or ValueError naming a field (or where it is)."""
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", jh.PlausibilityWarning)
+        warnings.simplefilter("ignore", jh.plant.PlausibilityWarning)
         try:
             obj = build(data)
         except ValueError as err:
@@ -206,23 +216,23 @@ def _valid_plant(result) -> None:
 def _valid_uncertainty(model) -> None:
     assert isinstance(model, jh.UncertaintyModel)
     for q in model.quantities:
-        assert isinstance(q, jh.Uncertain) and q.lo <= q.hi
+        assert isinstance(q, jh.batch.Uncertain) and q.lo <= q.hi
         assert math.isfinite(q.lo) and math.isfinite(q.hi)
 
 
 def _valid_gains(gains) -> None:
     assert isinstance(gains, jh.Gains)
-    for name, value in jh.gains_to_dict(gains).items():
+    for name, value in jh.control.gains_to_dict(gains).items():
         assert math.isfinite(value), name
         assert value > 0 or name == "L1", name
 
 
 def _valid_tasks(dist) -> None:
-    assert isinstance(dist, jh.TaskDistribution)
+    assert isinstance(dist, jh.loop.TaskDistribution)
 
 
 def _valid_soil(soil) -> None:
-    assert isinstance(soil, jh.SoilParams)
+    assert isinstance(soil, jh.plant.SoilParams)
     assert all(np.isfinite(np.asarray(x)) for x in (soil.stiffness, soil.damping))
 
 
@@ -232,13 +242,13 @@ def _valid_soil(soil) -> None:
 @SETTINGS
 @given(st.data())
 def test_axis_file_mutated(data):
-    _check_file(jh.read_axis_file, _toml(_mutate(data.draw, AXIS)), ".toml", _valid_plant)
+    _check_file(jh.plant.read_axis_file, _toml(_mutate(data.draw, AXIS)), ".toml", _valid_plant)
 
 
 @SETTINGS
 @given(st.text(max_size=200))
 def test_axis_file_arbitrary_text(text):
-    _check_file(jh.read_axis_file, text, ".toml", _valid_plant)
+    _check_file(jh.plant.read_axis_file, text, ".toml", _valid_plant)
 
 
 @SETTINGS
@@ -248,7 +258,7 @@ def test_plant_from_dict(data):
     mutated = _mutate_child(data.draw, values)
     if not isinstance(mutated, dict):
         return  # plant_from_dict takes a mapping
-    _check_dict(jh.plant_from_dict, mutated, ("plant parameters",), _valid_plant)
+    _check_dict(jh.plant.plant_from_dict, mutated, ("plant parameters",), _valid_plant)
 
 
 # --- uncertainty TOML ---------------------------------------------------------------------------
@@ -271,7 +281,7 @@ def test_uncertainty_file_arbitrary_text(text):
 @given(st.data())
 def test_uncertainty_from_dict(data):
     table = _mutate_child(data.draw, UNCERTAINTY["uncertainty"])
-    _check_dict(jh.uncertainty_from_dict, table, ("uncertainty",), _valid_uncertainty)
+    _check_dict(jh.batch.uncertainty_from_dict, table, ("uncertainty",), _valid_uncertainty)
 
 
 # --- gains JSON ---------------------------------------------------------------------------------
@@ -296,7 +306,7 @@ def test_gains_from_dict(data):
     values = _mutate_child(data.draw, GAINS)
     if not isinstance(values, dict):
         return  # gains_from_dict takes a mapping
-    _check_dict(jh.gains_from_dict, values, ("gains", *jh.GAIN_NAMES), _valid_gains)
+    _check_dict(jh.control.gains_from_dict, values, ("gains", *jh.control.GAIN_NAMES), _valid_gains)
 
 
 # --- task distribution and soil TOML ------------------------------------------------------------
@@ -321,23 +331,23 @@ def test_task_distribution_arbitrary_text(text):
 def test_soil_file_mutated(data):
     name = data.draw(st.sampled_from(sorted(SOILS["soil"])))
     text = _toml(_mutate(data.draw, {"soil": {name: SOILS["soil"][name]}}))
-    _check_file(jh.load_soil, text, ".toml", _valid_soil)
+    _check_file(jh.plant.load_soil, text, ".toml", _valid_soil)
 
 
 @SETTINGS
 @given(st.text(max_size=200))
 def test_soil_arbitrary_text(text):
-    _check_file(jh.load_soil, text, ".toml", _valid_soil)
+    _check_file(jh.plant.load_soil, text, ".toml", _valid_soil)
 
 
 # --- any file content, a directory, a missing file ----------------------------------------------
 
 FILE_LOADERS = {
-    "axis": (jh.read_axis_file, ".toml", _valid_plant),
+    "axis": (jh.plant.read_axis_file, ".toml", _valid_plant),
     "uncertainty": (jh.load_uncertainty, ".toml", _valid_uncertainty),
     "gains": (jh.load_gains, ".json", _valid_gains),
     "tasks": (jh.load_task_distribution, ".toml", _valid_tasks),
-    "soil": (jh.load_soil, ".toml", _valid_soil),
+    "soil": (jh.plant.load_soil, ".toml", _valid_soil),
 }
 
 
@@ -378,15 +388,15 @@ def test_unmutated_inputs_load():
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name, data, load in (
-            ("axis.toml", AXIS, jh.read_axis_file),
+            ("axis.toml", AXIS, jh.plant.read_axis_file),
             ("u.toml", UNCERTAINTY, jh.load_uncertainty),
-            ("soil.toml", {"soil": {"s": SOILS["soil"]["medium_clay"]}}, jh.load_soil),
+            ("soil.toml", {"soil": {"s": SOILS["soil"]["medium_clay"]}}, jh.plant.load_soil),
             ("tasks.toml", {"paper": TASKS["paper"]}, jh.load_task_distribution),
         ):
             (tmp / name).write_text(_toml(data))
             assert load(tmp / name) is not None
         (tmp / "g.json").write_text(json.dumps(GAINS))
-        assert jh.gains_to_dict(jh.load_gains(tmp / "g.json")) == GAINS
+        assert jh.control.gains_to_dict(jh.load_gains(tmp / "g.json")) == GAINS
 
 
 # --- regressions: inputs that crashed the loaders before (found while writing this suite) ------
@@ -395,19 +405,19 @@ def test_unmutated_inputs_load():
 def test_regressions_give_value_errors(tmp_path):
     plant = {k: v["value"] for k, v in AXIS["parameters"].items()}
     cases = [
-        (lambda: jh.gains_from_dict(dict(GAINS, K=10**400)), "'K'"),  # OverflowError
-        (lambda: jh.gains_from_dict({**GAINS, 3: 1.0}), "unknown field"),  # TypeError
-        (lambda: jh.gains_from_dict([1.0]), "gains"),
-        (lambda: jh.plant_from_dict(dict(plant, mass=10**400)), "'mass'"),  # OverflowError
-        (lambda: jh.plant_from_dict({**plant, 3: 1.0}), "field names"),  # TypeError
-        (lambda: jh.plant_from_dict(None), "plant parameters"),  # AttributeError
-        (lambda: jh.uncertainty_from_dict({"mass": {"lo": 1, "hi": 10**400}}), "mass.hi"),
-        (lambda: jh.uncertainty_from_dict({"mass": {"lo": 1, "hi": 2, 3: 4}}), "mass"),
+        (lambda: jh.control.gains_from_dict(dict(GAINS, K=10**400)), "'K'"),  # OverflowError
+        (lambda: jh.control.gains_from_dict({**GAINS, 3: 1.0}), "unknown field"),  # TypeError
+        (lambda: jh.control.gains_from_dict([1.0]), "gains"),
+        (lambda: jh.plant.plant_from_dict(dict(plant, mass=10**400)), "'mass'"),  # OverflowError
+        (lambda: jh.plant.plant_from_dict({**plant, 3: 1.0}), "field names"),  # TypeError
+        (lambda: jh.plant.plant_from_dict(None), "plant parameters"),  # AttributeError
+        (lambda: jh.batch.uncertainty_from_dict({"mass": {"lo": 1, "hi": 10**400}}), "mass.hi"),
+        (lambda: jh.batch.uncertainty_from_dict({"mass": {"lo": 1, "hi": 2, 3: 4}}), "mass"),
         (lambda: jh.load_uncertainty(tmp_path), "is a directory"),  # IsADirectoryError
     ]
     bad = tmp_path / "latin1.toml"
     bad.write_bytes(b"\xff\xfe")
-    for load in (jh.load_uncertainty, jh.load_soil, jh.load_task_distribution):
+    for load in (jh.load_uncertainty, jh.plant.load_soil, jh.load_task_distribution):
         cases.append((lambda load=load: load(bad), str(bad)))  # UnicodeDecodeError, no file
     for case, expected in cases:
         try:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import jaxhydro._loads as loads
+import jaxhydro.plant._loads as loads
 
 MEDIUM = dict(  # the documented values of soil.toml's medium_clay, typed here independently
     stiffness=1.0e5,

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxhydro as jh
-from jaxhydro._logs import Log, read_log_csv, validate_log, write_log_csv
+from jaxhydro.io._logs import Log, read_log_csv, validate_log, write_log_csv
 
 HEADER = "t [s],u [V],y [m],p1 [Pa],p2 [Pa]"
 
@@ -132,7 +132,7 @@ def test_nothing_is_fitted_from_bad_data():
     t = np.asarray(log.t).copy()
     t[20] = t[19]
     nominal = jh.load_axis("bucket")
-    from jaxhydro._estimation import estimate_parameters
+    from jaxhydro.estimation._estimation import estimate_parameters
 
     with pytest.raises(ValueError, match=r"column 't', row 21"):
         estimate_parameters(Log(t, log.u, log.y, log.p1, log.p2), nominal)

@@ -12,7 +12,7 @@ def _metrics(rms, force=None, tv=None, sat=None):
     n = len(rms)
     rms = jnp.asarray(rms, jnp.float64)
     z = jnp.zeros(n, jnp.float64)
-    return jh.Metrics(
+    return jh.loop.Metrics(
         rms_position_error_m=rms,
         max_position_error_m=2 * rms,
         rms_force_error_N=z if force is None else jnp.asarray(force, jnp.float64),
@@ -33,29 +33,29 @@ def _numpy_cvar(values, alpha):
 def test_cvar_matches_mean_of_the_worst_share(alpha):
     rng = np.random.default_rng(0)
     values = rng.lognormal(size=40)
-    got = float(jh.cvar(jnp.asarray(values), alpha))
+    got = float(jh.batch.cvar(jnp.asarray(values), alpha))
     np.testing.assert_allclose(got, _numpy_cvar(values, alpha), rtol=1e-12)
 
 
 def test_cvar_fractional_tail_and_small_batches():
     values = jnp.asarray([3.0, 1.0, 7.0, 5.0, 2.0])
     # k = 0.3 * 5 = 1.5: the largest with weight 1, the next with weight 0.5, divided by 1.5.
-    np.testing.assert_allclose(float(jh.cvar(values, 0.7)), (7.0 + 0.5 * 5.0) / 1.5)
+    np.testing.assert_allclose(float(jh.batch.cvar(values, 0.7)), (7.0 + 0.5 * 5.0) / 1.5)
     # k < 1 is clamped to the single worst sample.
-    assert float(jh.cvar(values, 0.9)) == 7.0
+    assert float(jh.batch.cvar(values, 0.9)) == 7.0
 
 
 def test_cvar_ignores_masked_samples_and_nan():
     values = jnp.asarray([1.0, jnp.nan, 4.0, 100.0, 2.0, 3.0])
     valid = jnp.asarray([True, False, True, False, True, True])
-    got = float(jh.cvar(values, 0.5, valid))
+    got = float(jh.batch.cvar(values, 0.5, valid))
     np.testing.assert_allclose(got, _numpy_cvar([1.0, 4.0, 2.0, 3.0], 0.5))
-    assert float(jh.cvar(values, 0.5, jnp.zeros(6, bool))) == 0.0
+    assert float(jh.batch.cvar(values, 0.5, jnp.zeros(6, bool))) == 0.0
 
 
 def test_cvar_gradient_is_uniform_on_the_tail():
     values = jnp.asarray([0.5, 4.0, 1.0, 3.0, 2.0, 6.0, 0.1, 5.0, 0.2, 0.3])
-    grad = np.asarray(jax.grad(lambda v: jh.cvar(v, 0.7))(values))
+    grad = np.asarray(jax.grad(lambda v: jh.batch.cvar(v, 0.7))(values))
     expected = np.where(np.isin(np.asarray(values), [6.0, 5.0, 4.0]), 1 / 3, 0.0)
     np.testing.assert_allclose(grad, expected, atol=1e-15)
 
@@ -70,14 +70,14 @@ def test_sample_costs_follow_the_definition():
         saturation_weight=3.0,
     )
     m = _metrics([1e-3, 4e-3], force=[10.0, 300.0], tv=[20.0, 400.0], sat=[0.0, 0.25])
-    costs = jh.sample_costs(m, jnp.zeros(2, jnp.int32), config, scored_time=4.0)
+    costs = jh.batch.sample_costs(m, jnp.zeros(2, jnp.int32), config, scored_time=4.0)
     expected = [
         (0.5) ** 2 + 0.5 * 0.1**2 + 0.2 * (20.0 / 4.0) / 50.0 + 0.0,
         (2.0) ** 2 + 0.5 * 3.0**2 + 0.2 * (400.0 / 4.0) / 50.0 + 3.0 * 0.25,
     ]
     np.testing.assert_allclose(np.asarray(costs.total), expected, rtol=1e-12)
     np.testing.assert_allclose(np.asarray(costs.position), [0.25, 4.0], rtol=1e-12)
-    loss, info = jh.aggregate(costs, config)
+    loss, info = jh.batch.aggregate(costs, config)
     # Two samples, alpha 0.9: CVaR is the worst sample.
     np.testing.assert_allclose(float(loss), np.mean(expected) + max(expected), rtol=1e-12)
     assert float(info.failed) == 0.0
@@ -111,10 +111,10 @@ def test_check_failures_threshold_and_message():
     config = jh.LossConfig(max_failure_fraction=0.25)
     status = jnp.asarray([0, 1, 0, 0], jnp.int32)
     _, info = jh.robust_loss(_metrics([1e-3] * 4), status, config, scored_time=1.0)
-    jh.check_failures(info, config)  # 1 of 4 = 0.25: tolerated
+    jh.batch.check_failures(info, config)  # 1 of 4 = 0.25: tolerated
     _, info = jh.robust_loss(_metrics([1e-3] * 4), status.at[2].set(1), config, scored_time=1.0)
-    with pytest.raises(jh.TooManyFailuresError, match="2 of 4 simulations failed"):
-        jh.check_failures(info, config, "step 7")
+    with pytest.raises(jh.batch.TooManyFailuresError, match="2 of 4 simulations failed"):
+        jh.batch.check_failures(info, config, "step 7")
 
 
 @pytest.mark.parametrize(
@@ -129,10 +129,10 @@ def test_loss_config_names_bad_field(field, value):
 def test_failed_samples_count_at_the_failure_cost_with_zero_gradient():
     # Every validity bit of the simulation marks a sample invalid, not only non-finite runs.
     bits = [
-        jh.STATUS_LEFT_STROKE,
-        jh.STATUS_OBSERVER_IMPLAUSIBLE,
-        jh.STATUS_PRESSURE_PINNED,
-        jh.STATUS_LARGE_ERROR,
+        jh.RESULTS.left_stroke,
+        jh.RESULTS.observer_implausible,
+        jh.RESULTS.pressure_pinned,
+        jh.RESULTS.large_error,
     ]
     rms = jnp.asarray([1e-3, 2e-3, 5e-2, 5e-2, 5e-2, 5e-2])
     status = jnp.asarray([0, 0, *bits], jnp.int32)
@@ -151,6 +151,6 @@ def test_failed_samples_count_at_the_failure_cost_with_zero_gradient():
     np.testing.assert_allclose(grad[0], 2 * 1e-3 / 1e-6 / 6, rtol=1e-12)
     # A failure never scores better than a valid sample with a large error.
     worse, _ = jh.robust_loss(
-        _metrics(rms), status.at[1].set(jh.STATUS_LARGE_ERROR), config, scored_time=1.0
+        _metrics(rms), status.at[1].set(jh.RESULTS.large_error), config, scored_time=1.0
     )
     assert float(worse) > float(value)

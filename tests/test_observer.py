@@ -45,12 +45,12 @@ def _run_observer(gains, model, motion, n):
     def step(obs, k):
         t = k * T
         y, v, force = motion(t)
-        rate = jh.blocks.observer_vector_field(obs, y, force, gains, model)
+        rate = jh.control.observer_vector_field(obs, y, force, gains, model)
         new = jax.tree.map(lambda x, dx: x + T * dx, obs, rate)
         return new, (t, v, obs.velocity_hat, obs.friction_hat)
 
     y0 = motion(0.0)[0]
-    obs0 = jh.blocks.ObserverState(y0, jnp.asarray(0.0), model.external_load + 0.0 * y0)
+    obs0 = jh.control.ObserverState(y0, jnp.asarray(0.0), model.external_load + 0.0 * y0)
     return jax.lax.scan(jax.jit(step), obs0, jnp.arange(n, dtype=float))[1]
 
 
@@ -103,11 +103,13 @@ def _error_matrix(gains, model):
 
 
 def _perturbed(gains, **scale):
-    return jh.Gains(**{k: v * scale.get(k, 1.0) for k, v in jh.gains_to_dict(gains).items()})
+    return jh.Gains(
+        **{k: v * scale.get(k, 1.0) for k, v in jh.control.gains_to_dict(gains).items()}
+    )
 
 
 def _with(gains, **values):
-    return jh.Gains(**{**jh.gains_to_dict(gains), **values})
+    return jh.Gains(**{**jh.control.gains_to_dict(gains), **values})
 
 
 @pytest.mark.parametrize("axis", jh.AXES)
@@ -116,10 +118,10 @@ def test_error_polynomial_matches_linearisation_and_is_hurwitz(axis):
     model = jh.NominalModel.from_plant(plant)
     gains = jh.design_gains(plant)
     a = _error_matrix(gains, model)
-    coeffs = np.asarray(jh.blocks.observer_error_polynomial(gains, model))
+    coeffs = np.asarray(jh.control.observer_error_polynomial(gains, model))
     np.testing.assert_allclose(coeffs, np.poly(a), rtol=1e-10)
     np.testing.assert_allclose(
-        np.asarray(jh.blocks.observer_error_matrix(gains, model)), a, rtol=1e-12
+        np.asarray(jh.control.observer_error_matrix(gains, model)), a, rtol=1e-12
     )
     assert np.all(np.roots(coeffs).real < 0)
     # Sliding-surface dynamics s^2 + (w/m + L1) s + L2: the design puts a double pole there.
@@ -128,7 +130,7 @@ def test_error_polynomial_matches_linearisation_and_is_hurwitz(axis):
     assert np.all(roots.real < 0)
     # Digital observer: Euler map I + T A, checked independently of the library's version.
     rho = np.max(np.abs(np.linalg.eigvals(np.eye(3) + T * a)))
-    np.testing.assert_allclose(float(jh.blocks.observer_spectral_radius(gains, model, T)), rho)
+    np.testing.assert_allclose(float(jh.control.observer_spectral_radius(gains, model, T)), rho)
     assert rho < 1.0
 
 
@@ -146,13 +148,13 @@ def test_hurwitz_needs_routh_condition_in_boundary_layer():
             M=math.exp(rng.uniform(-3.0, 1.0)),
         )
         lam = float(g.M) / (m * float(g.gamma))
-        roots = np.roots(np.asarray(jh.blocks.observer_error_polynomial(g, model)))
+        roots = np.roots(np.asarray(jh.control.observer_error_polynomial(g, model)))
         routh = (lam + w / m) * (w / m + float(g.L1)) > float(g.L2)
         assert bool(np.all(roots.real < 0)) == routh
     # A counterexample to "Hurwitz for any L1 > -w/m, L2 > 0": slow boundary layer, big L2.
     g = _perturbed(gains, M=0.01, L2=100.0)  # lam = 3.6 1/s, L2 = 8e5 1/s^2
     assert float(g.L1) > -w / m and float(g.L2) > 0
-    assert np.max(np.roots(np.asarray(jh.blocks.observer_error_polynomial(g, model))).real) > 0
+    assert np.max(np.roots(np.asarray(jh.control.observer_error_polynomial(g, model))).real) > 0
 
 
 def test_spectral_radius_flags_a_too_fast_boundary_layer():
@@ -161,7 +163,7 @@ def test_spectral_radius_flags_a_too_fast_boundary_layer():
     fast = _with(gains, M=1500.0 * 300.0 * float(gains.gamma))
     lam = float(fast.M) / (300.0 * float(fast.gamma))
     assert lam * T > 2.0
-    assert float(jh.blocks.observer_spectral_radius(fast, model, T)) > 1.0
+    assert float(jh.control.observer_spectral_radius(fast, model, T)) > 1.0
     # And the observer then does not converge on the constant-velocity plant: tanh bounds
     # the injection, so it locks into a limit cycle at the Nyquist frequency.
     motion, _ = _motion(plant, 0.03, 0.0, 1.0)

@@ -94,7 +94,7 @@ def test_metrics_complete_and_finite(experiment):
         "friction_off_on_rms_ratio",
     ):
         assert math.isfinite(summary["ratios"][key]), key
-    assert set(summary["gains"]) == set(jh.GAIN_NAMES)
+    assert set(summary["gains"]) == set(jh.control.GAIN_NAMES)
     assert summary["sliding_condition_eq19"]["K"] == summary["gains"]["K"]
     md = (out / "metrics.md").read_text()
     for name in RUNS:
@@ -213,11 +213,11 @@ def test_cgain_force_error_matches_boundary_layer_balance(experiment, ratio):
 
 
 def test_gains_file_is_read(tmp_path):
-    values = {k: float(i + 1) for i, k in enumerate(jh.GAIN_NAMES)}
+    values = {k: float(i + 1) for i, k in enumerate(jh.control.GAIN_NAMES)}
     path = tmp_path / "gains.json"
     path.write_text(json.dumps(values))
     gains = ps._load_gains(ps._parser(), path)
-    assert jh.gains_to_dict(gains) == values
+    assert jh.control.gains_to_dict(gains) == values
 
 
 @pytest.mark.parametrize(

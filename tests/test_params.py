@@ -71,7 +71,7 @@ def _names(field: str) -> str:
 def test_shipped_axis_matches_design_document(axis):
     bore, rod, stroke, mass, load, q_rated, f_nat = DOC[axis]
     plant = jh.load_axis(axis)
-    for name in jh.PLANT_FIELDS:
+    for name in jh.plant.PLANT_FIELDS:
         value = np.asarray(getattr(plant, name))
         assert value.shape == () and np.isfinite(value), name
     np.testing.assert_allclose(plant.area_cap, math.pi / 4 * bore**2, rtol=1e-12)
@@ -83,14 +83,14 @@ def test_shipped_axis_matches_design_document(axis):
     )
     np.testing.assert_allclose(plant.c_gain, plant.valve_flow_gain * plant.bulk_modulus)
     # omega_h^2 = beta/M (A1^2/V1 + A2^2/V2) at mid-stroke, as tabulated (3 digits).
-    f = float(jh.hydraulic_natural_frequency(plant)) / (2 * math.pi)
+    f = float(jh.plant.hydraulic_natural_frequency(plant)) / (2 * math.pi)
     assert abs(f - f_nat) <= 0.051, f
 
 
 @pytest.mark.parametrize("axis", jh.AXES)
 def test_provenance_covers_every_field(axis):
-    plant, prov = jh.axis_provenance(axis)
-    assert set(prov) == set(jh.PLANT_FIELDS)
+    plant, prov = jh.plant.axis_provenance(axis)
+    assert set(prov) == set(jh.plant.PLANT_FIELDS)
     for name, entry in prov.items():
         assert entry["tag"] in ("S", "C", "E"), name
         assert entry["unit"] and entry["source"], name
@@ -99,7 +99,7 @@ def test_provenance_covers_every_field(axis):
 
 def test_round_trip_through_file(tmp_path):
     path = _write(tmp_path, _shipped("stick"))
-    plant, _ = jh.read_axis_file(path)
+    plant, _ = jh.plant.read_axis_file(path)
     assert plant == jh.load_axis("stick")
     assert jh.load_axis(str(path)) == plant  # load_axis also takes a path
 
@@ -142,13 +142,13 @@ BAD_VALUES = [
 def test_bad_value_in_file_names_the_field(tmp_path, field, value):
     path = _write(tmp_path, _with("bucket", field, value=value))
     with pytest.raises(ValueError, match=_names(field)):
-        jh.read_axis_file(path)
+        jh.plant.read_axis_file(path)
 
 
 def test_supply_not_above_tank_names_supply(tmp_path):
     path = _write(tmp_path, _with("bucket", "tank_pressure", value=14.0e6))
     with pytest.raises(ValueError, match=_names("supply_pressure")):
-        jh.read_axis_file(path)
+        jh.plant.read_axis_file(path)
 
 
 @pytest.mark.parametrize(
@@ -157,7 +157,7 @@ def test_supply_not_above_tank_names_supply(tmp_path):
 def test_wrong_unit_names_the_field(tmp_path, field, unit):
     path = _write(tmp_path, _with("bucket", field, unit=unit))
     with pytest.raises(ValueError, match=_names(field)) as err:
-        jh.read_axis_file(path)
+        jh.plant.read_axis_file(path)
     assert unit in str(err.value)
 
 
@@ -166,41 +166,41 @@ def test_missing_field_names_it(tmp_path, field):
     data = _shipped("bucket")
     del data["parameters"][field]
     with pytest.raises(ValueError, match=_names(field)):
-        jh.read_axis_file(_write(tmp_path, data))
+        jh.plant.read_axis_file(_write(tmp_path, data))
 
 
 def test_unknown_field_names_it(tmp_path):
     data = _shipped("bucket")
     data["parameters"]["piston_colour"] = {"value": 1.0, "unit": "1"}
     with pytest.raises(ValueError, match=_names("piston_colour")):
-        jh.read_axis_file(_write(tmp_path, data))
+        jh.plant.read_axis_file(_write(tmp_path, data))
 
 
 def test_entry_without_value_names_it(tmp_path):
     data = _shipped("bucket")
     data["parameters"]["mass"] = {"unit": "kg", "tag": "E"}
     with pytest.raises(ValueError, match=_names("mass")):
-        jh.read_axis_file(_write(tmp_path, data))
+        jh.plant.read_axis_file(_write(tmp_path, data))
 
 
 def test_malformed_files(tmp_path):
     with pytest.raises(ValueError, match="parameters"):
-        jh.read_axis_file(_write(tmp_path, {"axis": {"name": "bucket"}}))
+        jh.plant.read_axis_file(_write(tmp_path, {"axis": {"name": "bucket"}}))
     bad = tmp_path / "broken.toml"
     bad.write_text("[parameters.mass\nvalue = 1")
     with pytest.raises(ValueError, match="TOML"):
-        jh.read_axis_file(bad)
+        jh.plant.read_axis_file(bad)
     with pytest.raises(ValueError, match="unknown axis"):
         jh.load_axis("dipper")
 
 
 def test_plant_constructor_validates_concrete_values():
-    good = {k: float(getattr(jh.load_axis("bucket"), k)) for k in jh.PLANT_FIELDS}
-    assert jh.plant_from_dict(good) == jh.load_axis("bucket")
+    good = {k: float(getattr(jh.load_axis("bucket"), k)) for k in jh.plant.PLANT_FIELDS}
+    assert jh.plant.plant_from_dict(good) == jh.load_axis("bucket")
     with pytest.raises(ValueError, match=_names("area_rod")):
         jh.PlantParams(**{**good, "area_rod": 2 * good["area_cap"]})
     with pytest.raises(ValueError, match=_names("bulk_modulus")):
-        jh.plant_from_dict({**good, "bulk_modulus": math.nan})
+        jh.plant.plant_from_dict({**good, "bulk_modulus": math.nan})
 
 
 # --- gains ---------------------------------------------------------------------------
@@ -222,33 +222,33 @@ def _gain_dict():
 
 def test_gains_round_trip():
     d = _gain_dict()
-    assert tuple(d) == jh.GAIN_NAMES
-    assert jh.gains_to_dict(jh.gains_from_dict(d)) == d
+    assert tuple(d) == jh.control.GAIN_NAMES
+    assert jh.control.gains_to_dict(jh.control.gains_from_dict(d)) == d
     # L1 only needs L1 > -w/m for a stable observer, so zero and negative values are allowed.
-    assert jh.gains_from_dict({**d, "L1": -1.0}).L1 == -1.0
+    assert jh.control.gains_from_dict({**d, "L1": -1.0}).L1 == -1.0
 
 
-@pytest.mark.parametrize("field", jh.GAIN_NAMES)
+@pytest.mark.parametrize("field", jh.control.GAIN_NAMES)
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, "fast"])
 def test_gains_non_finite_or_not_a_number(field, value):
     with pytest.raises(ValueError, match=_names(field)):
-        jh.gains_from_dict({**_gain_dict(), field: value})
+        jh.control.gains_from_dict({**_gain_dict(), field: value})
 
 
-@pytest.mark.parametrize("field", [g for g in jh.GAIN_NAMES if g != "L1"])
+@pytest.mark.parametrize("field", [g for g in jh.control.GAIN_NAMES if g != "L1"])
 @pytest.mark.parametrize("value", [0.0, -1.0])
 def test_gains_must_be_positive(field, value):
     with pytest.raises(ValueError, match=_names(field)):
-        jh.gains_from_dict({**_gain_dict(), field: value})
+        jh.control.gains_from_dict({**_gain_dict(), field: value})
 
 
 def test_gains_missing_and_unknown():
     d = _gain_dict()
     del d["gamma"]
     with pytest.raises(ValueError, match=_names("gamma")):
-        jh.gains_from_dict(d)
+        jh.control.gains_from_dict(d)
     with pytest.raises(ValueError, match=_names("K_i")):
-        jh.gains_from_dict({**_gain_dict(), "K_i": 1.0})
+        jh.control.gains_from_dict({**_gain_dict(), "K_i": 1.0})
 
 
 # --- simulation options ----------------------------------------------------------------
@@ -286,7 +286,7 @@ def test_simulation_options_defaults_are_valid():
 
 def _nominal_dict():
     plant = jh.load_axis("bucket")
-    return {k: float(getattr(plant, k)) for k in jh.PLANT_FIELDS}
+    return {k: float(getattr(plant, k)) for k in jh.plant.PLANT_FIELDS}
 
 
 @pytest.mark.parametrize("bad", ["120", True, [1.0, 2.0], None])
@@ -294,7 +294,7 @@ def test_plant_values_must_be_numbers(bad):
     values = _nominal_dict()
     values["mass"] = bad
     with pytest.raises(ValueError, match="'mass'"):
-        jh.plant_from_dict(values)
+        jh.plant.plant_from_dict(values)
 
 
 @pytest.mark.parametrize(
@@ -303,34 +303,34 @@ def test_plant_values_must_be_numbers(bad):
 def test_implausible_magnitudes_warn(field, factor):
     values = _nominal_dict()
     values[field] *= factor
-    with pytest.warns(jh.PlausibilityWarning, match=field):
-        jh.plant_from_dict(values)
+    with pytest.warns(jh.plant.PlausibilityWarning, match=field):
+        jh.plant.plant_from_dict(values)
 
 
 def test_missing_or_directory_axis_file_is_a_value_error(tmp_path):
     with pytest.raises(ValueError, match="not found"):
-        jh.read_axis_file(tmp_path / "none.toml")
+        jh.plant.read_axis_file(tmp_path / "none.toml")
     with pytest.raises(ValueError, match="directory"):
-        jh.read_axis_file(tmp_path)
+        jh.plant.read_axis_file(tmp_path)
 
 
 def test_field_metadata_drives_the_nominal_model_and_the_box():
-    info = jh.PLANT_FIELD_INFO
-    assert tuple(info) == jh.PLANT_FIELDS
+    info = jh.plant.PLANT_FIELD_INFO
+    assert tuple(info) == jh.plant.PLANT_FIELDS
     for name, meta in info.items():
         assert (
             meta["unit"]
             and meta["doc"]
             and meta["sign"] in ("positive", "non_negative", "any", "at_least_one")
         ), name
-        assert name in jh.PLAUSIBLE
+        assert name in jh.plant.PLAUSIBLE
     nominal = [k for k, m in info.items() if m["nominal"]]
     model = jh.NominalModel.from_plant(jh.load_axis("boom"), c_gain_scale=0.5)
     fields = [f.name for f in dataclasses.fields(model)]
     assert fields == [*nominal, "c_gain"]
     assert float(model.c_gain) == pytest.approx(0.5 * float(jh.load_axis("boom").c_gain))
     uncertain = {k for k, m in info.items() if m["uncertain"]}
-    assert set(jh.UNCERTAIN_QUANTITIES) == uncertain | {
+    assert set(jh.batch.UNCERTAIN_QUANTITIES) == uncertain | {
         "initial_pressure_cap",
         "initial_pressure_rod",
     }
@@ -339,4 +339,4 @@ def test_field_metadata_drives_the_nominal_model_and_the_box():
         values = _nominal_dict()
         values[name] = 0.0
         with pytest.raises(ValueError, match=repr(name)):
-            jh.plant_from_dict(values)
+            jh.plant.plant_from_dict(values)

@@ -46,10 +46,10 @@ def _plant(**changes):
 
 
 def _state(x):
-    return jh.blocks.PlantState(*(jnp.asarray(float(v), float) for v in x))
+    return jh.plant.PlantState(*(jnp.asarray(float(v), float) for v in x))
 
 
-def _as_array(s: jh.blocks.PlantState):
+def _as_array(s: jh.plant.PlantState):
     return np.stack([np.asarray(s.position), np.asarray(s.velocity), s.p_cap, s.p_rod])
 
 
@@ -59,14 +59,14 @@ def _as_array(s: jh.blocks.PlantState):
 def test_regularised_sqrt_limits():
     ptr = 2.0e5
     dp = np.array([-1.0e8, -3.0e7, -2.0e7, 2.0e7, 3.0e7, 1.0e8])  # |dp| >= 100 p_tr
-    r = np.asarray(jh.blocks.regularised_sqrt(jnp.asarray(dp), ptr))
+    r = np.asarray(jh.plant.regularised_sqrt(jnp.asarray(dp), ptr))
     # (1 + (p_tr/dp)^2)^(-1/4) ~ 1 - (p_tr/dp)^2/4 <= 2.5e-5 off the turbulent root.
     np.testing.assert_allclose(r, np.sign(dp) * np.sqrt(np.abs(dp)), rtol=2.6e-5)
-    slope0 = jax.grad(lambda x: jh.blocks.regularised_sqrt(x, ptr))(0.0)
+    slope0 = jax.grad(lambda x: jh.plant.regularised_sqrt(x, ptr))(0.0)
     np.testing.assert_allclose(slope0, ptr**-0.5, rtol=1e-14)  # laminar, finite at zero
     xs = jnp.linspace(-1e6, 1e6, 101)
     np.testing.assert_allclose(
-        np.asarray(jh.blocks.regularised_sqrt(xs, ptr)),
+        np.asarray(jh.plant.regularised_sqrt(xs, ptr)),
         [rsqrt(float(x), ptr) for x in xs],
         rtol=1e-13,
     )
@@ -87,7 +87,7 @@ def test_regularised_sqrt_within_rounding_bound_of_decimal_arithmetic(dtype):
     ptr = 2.0e5
     mags = np.logspace(-3, 10, 400)
     dp = np.asarray(np.concatenate([-mags[::-1], [0.0], mags]), dtype)
-    got = np.asarray(jax.jit(jh.blocks.regularised_sqrt)(jnp.asarray(dp), dtype(ptr)))
+    got = np.asarray(jax.jit(jh.plant.regularised_sqrt)(jnp.asarray(dp), dtype(ptr)))
     assert got.dtype == dtype
     with localcontext() as ctx:
         ctx.prec = 50
@@ -106,12 +106,12 @@ def test_valve_flows_follow_branch_table():
     q = as_floats(plant)
     for u in (-7.0, -0.4, 0.0, 0.3, 9.0):
         for p1, p2 in ((4.0e6, 5.0e6), (13.9e6, 0.2e6), (0.1e6, 13.0e6), (15.0e6, 0.0)):
-            got = jh.blocks.valve_flows(jnp.asarray(u), jnp.asarray(p1), jnp.asarray(p2), plant)
+            got = jh.plant.valve_flows(jnp.asarray(u), jnp.asarray(p1), jnp.asarray(p2), plant)
             np.testing.assert_allclose(np.array(got, dtype=float), flows(u, p1, p2, q), rtol=1e-13)
     # Extending connects P_S to the cap side: flow in; retracting: out of the cap side.
-    q1, q2 = jh.blocks.valve_flows(jnp.asarray(1.0), jnp.asarray(5e6), jnp.asarray(5e6), plant)
+    q1, q2 = jh.plant.valve_flows(jnp.asarray(1.0), jnp.asarray(5e6), jnp.asarray(5e6), plant)
     assert q1 > 0 and q2 > 0
-    q1, q2 = jh.blocks.valve_flows(jnp.asarray(-1.0), jnp.asarray(5e6), jnp.asarray(5e6), plant)
+    q1, q2 = jh.plant.valve_flows(jnp.asarray(-1.0), jnp.asarray(5e6), jnp.asarray(5e6), plant)
     assert q1 < 0 and q2 < 0
 
 
@@ -119,11 +119,11 @@ def test_friction_and_volumes():
     plant = _plant()
     q = as_floats(plant)
     for v in (-0.1, -0.005, -1e-4, 0.0, 2e-4, 0.008, 0.05):
-        np.testing.assert_allclose(jh.blocks.total_friction(jnp.asarray(v), plant), friction(v, q))
+        np.testing.assert_allclose(jh.plant.total_friction(jnp.asarray(v), plant), friction(v, q))
     # Stribeck peak near the Stribeck velocity exceeds the Coulomb level, sliding tends to it.
-    assert jh.blocks.friction_force(jnp.asarray(0.006), plant) > q["coulomb_friction"] * 1.1
-    np.testing.assert_allclose(jh.blocks.friction_force(jnp.asarray(0.1), plant), 200.0, rtol=1e-12)
-    v1, v2 = jh.blocks.chamber_volumes(jnp.asarray(0.1), plant)
+    assert jh.plant.friction_force(jnp.asarray(0.006), plant) > q["coulomb_friction"] * 1.1
+    np.testing.assert_allclose(jh.plant.friction_force(jnp.asarray(0.1), plant), 200.0, rtol=1e-12)
+    v1, v2 = jh.plant.chamber_volumes(jnp.asarray(0.1), plant)
     np.testing.assert_allclose(v1, 1e-4 + q["area_cap"] * 0.1, rtol=1e-15)
     np.testing.assert_allclose(v2, 1e-4 + q["area_rod"] * 0.2, rtol=1e-15)
 
@@ -133,28 +133,28 @@ def test_null_pressures_balance_load_and_flows(axis):
     plant = eqx.tree_at(lambda p: (p.leakage, p.tank_pressure), jh.load_axis(axis), (0.0, 0.2e6))
     a1, a2 = float(plant.area_cap), float(plant.area_rod)
     ps, pt, load = 14e6, 0.2e6, float(plant.external_load)
-    p1, p2 = (float(x) for x in jh.blocks.null_pressures(plant))
+    p1, p2 = (float(x) for x in jh.plant.null_pressures(plant))
     np.testing.assert_allclose(a1 * p1 - a2 * p2, load, rtol=1e-12)
     # A small opening u gives Q1 = A1 v and Q2 = A2 v only if A2^2 (P_S-p1) = A1^2 (p2-P_T).
     np.testing.assert_allclose(a2**2 * (ps - p1), a1**2 * (p2 - pt), rtol=1e-12)
     # At rest with a centred valve, null pressures are an equilibrium of the plant.
-    d = jh.blocks.plant_vector_field(_state([0.1, 0.0, p1, p2]), jnp.asarray(0.0), plant)
+    d = jh.plant.plant_vector_field(_state([0.1, 0.0, p1, p2]), jnp.asarray(0.0), plant)
     np.testing.assert_allclose(_as_array(d), 0.0, atol=1e-9)
 
 
 def test_end_stops_and_pressure_bounds():
     plant = _plant()
-    p1, p2 = (float(x) for x in jh.blocks.null_pressures(plant))
-    base = jh.blocks.plant_vector_field(_state([0.1, 0.0, p1, p2]), jnp.asarray(0.0), plant)
-    below = jh.blocks.plant_vector_field(_state([-1e-3, 0.0, p1, p2]), jnp.asarray(0.0), plant)
-    above = jh.blocks.plant_vector_field(_state([0.301, 0.0, p1, p2]), jnp.asarray(0.0), plant)
+    p1, p2 = (float(x) for x in jh.plant.null_pressures(plant))
+    base = jh.plant.plant_vector_field(_state([0.1, 0.0, p1, p2]), jnp.asarray(0.0), plant)
+    below = jh.plant.plant_vector_field(_state([-1e-3, 0.0, p1, p2]), jnp.asarray(0.0), plant)
+    above = jh.plant.plant_vector_field(_state([0.301, 0.0, p1, p2]), jnp.asarray(0.0), plant)
     k, m = 1e8, 300.0  # end-stop stiffness [N/m], mass [kg]
     np.testing.assert_allclose(below.velocity - base.velocity, k * 1e-3 / m, rtol=1e-9)
     np.testing.assert_allclose(above.velocity - base.velocity, -k * 1e-3 / m, rtol=1e-6)
     # A chamber at 0 Pa cannot be drained further; one at the relief pressure not filled.
-    d = jh.blocks.plant_vector_field(_state([0.1, 0.05, 0.0, 21e6]), jnp.asarray(0.0), plant)
+    d = jh.plant.plant_vector_field(_state([0.1, 0.05, 0.0, 21e6]), jnp.asarray(0.0), plant)
     assert d.p_cap == 0.0 and d.p_rod == 0.0
-    d = jh.blocks.plant_vector_field(_state([0.1, -0.05, 0.0, 21e6]), jnp.asarray(0.0), plant)
+    d = jh.plant.plant_vector_field(_state([0.1, -0.05, 0.0, 21e6]), jnp.asarray(0.0), plant)
     assert d.p_cap > 0 and d.p_rod < 0
 
 
@@ -194,8 +194,8 @@ def test_vector_field_matches_the_reference_equations_to_rounding(dtype):
     q = as_floats(plant)  # the rounded parameters, as Python floats
     x, u = _hard_states(q, 4000, np.random.default_rng(3))
     x, u = x.astype(dtype), u.astype(dtype)
-    state = jh.blocks.PlantState(*(jnp.asarray(c) for c in x))
-    field = jax.jit(jax.vmap(jh.blocks.plant_vector_field, in_axes=(0, 0, None)))
+    state = jh.plant.PlantState(*(jnp.asarray(c) for c in x))
+    field = jax.jit(jax.vmap(jh.plant.plant_vector_field, in_axes=(0, 0, None)))
     got = _as_array(field(state, jnp.asarray(u), plant)).astype(np.float64)
     assert got.dtype == np.float64 and np.all(np.isfinite(got))
 
@@ -262,7 +262,7 @@ def _assert_close(got, want, y0):
 def _voltage_field(t, s, args):
     plant, offset, amplitude, frequency = args
     u = offset + amplitude * jnp.sin(2 * jnp.pi * frequency * t)
-    return jh.blocks.plant_vector_field(s, u, plant)
+    return jh.plant.plant_vector_field(s, u, plant)
 
 
 @eqx.filter_jit
@@ -302,7 +302,7 @@ def test_open_loop_sine_matches_radau():
     # Friction (viscous + Coulomb + Stribeck), 2.5x nominal leakage and a 800 N load.
     plant = _plant(leakage=5e-13, external_load=800.0)
     q = as_floats(plant)
-    p10, p20 = (float(x) for x in jh.blocks.null_pressures(plant))
+    p10, p20 = (float(x) for x in jh.plant.null_pressures(plant))
     x0 = np.array([0.15, 0.0, p10, p20])
     ts, got = _run_tight(plant, x0, HORIZON, 0.5, 2.0, 2.0)
     want = _radau(q, x0, (0.0, HORIZON), _voltage_np, ts).y
@@ -319,7 +319,7 @@ def test_held_commands_with_spool_lag_match_radau():
     q = as_floats(plant)
     period = 0.02
     commands = np.array([2.0, -1.5, -1.5, 0.0, 3.0, -2.5])
-    p10, p20 = (float(x) for x in jh.blocks.null_pressures(plant))
+    p10, p20 = (float(x) for x in jh.plant.null_pressures(plant))
     x0 = np.array([0.12, 0.0, p10, p20])
     options = jh.SimulationOptions(
         control_period=period,
@@ -337,9 +337,9 @@ def test_held_commands_with_spool_lag_match_radau():
             state, spool = carry
             k, u = xs
             t0 = k.astype(float) * period
-            args = jh.blocks.PeriodArgs(u, spool, t0, plant)
-            state, failed = jh.blocks.integrate_period(state, t0, period, args, options)
-            spool = jh.blocks.spool_position(u, spool, period, plant.spool_time_constant)
+            args = jh.plant.PeriodArgs(u, spool, t0, plant)
+            state, failed = jh.plant.integrate_period(state, t0, period, args, options)
+            spool = jh.plant.spool_position(u, spool, period, plant.spool_time_constant)
             return (state, spool), (state, spool, failed)
 
         xs = (jnp.arange(us.shape[0]), us)
@@ -417,7 +417,7 @@ def test_steady_velocity_matches_flow_balance(u, y0):
     rate = min(_slowest_decay_rate(u, np.array([y, v, p1, p2]), q) for y in stroke)
     assert rate > 5.0
     horizon = 20.0 / rate
-    p10, p20 = (float(x) for x in jh.blocks.null_pressures(plant))
+    p10, p20 = (float(x) for x in jh.plant.null_pressures(plant))
     _, traj = _run_tight(plant, [y0, 0.0, p10, p20], horizon, u)
     final = traj[:, -1]
     assert 0.0 < final[0] < q["stroke"]  # still inside the stroke: no end-stop force

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import jaxhydro as jh
-from jaxhydro._references import read_samples_csv
+from jaxhydro.loop._references import read_samples_csv
 
 matplotlib.use("Agg")
 
@@ -108,8 +108,8 @@ def test_plot_trajectory_on_given_axes_and_several_runs(traj):
 
 def _sweep(values, status):
     n = len(values)
-    metrics = jh.Metrics(
-        **{k: np.full(n, 1.0) for k in jh.METRIC_NAMES if k != "rms_position_error_m"},
+    metrics = jh.loop.Metrics(
+        **{k: np.full(n, 1.0) for k in jh.loop.METRIC_NAMES if k != "rms_position_error_m"},
         rms_position_error_m=np.asarray(values, float),
     )
     return jh.SweepResult(metrics, np.asarray(status, np.int32))

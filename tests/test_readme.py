@@ -35,7 +35,7 @@ def test_readme_commands_match_ci():
 
 
 def test_readme_extension_example_runs(capsys):
-    blocks = [b for b in _python_blocks() if "(jh.AbstractReference)" in b]
+    blocks = [b for b in _python_blocks() if "(jh.loop.AbstractReference)" in b]
     assert len(blocks) == 1, "README has no extension example"
     namespace: dict = {}
     exec(compile(blocks[0], "README.md", "exec"), namespace)

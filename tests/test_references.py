@@ -10,8 +10,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import jaxhydro._references as refs
-from jaxhydro._params import load_axis
+import jaxhydro.loop._references as refs
+from jaxhydro.plant._params import load_axis
 
 STROKE = 0.3
 

@@ -33,7 +33,7 @@ def sweep(scenarios):
 
 
 def _metric_array(result):
-    return np.stack([np.asarray(getattr(result.metrics, k)) for k in jh.METRIC_NAMES])
+    return np.stack([np.asarray(getattr(result.metrics, k)) for k in jh.loop.METRIC_NAMES])
 
 
 def test_sweep_equals_python_loop_of_simulate(scenarios, sweep):
@@ -52,8 +52,8 @@ def test_sweep_equals_python_loop_of_simulate(scenarios, sweep):
     for i in range(N):
         sample = scenarios.take(i)
         r = one(sample.plant, sample.initial_pressures, sample.noise_key)
-        assert int(r.status) == int(sweep.status[i]) == jh.STATUS_OK
-        for k in jh.METRIC_NAMES:
+        assert int(r.status) == int(sweep.status[i]) == jh.RESULTS.ok
+        for k in jh.loop.METRIC_NAMES:
             np.testing.assert_allclose(
                 getattr(sweep.metrics, k)[i], getattr(r.metrics, k), rtol=1e-12, err_msg=k
             )
@@ -68,7 +68,7 @@ def test_chunked_equals_unchunked(scenarios, sweep):
     np.testing.assert_array_equal(whole.status, sweep.status)
     np.testing.assert_allclose(_metric_array(whole), _metric_array(sweep), rtol=1e-13, atol=0)
     # Same results through the pure, differentiable batch function.
-    direct = jh.simulate_scenarios(scenarios, GAINS, options=OPTIONS)
+    direct = jh.batch.simulate_scenarios(scenarios, GAINS, options=OPTIONS)
     np.testing.assert_allclose(_metric_array(direct), _metric_array(sweep), rtol=1e-12)
 
 
@@ -92,9 +92,9 @@ def test_failed_sample_is_counted_and_excluded(scenarios, sweep):
         lambda s: s.plant.mass, scenarios, scenarios.plant.mass.at[bad].set(jnp.nan)
     )
     result = jh.run_sweep(poisoned, GAINS, options=OPTIONS, chunk_size=2)
-    assert result.status[bad] & jh.STATUS_NONFINITE
+    assert result.status[bad] & jh.RESULTS.nonfinite_state
     good = np.arange(N) != bad
-    assert np.all(result.status[good] == jh.STATUS_OK)
+    assert np.all(result.status[good] == jh.RESULTS.ok)
     # The other samples are untouched by their NaN neighbour in the same chunk.
     np.testing.assert_allclose(
         _metric_array(result)[:, good], _metric_array(sweep)[:, good], rtol=1e-13
@@ -103,14 +103,14 @@ def test_failed_sample_is_counted_and_excluded(scenarios, sweep):
     assert summary["samples"] == N and summary["succeeded"] == N - 1
     assert summary["failed"]["count"] == 1
     ((reason, count),) = summary["failed"]["reasons"].items()
-    assert count == 1 and reason == jh.status_message(int(result.status[bad]))
+    assert count == 1 and reason == jh.loop.status_message(int(result.status[bad]))
     assert "non-finite" in reason
     rms = np.asarray(sweep.metrics.rms_position_error_m)[good]
     stats = summary["rms_position_error_m"]
     assert stats["mean"] == pytest.approx(rms.mean(), rel=1e-12)
     assert stats["max"] == pytest.approx(rms.max(), rel=1e-12)
     assert stats["p50"] == pytest.approx(np.median(rms), rel=1e-12)
-    assert all(np.isfinite(v) for m in jh.METRIC_NAMES for v in summary[m].values())
+    assert all(np.isfinite(v) for m in jh.loop.METRIC_NAMES for v in summary[m].values())
     json.dumps(summary, allow_nan=False)
 
 
@@ -118,8 +118,8 @@ def test_summary_excludes_failed_and_non_finite():
     n = 103
     values = np.concatenate([np.arange(1.0, 101.0), [np.nan, 1e9, 5.0]])
     status = np.zeros(n, np.int32)
-    status[101] = jh.STATUS_SOLVER_FAILED  # a huge metric from a failed solve: excluded
-    metrics = jh.Metrics(*([values] * len(jh.METRIC_NAMES)))
+    status[101] = jh.RESULTS.solver_failed  # a huge metric from a failed solve: excluded
+    metrics = jh.loop.Metrics(*([values] * len(jh.loop.METRIC_NAMES)))
     s = jh.summarize(jh.SweepResult(metrics, status))
     assert s["samples"] == n and s["succeeded"] == 101
     # Sample 100 has status ok but a NaN metric: failed too, with its own reason.
@@ -133,8 +133,11 @@ def test_summary_statistics_exact():
     n = 100
     values = np.arange(1.0, n + 1.0)  # 1..100
     status = np.zeros(n, np.int32)
-    status[[10, 20]] = [jh.STATUS_NONFINITE, jh.STATUS_SOLVER_FAILED | jh.STATUS_NONFINITE]
-    metrics = jh.Metrics(*([values] * len(jh.METRIC_NAMES)))
+    status[[10, 20]] = [
+        jh.RESULTS.nonfinite_state,
+        jh.RESULTS.solver_failed | jh.RESULTS.nonfinite_state,
+    ]
+    metrics = jh.loop.Metrics(*([values] * len(jh.loop.METRIC_NAMES)))
     s = jh.summarize(jh.SweepResult(metrics, status))
     assert s["failed"] == {
         "count": 2,
@@ -157,7 +160,7 @@ def test_summary_statistics_exact():
 
 def test_chunk_size_rules():
     opts = jh.SimulationOptions()  # 10,000 steps
-    auto = jh.blocks.auto_chunk_size
+    auto = jh.batch.auto_chunk_size
     # On a CPU: a power of two whose state (40 values per sample) fills <= 1/16 of the L2.
     kib = 1024
     assert auto(100_000, opts, itemsize=8, cache_bytes=512 * kib) == 64  # 20 KiB of 32
@@ -177,7 +180,7 @@ def test_chunk_size_rules():
     assert auto(5, opts, devices=2) == 3  # per device
     assert auto(100_000, opts, devices=3) == c
     with pytest.raises(ValueError, match="chunk_size"):
-        jh.run_sweep(jh.nominal_scenario(NOMINAL, 2), GAINS, options=OPTIONS, chunk_size=0)
+        jh.run_sweep(jh.batch.nominal_scenario(NOMINAL, 2), GAINS, options=OPTIONS, chunk_size=0)
 
 
 SHARDED_SCRIPT = textwrap.dedent(
@@ -187,7 +190,7 @@ SHARDED_SCRIPT = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     import jaxhydro as jh
-    import jaxhydro._sweep as sweep_module
+    import jaxhydro.batch._sweep as sweep_module
 
     seen = []
     to_host = sweep_module._to_host
@@ -208,8 +211,8 @@ SHARDED_SCRIPT = textwrap.dedent(
         "devices": len(jax.devices()),
         "single_devices": single_devices,
         "sharded_devices": sorted(set(seen)),
-        "single": [np.asarray(getattr(single.metrics, k)).tolist() for k in jh.METRIC_NAMES],
-        "multi": [np.asarray(getattr(multi.metrics, k)).tolist() for k in jh.METRIC_NAMES],
+        "single": [np.asarray(getattr(single.metrics, k)).tolist() for k in jh.loop.METRIC_NAMES],
+        "multi": [np.asarray(getattr(multi.metrics, k)).tolist() for k in jh.loop.METRIC_NAMES],
         "status": [single.status.tolist(), multi.status.tolist()],
     }
     json.dump(out, sys.stdout)
@@ -223,8 +226,8 @@ def test_sharded_equals_single_device():
     assert out["single_devices"] == [1] and out["sharded_devices"] == [2]
     assert out["status"][0] == out["status"][1] == [0] * 7
     single, multi = np.asarray(out["single"]), np.asarray(out["multi"])
-    assert single.shape == (len(jh.METRIC_NAMES), 7)
-    # Identical up to the last bit of the final sum/count division (see jaxhydro._sweep):
+    assert single.shape == (len(jh.loop.METRIC_NAMES), 7)
+    # Identical up to the last bit of the final sum/count division (see jaxhydro.batch._sweep):
     # XLA computes it as x * (1/count) on one device and as x / count when partitioned.
     np.testing.assert_array_max_ulp(multi, single, maxulp=1)
     assert np.mean(multi == single) > 0.8
@@ -235,7 +238,7 @@ def test_robustness_cli_smoke(tmp_path, capsys):
     from experiments import robustness
 
     gains_file = tmp_path / "gains.json"
-    gains_file.write_text(json.dumps(jh.gains_to_dict(GAINS)))
+    gains_file.write_text(json.dumps(jh.control.gains_to_dict(GAINS)))
     out = tmp_path / "out"
     argv = ["--axis", "bucket", "--samples", "6", "--duration", "1.2", "--seed", "3"]
     argv += ["--gains", str(gains_file), "--out", str(out), "--worst", "2", "--no-progress"]

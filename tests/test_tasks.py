@@ -11,10 +11,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import jaxhydro._tasks as tasks
-from jaxhydro._loads import NoLoad, SoilContactLoad, load_soil
-from jaxhydro._params import load_axis
-from jaxhydro._references import DIGGING_CYCLES, paper_reference
+import jaxhydro.loop._tasks as tasks
+from jaxhydro.loop._references import DIGGING_CYCLES, paper_reference
+from jaxhydro.plant._loads import NoLoad, SoilContactLoad, load_soil
+from jaxhydro.plant._params import load_axis
 
 N = 6
 
@@ -342,7 +342,7 @@ def test_sample_tasks_argument_errors(bucket):
 def test_sample_tasks_checks_the_stroke(bucket, monkeypatch):
     # Validated distributions keep their tasks inside the stroke; a cycle whose lift pose is
     # outside it (patched in) is caught by the per-sample check_reference.
-    import jaxhydro._references as refs
+    import jaxhydro.loop._references as refs
 
     bad = refs.DIGGING_CYCLES["bucket"]._replace(lift=1.05)
     monkeypatch.setitem(refs.DIGGING_CYCLES, "bucket", bad)

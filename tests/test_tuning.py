@@ -53,7 +53,7 @@ def test_parametrisation_design_point_box_and_partition():
     design = jh.design_gains(jh.load_axis("bucket"))
     param = tuning.GainParametrisation(design, bounds={"K": (0.5, 2.0)})
     theta = param.init(jnp.float64)
-    assert param.gains_dict(theta) == pytest.approx(jh.gains_to_dict(design), rel=1e-15)
+    assert param.gains_dict(theta) == pytest.approx(jh.control.gains_to_dict(design), rel=1e-15)
     trainable, fixed = param.partition(theta)
     assert trainable.gamma is None and fixed.K is None and trainable.K is not None
     # Projection onto the box: K ratio clipped to [0.5, 2], others to the default [0.1, 10].
@@ -224,14 +224,16 @@ def test_sliding_penalty_adds_relu_of_the_demand_ratio_to_each_sample_cost():
     loss, info = split(trainable)
     # Independently: each plant's run with the demand metric, the cost by hand, mean + CVaR.
     gains = setup.param.gains(theta)
-    metric = jh.SlidingGainDemand(jh.NominalModel.from_plant(setup.nominal))
+    metric = jh.loop.SlidingGainDemand(jh.NominalModel.from_plant(setup.nominal))
     run = tuning.simulate_batch(batch, gains, setup.model, obj.options, (metric,))
     demand = np.asarray(run.extra_metrics["sliding_gain_demand_N_s"])
-    base = jh.sample_costs(run.metrics, run.status, obj.loss_config, scored_time=obj.scored_time)
+    base = jh.batch.sample_costs(
+        run.metrics, run.status, obj.loss_config, scored_time=obj.scored_time
+    )
     q = demand / float(gains.K)
     assert np.all(q > 0.1) and np.all(np.asarray(base.valid))
     total = np.asarray(base.total) + 2.0 * (q - 0.1) ** 2
-    expected, _ = jh.aggregate(eqx.tree_at(lambda c: c.total, base, jnp.asarray(total)))
+    expected, _ = jh.batch.aggregate(eqx.tree_at(lambda c: c.total, base, jnp.asarray(total)))
     expected = float(expected) + float(obj.penalty(theta))
     assert float(loss) == pytest.approx(expected, rel=1e-12)
     plain_loss, _ = plain.objective.split_loss(trainable, fixed, batch)
@@ -282,7 +284,7 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path, capsys):
     ):
         assert (full / name).exists(), name
     gains = json.loads((full / "gains.json").read_text())
-    jh.gains_from_dict(gains)  # loadable as the sweep CLI's --gains
+    jh.control.gains_from_dict(gains)  # loadable as the sweep CLI's --gains
     validation = json.loads((full / "validation.json").read_text())
     for key in ("before", "after"):
         summary = validation[key]
@@ -332,7 +334,7 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     history = json.loads((full / "history.json").read_text())
     assert history["train"][-1]["trajectories"] == TINY["steps"] * TINY["batch"]
     gains = json.loads((full / "gains.json").read_text())
-    design = jh.gains_to_dict(jh.design_gains(jh.load_axis("bucket")))
+    design = jh.control.gains_to_dict(jh.design_gains(jh.load_axis("bucket")))
     # Inside the same box as Adam's (M >= its design value): the distribution mean is mapped
     # into the bounds (pycma's unbounded mean can lie outside).
     bounds = tuning.GainParametrisation(jh.design_gains(jh.load_axis("bucket"))).bounds
@@ -533,8 +535,8 @@ def test_edge_weighted_pool_moves_a_share_of_plants_towards_the_box_faces():
     plain = tuning.make_setup(tuning.config_from_dict(base))
     edge = tuning.make_setup(tuning.config_from_dict(dict(base, edge_fraction=0.5)))
     unc, nominal = plain.uncertainty, plain.nominal
-    z0 = jh.box_from_scenarios(plain.pool, unc, nominal)
-    z1 = jh.box_from_scenarios(edge.pool, unc, nominal)
+    z0 = jh.batch.box_from_scenarios(plain.pool, unc, nominal)
+    z1 = jh.batch.box_from_scenarios(edge.pool, unc, nominal)
     varying = np.ptp(z0, axis=0) > 0  # quantities the box lets vary
     moved = np.any(np.abs(z1 - z0)[:, varying] > 1e-9, axis=1)
     # about half the plants moved (seeded share), the others bit for bit unchanged
@@ -568,7 +570,7 @@ def test_too_many_failures_stop_the_run(tiny_config, tmp_path):
     pool = setup.pool
     bad = eqx.tree_at(lambda s: s.plant.mass, pool, jnp.full_like(pool.plant.mass, jnp.nan))
     broken = dataclasses.replace(setup, pool=bad)
-    with pytest.raises(jh.TooManyFailuresError, match="training step 0: 4 of 4"):
+    with pytest.raises(jh.batch.TooManyFailuresError, match="training step 0: 4 of 4"):
         tuning.run_adam(broken, tmp_path, progress=False)
 
 

@@ -67,7 +67,7 @@ def test_samples_within_bounds(default_samples):
         else:
             assert v.min() >= lo and v.max() <= hi and v.max() > 0.99 * hi, name
     # Everything not uncertain is the nominal value.
-    for name in jh.PLANT_FIELDS:
+    for name in jh.plant.PLANT_FIELDS:
         if name not in unc.names and name != "relief_pressure":
             np.testing.assert_array_equal(getattr(sc.plant, name), getattr(NOMINAL, name))
     assert np.all(np.asarray(sc.plant.relief_pressure) >= ps)
@@ -115,8 +115,10 @@ def test_distributions_match_scipy(default_samples):
 
 
 def test_normal_truncated_and_clipped():
-    trunc = jh.Uncertain("mass", "normal", lo=0.8, hi=1.5, mean=1.0, std=0.2, bounds="truncate")
-    clip = jh.Uncertain("mass", "normal", lo=0.8, hi=1.5, mean=1.0, std=0.2, bounds="clip")
+    trunc = jh.batch.Uncertain(
+        "mass", "normal", lo=0.8, hi=1.5, mean=1.0, std=0.2, bounds="truncate"
+    )
+    clip = jh.batch.Uncertain("mass", "normal", lo=0.8, hi=1.5, mean=1.0, std=0.2, bounds="clip")
     key = jax.random.key(11)
     t = np.asarray(trunc.sample_draws(key, N))
     c = np.asarray(clip.sample_draws(key, N))
@@ -131,13 +133,15 @@ def test_normal_truncated_and_clipped():
 
 
 def test_absolute_mode_and_empty_model():
-    unc = jh.UncertaintyModel((jh.Uncertain("mass", "uniform", 100.0, 200.0, mode="absolute"),))
+    unc = jh.UncertaintyModel(
+        (jh.batch.Uncertain("mass", "uniform", 100.0, 200.0, mode="absolute"),)
+    )
     sc = jh.sample_scenarios(jax.random.key(0), NOMINAL, 500, unc)
     m = np.asarray(sc.plant.mass)
     assert m.min() >= 100 and m.max() <= 200 and abs(m.mean() - 150) < 5
     # No uncertainty: every sample is the nominal plant at its null pressures.
-    nom = jh.nominal_scenario(NOMINAL, 3)
-    p1, p2 = jh.blocks.null_pressures(NOMINAL)
+    nom = jh.batch.nominal_scenario(NOMINAL, 3)
+    p1, p2 = jh.plant.null_pressures(NOMINAL)
     np.testing.assert_allclose(nom.initial_pressures[0], p1, rtol=1e-15)
     np.testing.assert_allclose(nom.initial_pressures[1], p2, rtol=1e-15)
     # The null pressures hold the load: A1 p1 - A2 p2 = F_ext.
@@ -147,7 +151,7 @@ def test_absolute_mode_and_empty_model():
 
 def test_toml_roundtrip(tmp_path):
     unc = jh.default_uncertainty("bucket").replace(
-        jh.Uncertain("mass", "normal", 0.5, 2.0, mean=1.0, std=0.3, bounds="clip")
+        jh.batch.Uncertain("mass", "normal", 0.5, 2.0, mean=1.0, std=0.3, bounds="clip")
     )
     lines = []
     for name, spec in unc.to_dict().items():
@@ -199,20 +203,20 @@ def test_api_errors():
     with pytest.raises(ValueError, match="uncertainty file not found"):
         jh.load_uncertainty("/nonexistent/u.toml")
     with pytest.raises(ValueError, match="given twice"):
-        jh.UncertaintyModel((jh.Uncertain("mass", lo=0.5, hi=2), jh.Uncertain("mass")))
+        jh.UncertaintyModel((jh.batch.Uncertain("mass", lo=0.5, hi=2), jh.batch.Uncertain("mass")))
     with pytest.raises(ValueError, match="n must be"):
         jh.sample_scenarios(jax.random.key(0), NOMINAL, 0)
     with pytest.raises(ValueError, match="unknown axis"):
         jh.default_uncertainty("arm")
     # A sampled plant outside the physical range is refused by PlantParams' own check.
-    zero_mass = jh.UncertaintyModel((jh.Uncertain("mass", lo=0.0, hi=0.0),))
+    zero_mass = jh.UncertaintyModel((jh.batch.Uncertain("mass", lo=0.0, hi=0.0),))
     with pytest.raises(ValueError, match="'mass' must be > 0"):
         jh.sample_scenarios(jax.random.key(0), NOMINAL, 2, zero_mass)
 
 
 # --- check_uncertainty_bounds: a box whose bounds give invalid plants is refused up front ---
 
-from jaxhydro._uncertainty import check_uncertainty_bounds  # noqa: E402
+from jaxhydro.batch._uncertainty import check_uncertainty_bounds  # noqa: E402
 
 
 @pytest.mark.parametrize(
@@ -234,7 +238,7 @@ from jaxhydro._uncertainty import check_uncertainty_bounds  # noqa: E402
     ],
 )
 def test_invalid_bounds_are_refused_naming_the_field(table, field):
-    box = jh.uncertainty_from_dict(table)
+    box = jh.batch.uncertainty_from_dict(table)
     with pytest.raises(ValueError, match="invalid plant") as err:
         check_uncertainty_bounds(NOMINAL, box)
     assert str(err.value).startswith(field + ":")
@@ -244,7 +248,7 @@ def test_corner_of_the_box_is_checked_jointly():
     # Each bound alone is a valid plant (tank up to 8 MPa with the nominal supply; supply down
     # to 0.4 x nominal with the nominal tank), but the corner (tank hi, supply lo) is not.
     ps = float(NOMINAL.supply_pressure)
-    box = jh.uncertainty_from_dict(
+    box = jh.batch.uncertainty_from_dict(
         {
             "tank_pressure": {"mode": "absolute", "lo": 0.0, "hi": 0.5 * ps},
             "supply_pressure": {"lo": 0.4, "hi": 1.0},
@@ -258,14 +262,14 @@ def test_corner_of_the_box_is_checked_jointly():
 
 def test_valid_boxes_pass_and_sample():
     check_uncertainty_bounds(NOMINAL, jh.default_uncertainty())  # the shipped box
-    box = jh.uncertainty_from_dict({"stribeck_ratio": {"lo": 1.0, "hi": 3.0}})
+    box = jh.batch.uncertainty_from_dict({"stribeck_ratio": {"lo": 1.0, "hi": 3.0}})
     check_uncertainty_bounds(NOMINAL, box)
     scen = jh.sample_scenarios(jax.random.key(0), NOMINAL, 8, box)
     assert np.all(np.asarray(scen.plant.stribeck_ratio) >= 1.0)
 
 
 def test_absolute_initial_pressure_above_relief_is_refused():
-    box = jh.uncertainty_from_dict(
+    box = jh.batch.uncertainty_from_dict(
         {"initial_pressure_cap": {"mode": "absolute", "lo": 0.0, "hi": 1e9}}
     )
     with pytest.raises(ValueError, match=r"uncertainty\.initial_pressure_cap\.hi"):

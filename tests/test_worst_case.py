@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxhydro as jh
-from jaxhydro._worst_case import box_from_scenarios, scenarios_from_box, worst_case
+from jaxhydro.batch._worst_case import box_from_scenarios, scenarios_from_box, worst_case
 
 # The CLI's options for --duration 1.2 (metric from 1 s), so that the tests share compilations.
 SHORT = jh.SimulationOptions(duration=1.2, metric_start=1.0)
@@ -60,7 +60,9 @@ def test_projected_ascent_raises_the_error_and_stays_in_the_box():
     assert res.evaluations == 2 * 5 and res.history.shape == (5, 2)
     # The reported plant reproduces the reported value.
     one = res.scenarios.take(slice(0, 1))
-    sim = jh.simulate_scenarios(one, gains, jh.NominalModel.from_plant(nominal), options=SHORT)
+    sim = jh.batch.simulate_scenarios(
+        one, gains, jh.NominalModel.from_plant(nominal), options=SHORT
+    )
     np.testing.assert_allclose(float(sim.metrics.rms_position_error_m[0]), res.worst, rtol=1e-9)
     params = res.parameters(0)
     assert set(params) == set(unc.names)
@@ -76,7 +78,7 @@ def test_worst_case_searches_each_start_under_its_own_task():
     nominal = jh.load_axis("bucket")
     unc = jh.default_uncertainty("bucket")
     gains = jh.design_gains(nominal)
-    dist = jh.default_task_distribution("digging", axis="bucket")
+    dist = jh.loop.default_task_distribution("digging", axis="bucket")
     tasks = jh.sample_tasks(jax.random.key(5), nominal, 2, dist, SHORT.duration)
     res = worst_case(
         gains, nominal, unc, options=SHORT, starts=2, steps=1, key=jax.random.key(1), task=tasks

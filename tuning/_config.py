@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import jaxhydro as jh
-from jaxhydro._io import read_toml
+from jaxhydro.io._files import read_toml
 
 from ._gains import DEFAULT_TRAINABLE, GainParametrisation
 
@@ -200,7 +200,7 @@ class TuningConfig:
     barrier_light_modal_scale: float = 0.25
     # Sliding-demand penalty (0: off): each training sample's cost gains
     # sliding_weight * relu(D/K - sliding_onset)^2, D the eq. 19 gain its own trajectory asks
-    # for (jaxhydro.SlidingGainDemand); see SlidingBarrier in tuning/_objective.py. On since
+    # for (jaxhydro.loop.SlidingGainDemand); see SlidingBarrier in tuning/_objective.py. On since
     # its table (tuning/configs/early_batch_8_sliding.toml, benchmarks/results/tuning_5b265b2.md):
     # with it the early phase keeps K where the loaded heavy plants need it.
     sliding_weight: float = 1.0
@@ -420,8 +420,8 @@ class TuningConfig:
         GainParametrisation(jh.design_gains(nominal), list(self.trainable), self.gain_bounds())
         # A box whose corners hold an invalid plant (mass 0, tank above supply pressure, ...)
         # is refused before any simulation, naming the quantity and the bound.
-        jh.check_uncertainty_bounds(nominal, self.uncertainty_model(), "tuning.uncertainty")
-        from jaxhydro._cli import check_memory
+        jh.batch.check_uncertainty_bounds(nominal, self.uncertainty_model(), "tuning.uncertainty")
+        from jaxhydro.io._cli import check_memory
 
         check_memory(self.memory_bytes(), self._size_text())
 
@@ -429,7 +429,7 @@ class TuningConfig:
         """Rough peak memory [bytes] of the run: the reverse-mode gradient of one minibatch
         (checkpointed scan: about 64 values per control step and plant kept for the backward
         pass), or a CMA-ES generation's forward runs, and the validation sweep."""
-        from jaxhydro._cli import sweep_memory_bytes
+        from jaxhydro.io._cli import sweep_memory_bytes
 
         itemsize = 4 if self.dtype == "float32" else 8
         period = jh.SimulationOptions().control_period
@@ -471,11 +471,12 @@ class TuningConfig:
     def gain_bounds(self) -> dict[str, tuple[float, float]]:
         out = {}
         for name, lo, hi in self.bounds:
-            if name not in jh.GAIN_NAMES and not any(
-                g.startswith(name + "_") for g in jh.GAIN_NAMES
+            if name not in jh.control.GAIN_NAMES and not any(
+                g.startswith(name + "_") for g in jh.control.GAIN_NAMES
             ):
                 raise ValueError(
-                    f"tuning.bounds: unknown gain {name!r}; choose from {', '.join(jh.GAIN_NAMES)}"
+                    f"tuning.bounds: unknown gain {name!r}; "
+                    f"choose from {', '.join(jh.control.GAIN_NAMES)}"
                 )
             out[name] = (float(lo), float(hi))
         return out
@@ -484,7 +485,7 @@ class TuningConfig:
         if not self.uncertainty:
             # The default box is relative, the same for every axis (also for an axis file).
             return jh.default_uncertainty(self.axis if self.axis in jh.AXES else "bucket")
-        return jh.uncertainty_from_dict(_thaw(self.uncertainty), "tuning.uncertainty")
+        return jh.batch.uncertainty_from_dict(_thaw(self.uncertainty), "tuning.uncertainty")
 
     def task_distribution(self):
         """The task distribution of the scenarios, or ``None`` for the paper's task."""

@@ -38,7 +38,7 @@ import jaxhydro as jh
 # Gains not trained by default (names or prefixes, see the module docstring): the observer's
 # boundary layer gamma is a noise/precision choice, not a loop gain.
 DEFAULT_FIXED = ("gamma",)
-DEFAULT_TRAINABLE = tuple(k for k in jh.GAIN_NAMES if k not in DEFAULT_FIXED)
+DEFAULT_TRAINABLE = tuple(k for k in jh.control.GAIN_NAMES if k not in DEFAULT_FIXED)
 # Box of each gain as (lower, upper) ratios to its design-rule value. The design rules put
 # every loop at a deliberate margin (force-loop slope, bandwidth ratios); a factor of 10 either
 # way leaves the optimiser room without letting it reach gains no design rule would consider.
@@ -99,7 +99,7 @@ class GainParametrisation(eqx.Module):
 
     def __init__(self, design, trainable=None, bounds=None):
         if isinstance(design, dict):
-            design = jh.gains_from_dict(design)  # ValueError naming a missing or bad gain
+            design = jh.control.gains_from_dict(design)  # ValueError naming a missing or bad gain
         leaves, treedef = jax.tree.flatten(design)
         names = leaf_names(design)
         if not names:

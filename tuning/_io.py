@@ -12,7 +12,7 @@ written, the directory is renamed to ``.outputs.ready`` (one atomic rename: the 
 then its files are moved over the run's. A kill before the commit leaves the previous set
 untouched and the staging directory is deleted by the next start; a kill after it is rolled
 forward by the next start (:func:`recover_staged_outputs`), so ``--out`` never holds a mix of
-two runs' outputs. (The experiments' :class:`jaxhydro._io.OutputDir` replaces a whole
+two runs' outputs. (The experiments' :class:`jaxhydro.io._files.OutputDir` replaces a whole
 directory instead; a tuning directory also holds the checkpoint that ``--resume`` needs, so
 its outputs are staged inside it.)
 
@@ -48,13 +48,13 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from jaxhydro._io import (  # noqa: E402, F401 (the shared I/O module)
+from jaxhydro.io._files import (  # noqa: E402, F401 (the shared I/O module)
     atomic_write_bytes,
     atomic_write_csv,
     atomic_write_json,
     atomic_write_text,
 )
-from jaxhydro._io import jsonable as _jsonable  # noqa: E402, F401
+from jaxhydro.io._files import jsonable as _jsonable  # noqa: E402, F401
 
 CHECKPOINT_NAME = "checkpoint.jhck"
 LEGACY_CHECKPOINT_NAME = "checkpoint.pkl"  # written by jaxhydro <= 0.2; never loaded

@@ -45,8 +45,8 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
+import jaxhydro
 import jaxhydro as jh
-from jaxhydro import blocks as jhb
 
 from ._gains import GainParametrisation
 
@@ -91,7 +91,7 @@ def simulate_batch(scenarios: jh.Scenarios, gains, model, options, metrics=()):
 
 
 class StabilityBarrier(eqx.Module):
-    """Penalty on the stability margins of the design rules (:mod:`jaxhydro._design`).
+    """Penalty on the stability margins of the design rules (:mod:`jaxhydro.control._design`).
 
     With ``r`` the largest true-to-nominal C_gain ratio of the uncertainty set, ``T`` the
     control period and ``m`` the nominal mass, ratios that reach 1 at an edge:
@@ -117,7 +117,7 @@ class StabilityBarrier(eqx.Module):
 
     - modal damping at the box's heavy, fast-valve, soft-oil corner: ``q_M = 1 - zeta_M /
       modal_scale``, ``zeta_M`` the smallest damping ratio of the linearised closed loop
-      (:func:`jaxhydro.blocks.linearised_loop_matrix`: position loop, first-order force loop,
+      (:func:`jaxhydro.control.linearised_loop_matrix`: position loop, first-order force loop,
       observer with its friction estimate fed back by eq. 21) at the largest mass and valve
       gain and the smallest bulk modulus and viscous friction of the uncertainty set. It sees
       what ``q_D`` does not: the friction estimate reading a heavier mass's missing
@@ -178,13 +178,13 @@ class StabilityBarrier(eqx.Module):
         return self.mass_min if self.mass_min > 0 else self.mass
 
     def corner_matrix(self, gains, corner: str = "heavy"):
-        """The linearised loop (jaxhydro.blocks.linearised_loop_matrix) at one of the barrier's
+        """The linearised loop (jaxhydro.control.linearised_loop_matrix) at one of the barrier's
         corners: ``"heavy"`` (largest mass and valve gain) or ``"light"`` (smallest mass and
         valve gain), both at the smallest bulk modulus and viscous friction."""
         if corner not in ("heavy", "light"):
             raise ValueError(f"corner: {corner!r} is not 'heavy' or 'light'")
         heavy = corner == "heavy"
-        return jhb.linearised_loop_matrix(
+        return jaxhydro.control.linearised_loop_matrix(
             gains,
             mass=self.mass,
             viscous_friction=self.viscous_friction,
@@ -197,7 +197,7 @@ class StabilityBarrier(eqx.Module):
 
     def modal_damping(self, gains, corner: str = "heavy"):
         """Smallest damping ratio of the linearised loop at a corner (zeta_M, or zeta_L)."""
-        return jhb.modal_damping(self.corner_matrix(gains, corner))
+        return jaxhydro.control.modal_damping(self.corner_matrix(gains, corner))
 
     def ratios(self, gains) -> dict:
         lam = gains.K / gains.phi
@@ -227,7 +227,7 @@ class SlidingBarrier(eqx.Module):
     """Per-sample penalty where K falls short of the eq. 19 gain the run's own trajectory
     asks for.
 
-    ``q = D / K`` with ``D`` the run's :class:`jaxhydro.SlidingGainDemand` (the power mean,
+    ``q = D / K`` with ``D`` the run's :class:`jaxhydro.loop.SlidingGainDemand` (the power mean,
     p = 8, of the eq. 19 bound along the closed-loop trajectory: true position and pressures,
     the observer's velocity estimate, the controller's F_d'); the sample's cost gains
     ``weight * relu(q - onset)^2``. ``onset = 1``: no penalty while K covers the demand, the
@@ -242,7 +242,7 @@ class SlidingBarrier(eqx.Module):
     the signal the position costs did not carry (``python -m experiments.sliding_demand``).
     """
 
-    metric: jh.SlidingGainDemand = eqx.field(static=True)
+    metric: jh.loop.SlidingGainDemand = eqx.field(static=True)
     weight: float = eqx.field(static=True, default=1.0)
     onset: float = eqx.field(static=True, default=1.0)
 
@@ -277,7 +277,7 @@ class Objective(eqx.Module):
 
     @property
     def scored_time(self) -> float:
-        return jh.scored_time(self.options)
+        return jh.batch.scored_time(self.options)
 
     @property
     def metrics(self) -> tuple:
@@ -296,9 +296,9 @@ class Objective(eqx.Module):
         )
 
     def sample_costs(self, result, gains):
-        """Per-sample :class:`jaxhydro.SampleCosts` of a batch or one run, the sliding
+        """Per-sample :class:`jaxhydro.batch.SampleCosts` of a batch or one run, the sliding
         penalty (when used) added to ``total``."""
-        costs = jh.sample_costs(
+        costs = jh.batch.sample_costs(
             result.metrics, result.status, self.loss_config, scored_time=self.scored_time
         )
         if self.sliding is None:
@@ -316,7 +316,7 @@ class Objective(eqx.Module):
         """``(loss, info)`` of the batch (``theta`` complete: both halves)."""
         result = self.simulate(theta, scenarios)
         costs = self.sample_costs(result, self.param.gains(theta))
-        loss, info = jh.aggregate(costs, self.loss_config)
+        loss, info = jh.batch.aggregate(costs, self.loss_config)
         return loss + self.penalty(theta), info
 
     def barrier_ratios(self, trainable, fixed):
@@ -400,7 +400,7 @@ class Objective(eqx.Module):
 
     def value_grad_and_costs(self, trainable, fixed, scenarios: jh.Scenarios):
         """``(loss, grad, info, costs)``: reverse mode as :meth:`value_and_grad`, plus the
-        per-sample :class:`jaxhydro.SampleCosts` (the paired acceptance test uses them)."""
+        per-sample :class:`jaxhydro.batch.SampleCosts` (the paired acceptance test uses them)."""
         if type(self).loss is not Objective.loss:
             raise ValueError("value_grad_and_costs: needs the Objective's own loss")
         return self._reverse_masked(trainable, fixed, scenarios)
@@ -440,11 +440,11 @@ class Objective(eqx.Module):
         """
         config = self.loss_config
         costs, grads = self.per_sample_grads(trainable, fixed, scenarios)
-        loss, info = jh.aggregate(costs, config)
+        loss, info = jh.batch.aggregate(costs, config)
         grads = clip_outliers(grads, costs.valid, self.outlier_factor)
 
         def total_loss(total):
-            return jh.aggregate(eqx.tree_at(lambda c: c.total, costs, total), config)[0]
+            return jh.batch.aggregate(eqx.tree_at(lambda c: c.total, costs, total), config)[0]
 
         weights = jax.grad(total_loss)(costs.total)
 
@@ -493,7 +493,7 @@ def _shard_over_batch(fn, n_batched: int):
     batched."""
     from jax.sharding import PartitionSpec
 
-    from jaxhydro._sweep import _BATCH_AXIS, _batch_mesh
+    from jaxhydro.batch._sweep import _BATCH_AXIS, _batch_mesh
 
     batch, shared = PartitionSpec(_BATCH_AXIS), PartitionSpec()
     return jax.shard_map(
@@ -570,7 +570,9 @@ def make_barrier(nominal: jh.PlantParams, uncertainty: jh.UncertaintyModel, opti
         mass_min=float(nominal.mass) * min(ratio("mass", "lo"), 1.0),
         valve_min=min(ratio("valve_flow_gain", "lo"), 1.0),
         viscous_friction=float(nominal.viscous_friction),
-        hydraulic_stiffness=float(jhb.hydraulic_stiffness(nominal, 0.5 * nominal.stroke)),
+        hydraulic_stiffness=float(
+            jaxhydro.plant.hydraulic_stiffness(nominal, 0.5 * nominal.stroke)
+        ),
         valve_max=max(ratio("valve_flow_gain"), 1.0),
         bulk_min=min(ratio("bulk_modulus", "lo"), 1.0),
         viscous_min=min(ratio("viscous_friction", "lo"), 1.0),

@@ -23,7 +23,7 @@ from ._io import (
 from ._run import RunResult, Setup, cached
 
 
-def uncertainty_box(uncertainty: jh.UncertaintyModel) -> jh.SlidingConditionBox:
+def uncertainty_box(uncertainty: jh.UncertaintyModel) -> jh.control.SlidingConditionBox:
     """The eq. 19 box (true/nominal ratios) spanned by an uncertainty model.
 
     The true C_gain is ``valve_flow_gain * bulk_modulus`` (eq. 8), so its ratio spans the
@@ -36,7 +36,7 @@ def uncertainty_box(uncertainty: jh.UncertaintyModel) -> jh.SlidingConditionBox:
         return 1.0, 1.0
 
     vg, bm, lk = ratio("valve_flow_gain"), ratio("bulk_modulus"), ratio("leakage")
-    return jh.SlidingConditionBox(
+    return jh.control.SlidingConditionBox(
         c_gain_min=vg[0] * bm[0],
         c_gain_max=vg[1] * bm[1],
         bulk_modulus_min=bm[0],
@@ -82,7 +82,7 @@ def worst_case_check(setup: Setup, theta_before, theta_after) -> dict:
     through :func:`tuning._objective.simulate_one`). With a task distribution, start ``i``
     runs the task of validation scenario ``i`` (held-out tasks).
     """
-    from jaxhydro._worst_case import worst_case
+    from jaxhydro.batch._worst_case import worst_case
 
     from ._objective import simulate_one
 
@@ -193,7 +193,7 @@ def _report_scenarios(setup: Setup, result_before, result_after):
     worst_b, worst_a = int(np.argmax(rms_b)), int(np.argmax(rms_a))
     n_sl = min(setup.config.report_sliding_samples, setup.val.size)
     index = np.array([worst_b, worst_a, *range(n_sl)])
-    nominal = jh.nominal_scenario(setup.nominal, 1)
+    nominal = jh.batch.nominal_scenario(setup.nominal, 1)
     nominal = jax.tree.map(
         lambda x: x.astype(setup.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
         (nominal.plant, nominal.initial_pressures),
@@ -217,7 +217,7 @@ def simulate_report_trajectories(setup: Setup, theta_before, theta_after, res_b,
 
     def build():
         return jax.jit(
-            lambda s, g: jh.simulate_scenarios(
+            lambda s, g: jh.batch.simulate_scenarios(
                 s, g, setup.model, options=setup.val_options, save_trajectory=True
             )
         )
@@ -237,7 +237,9 @@ def sliding_condition_table(setup: Setup, gains: jh.Gains, sim, box) -> dict:
             continue
         traj = jax.tree.map(lambda x, i=i: np.asarray(x[i], np.float64), sim.trajectory)
         model = jax.tree.map(lambda x: np.asarray(x, np.float64), setup.model)
-        rows.append(jh.check_sliding_condition(jax.tree.map(float, gains), traj, model, box))
+        rows.append(
+            jh.control.check_sliding_condition(jax.tree.map(float, gains), traj, model, box)
+        )
     if not rows:
         return {"trajectories": 0}
     return {
@@ -361,7 +363,7 @@ def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, 
     theta0 = setup.param.init(setup.dtype)
     gains_before = setup.param.gains_dict(theta0)
     gains_after = setup.param.gains_dict(run.theta)
-    jh.gains_from_dict(gains_after)  # what the sweep CLI's --gains will do
+    jh.control.gains_from_dict(gains_after)  # what the sweep CLI's --gains will do
     atomic_write_json(out_dir / "gains.json", gains_after)
 
     limits = limits_check(run.before, run.after, config)
@@ -369,7 +371,7 @@ def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, 
         setup, theta0, run.theta, run.before_result, run.after_result
     )
     boxes = {
-        "design box": jh.SlidingConditionBox(),
+        "design box": jh.control.SlidingConditionBox(),
         "uncertainty set": uncertainty_box(setup.uncertainty),
     }
     sliding = {
@@ -503,7 +505,7 @@ def _write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comm
         "| gain | design rule | tuned | ratio | trainable |",
         "|---|---|---|---|---|",
     ]
-    for k in jh.GAIN_NAMES:
+    for k in jh.control.GAIN_NAMES:
         lines.append(
             f"| {k} | {g0[k]:.5g} | {g1[k]:.5g} | {g1[k] / g0[k]:.3f} | "
             f"{'yes' if k in setup.param.trainable else 'no'} |"

@@ -1,6 +1,6 @@
 """A tuning run: problem setup, validation, the Adam loop and the CMA-ES baseline.
 
-Both methods minimise the same robust loss (:mod:`jaxhydro._losses`) of minibatches drawn
+Both methods minimise the same robust loss (:mod:`jaxhydro.batch._losses`) of minibatches drawn
 from the same training pool, and are validated on the same held-out plants (another seed),
 with the full 20 s task, through :func:`jaxhydro.run_sweep` and :func:`jaxhydro.summarize`.
 Budgets are counted in simulated trajectories (one plant simulated once over the training
@@ -103,7 +103,7 @@ def make_setup(config: TuningConfig) -> Setup:
     sliding = None
     if config.sliding_weight > 0:
         sliding = SlidingBarrier(
-            jh.SlidingGainDemand(jh.NominalModel.from_plant(nominal)),
+            jh.loop.SlidingGainDemand(jh.NominalModel.from_plant(nominal)),
             weight=float(config.sliding_weight),
             onset=float(config.sliding_onset),
         )
@@ -128,7 +128,7 @@ def make_setup(config: TuningConfig) -> Setup:
 def edge_weighted(pool: jh.Scenarios, nominal, uncertainty, config: TuningConfig):
     """The pool with ``config.edge_fraction`` of its plants pushed towards the box's faces.
 
-    A plant's box coordinates ``z`` (:func:`jaxhydro.box_from_scenarios`; uniform for
+    A plant's box coordinates ``z`` (:func:`jaxhydro.batch.box_from_scenarios`; uniform for
     the default box's uniform and log-uniform quantities) become ``1/2 + sign(d) |d|^g / 2``,
     ``d = 2 z - 1``, ``g = config.edge_exponent``: a monotone map of each coordinate that keeps
     its side of the box, so a plant near a corner moves nearer it. The chosen plants (a
@@ -137,11 +137,13 @@ def edge_weighted(pool: jh.Scenarios, nominal, uncertainty, config: TuningConfig
     bulk modulus <= 0.77x, mass >= 1.7x (0.17 % of the box's plants), which a 16-plant
     minibatch of a uniform pool hardly ever holds (tuning/README.md).
     """
-    z = jh.box_from_scenarios(pool, uncertainty, nominal)
+    z = jh.batch.box_from_scenarios(pool, uncertainty, nominal)
     d = 2.0 * z - 1.0
     z_edge = 0.5 + 0.5 * np.sign(d) * np.abs(d) ** float(config.edge_exponent)
     dtype = jnp.result_type(pool.plant.mass)
-    moved = jh.scenarios_from_box(jnp.asarray(z_edge, dtype), nominal, uncertainty, pool.noise_key)
+    moved = jh.batch.scenarios_from_box(
+        jnp.asarray(z_edge, dtype), nominal, uncertainty, pool.noise_key
+    )
     rng = np.random.default_rng([config.seed, 0xED6E])
     chosen = rng.random(pool.size) < config.edge_fraction
     mask = jnp.asarray(chosen)
@@ -204,7 +206,7 @@ def summarize_result(setup: Setup, result: jh.SweepResult, options=None) -> dict
         metrics,
         jnp.asarray(result.status),
         setup.objective.loss_config,
-        scored_time=jh.scored_time(options),
+        scored_time=jh.batch.scored_time(options),
     )
     summary["loss"] = {f.name: float(getattr(info, f.name)) for f in dataclasses.fields(info)}
     return summary
@@ -326,7 +328,7 @@ def make_update(
     config, param, objective = setup.config, setup.param, setup.objective
     # The minibatch key is an argument, not a constant of the program: the compiled step is
     # then the same for every seed, and a later run loads it from the persistent compilation
-    # cache (jaxhydro._cache) instead of compiling it again.
+    # cache (jaxhydro.io._cache) instead of compiling it again.
     key = jax.random.key(config.seed)
     paired = uses_paired_test(setup)
     size = config.batch if size is None else size
@@ -397,7 +399,7 @@ def replicate(setup: Setup, tree):
         return tree
     from jax.sharding import NamedSharding, PartitionSpec
 
-    from jaxhydro._sweep import _batch_mesh
+    from jaxhydro.batch._sweep import _batch_mesh
 
     replicated = NamedSharding(_batch_mesh(), PartitionSpec())
     return jax.tree.map(lambda x: jax.device_put(x, replicated) if eqx.is_array(x) else x, tree)
@@ -420,12 +422,12 @@ def _counted_update(setup, optimizer):
 
 
 class _Progress:
-    """The tuner's progress: :class:`jaxhydro._cli.Progress` (a "compiling" phase apart, so
+    """The tuner's progress: :class:`jaxhydro.io._cli.Progress` (a "compiling" phase apart, so
     the ETA counts only compiled steps; a tqdm bar on a terminal, a plain line every 10 s in
     a log) plus ``write`` for validation lines and ``set_postfix`` for the bar."""
 
     def __init__(self, total, desc, initial=0, enabled=True):
-        from jaxhydro._cli import Progress
+        from jaxhydro.io._cli import Progress
 
         self._p = Progress(total, desc, "step", enabled=enabled)
         self._p.n = int(initial)
@@ -556,7 +558,7 @@ def adversarial_search(setup: Setup, theta, round_index: int):
     Returns ``(scenarios, values, evaluations)``: the ``adversarial_keep`` worst (by the
     per-sample cost, training horizon) and the trajectories spent.
     """
-    from jaxhydro._worst_case import box_from_scenarios, worst_case
+    from jaxhydro.batch._worst_case import box_from_scenarios, worst_case
 
     config = setup.config
     key = jax.random.fold_in(jax.random.key(config.seed), 0x414456 + round_index)  # "ADV"
@@ -776,9 +778,9 @@ def run_adam(
                 ratio = paired_ratio(stats["head"], accept["ref"], config.accept_floor)
             where = f"training step {step}"
             try:
-                jh.check_failures(stats["info"], setup.objective.loss_config, where)
+                jh.batch.check_failures(stats["info"], setup.objective.loss_config, where)
                 too_many = None
-            except jh.TooManyFailuresError as err:
+            except jh.batch.TooManyFailuresError as err:
                 too_many = err
             worse = ratio is not None and not ratio <= config.accept_factor  # NaN: worse
             if paired and accept["can_undo"] and (worse or too_many is not None):
@@ -1035,7 +1037,7 @@ def run_cmaes(
             best_i = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
             fraction = failed[best_i] / config.cmaes_batch
             if fraction > setup.objective.loss_config.max_failure_fraction:
-                raise jh.TooManyFailuresError(
+                raise jh.batch.TooManyFailuresError(
                     f"CMA-ES generation {gen}: the best candidate's {int(failed[best_i])} of "
                     f"{config.cmaes_batch} simulations failed, more than max_failure_fraction = "
                     f"{setup.objective.loss_config.max_failure_fraction:g}"

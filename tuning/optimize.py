@@ -5,14 +5,14 @@
         [--method {adam,cmaes}] [--dtype {float32,float64}] [--samples-train N]
 
 Minimises the robust loss (mean + lambda CVaR90 of a per-sample tracking/chattering/
-saturation cost, :mod:`jaxhydro._losses`) over minibatches of uncertain plants, by Adam on
+saturation cost, :mod:`jaxhydro.batch._losses`) over minibatches of uncertain plants, by Adam on
 the log-gains with reverse-mode gradients through the simulation (``--method adam``, the
 default) or by CMA-ES at the same budget of simulated trajectories (``--method cmaes``).
 Validates on held-out plants (another seed, the full 20 s task) at the start, every
 ``val_every`` steps and at the end. Writes to ``--out`` (default ``runs/tune/<axis>`` for adam,
 ``runs/tune/<axis>-cmaes`` for CMA-ES):
 
-- ``gains.json``: ``{gain: value}``, loadable by :func:`jaxhydro.gains_from_dict` and the
+- ``gains.json``: ``{gain: value}``, loadable by :func:`jaxhydro.control.gains_from_dict` and the
   sweep CLI's ``--gains``;
 - ``validation.json``: ``before`` (design-rule gains) and ``after`` (tuned), each in the sweep's
   ``summary.json`` form plus the robust loss, on the same held-out plants; the saturation and
@@ -183,8 +183,8 @@ def main(argv=None) -> int:
         warnings.simplefilter("ignore", RuntimeWarning)
         jh.configure_cpu(devices="auto")
     # Compiled programs depend on shapes and settings, not on the plants or the seed: a later
-    # run (another seed, --resume) loads them from disk (jaxhydro._cache).
-    jh.configure_compilation_cache(enable=not args.no_compile_cache)
+    # run (another seed, --resume) loads them from disk (jaxhydro.io._cache).
+    jh.io.configure_compilation_cache(enable=not args.no_compile_cache)
     # float64 must be available for --dtype float64 and for sampling (float32 runs sample in
     # float64 and cast, so both see the same plants).
     jax.config.update("jax_enable_x64", True)
@@ -221,7 +221,7 @@ def main(argv=None) -> int:
             progress=not args.no_progress,
             stop_after=args.stop_after,
         )
-    except jh.TooManyFailuresError as err:
+    except jh.batch.TooManyFailuresError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except ResumeError as err:

@@ -26,9 +26,7 @@ implement ``__call__``.
 from __future__ import annotations
 
 import abc
-import csv
 import math
-import re
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -39,7 +37,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._params import AXES, PlantParams, _is_concrete, load_axis
+from .._util import all_concrete as _all_concrete
+from .._util import float_array as _float_array
+from .._util import is_concrete as _is_concrete
+from ..io._files import read_samples_csv
+from ..plant._params import AXES, PlantParams, load_axis
 
 PROFILES = ("minimum_jerk", "septic")
 DIGGING_PHASES = ("approach", "penetrate", "drag", "lift", "dump", "return")
@@ -52,15 +54,6 @@ class AbstractReference(eqx.Module):
     def __call__(self, t: ArrayLike) -> tuple[Array, Array, Array, Array]:
         """``(y_d, y_d', y_d'', y_d''')`` [m, m/s, m/s^2, m/s^3] at a scalar time ``t`` [s]."""
         raise NotImplementedError
-
-
-def _float_array(x) -> Array:
-    x = jnp.asarray(x)
-    return x if jnp.issubdtype(x.dtype, jnp.inexact) else x.astype(jnp.result_type(float))
-
-
-def _all_concrete(*xs) -> bool:
-    return all(_is_concrete(x) for x in xs)
 
 
 # --- the paper's sinusoid -----------------------------------------------------------------
@@ -350,79 +343,7 @@ class TrapezoidalReference(AbstractReference):
 
 # --- recorded samples ---------------------------------------------------------------------------
 
-_HEADER_CELL = re.compile(r"^\s*([^\[\]]*?)\s*\[\s*([^\[\]]*?)\s*\]\s*$")
 BC_TYPES = ("not-a-knot", "natural", "clamped")
-
-
-def read_samples_csv(
-    path: str | Path, columns: tuple[tuple[str, str], ...], min_rows: int = 2
-) -> tuple[np.ndarray, ...]:
-    """Read a CSV whose header names ``columns`` (``(name, unit)`` pairs, e.g. ``t [s]``).
-
-    The first column must be time, strictly increasing. Returns one float array per column.
-    Raises ``ValueError`` naming the file, column and row (data rows counted from 1, the
-    line number in parentheses) of a missing or extra column, a wrong or missing unit, a value
-    that is not a finite number, a time that does not increase, or too few rows.
-    """
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except (FileNotFoundError, IsADirectoryError):
-        raise ValueError(f"{path}: no such file") from None
-    text = text.removeprefix("\ufeff")  # a byte-order mark, as spreadsheets write
-    numbered = [
-        (i + 1, r) for i, r in enumerate(csv.reader(text.splitlines())) if any(c.strip() for c in r)
-    ]
-    lines = [i for i, _ in numbered]
-    rows = [r for _, r in numbered]
-    wanted = ", ".join(f"'{n} [{u}]'" for n, u in columns)
-    if not rows:
-        raise ValueError(f"{path}: empty file; expected a header {wanted}")
-    header = rows[0]
-    found: dict[str, tuple[int, str]] = {}
-    for i, cell in enumerate(header):
-        m = _HEADER_CELL.match(cell)
-        name, unit = (m.group(1), m.group(2)) if m else (cell.strip(), None)
-        if name in found:
-            raise ValueError(f"{path}: column {name!r} appears twice in the header")
-        found[name] = (i, unit)
-    index = []
-    for name, unit in columns:
-        if name not in found:
-            raise ValueError(f"{path}: missing column '{name} [{unit}]' (header: {header})")
-        i, got = found[name]
-        if got is None:
-            raise ValueError(f"{path}: column {name!r} has no unit; write '{name} [{unit}]'")
-        if got != unit:
-            raise ValueError(f"{path}: column '{name} [{got}]' has unit [{got}], expected [{unit}]")
-        index.append(i)
-    extra = [c for c in found if c not in dict(columns)]
-    if extra:
-        raise ValueError(f"{path}: unexpected column(s) {extra}; expected {wanted}")
-    data = np.empty((len(rows) - 1, len(columns)))
-    for r, row in enumerate(rows[1:]):
-        where = f"{path}: row {r + 1} (line {lines[r + 1]})"
-        if len(row) != len(header):
-            raise ValueError(f"{where}: {len(row)} values for {len(header)} columns")
-        for c, (i, (name, unit)) in enumerate(zip(index, columns, strict=True)):
-            try:
-                x = float(row[i])
-            except ValueError:
-                raise ValueError(
-                    f"{where}, column '{name} [{unit}]': not a number: {row[i]!r}"
-                ) from None
-            if not math.isfinite(x):
-                raise ValueError(f"{where}, column '{name} [{unit}]': not finite: {row[i]!r}")
-            data[r, c] = x
-        if r > 0 and not data[r, 0] > data[r - 1, 0]:
-            name, unit = columns[0]
-            raise ValueError(
-                f"{where}, column '{name} [{unit}]': {float(data[r, 0])!r} does not increase "
-                f"from the previous row's {float(data[r - 1, 0])!r} (time must increase strictly)"
-            )
-    if len(data) < min_rows:
-        raise ValueError(f"{path}: needs at least {min_rows} data rows, got {len(data)}")
-    return tuple(data[:, c] for c in range(len(columns)))
 
 
 class RecordedReference(AbstractReference):

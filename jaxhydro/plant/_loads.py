@@ -35,8 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._io import config_number, parse_toml, pick_table
-from ._references import _all_concrete, _float_array, read_samples_csv
+from .._util import all_concrete as _all_concrete
+from .._util import float_array as _float_array
+from ..io._files import config_number, parse_toml, pick_table, read_samples_csv
 
 
 class AbstractLoad(eqx.Module):

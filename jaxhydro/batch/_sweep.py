@@ -52,13 +52,13 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Int
 
-from ._closed_loop import STATUS_OK, SimulationResult, simulate, status_message
-from ._control import ControlSystem
-from ._controller import Gains, NominalModel
-from ._metrics import METRIC_NAMES, AbstractMetric, Metrics
-from ._options import SimulationOptions
-from ._references import check_reference
-from ._sensors import AbstractSensor
+from ..control._gains import Gains, NominalModel
+from ..control._systems import ControlSystem
+from ..loop._closed_loop import RESULTS, SimulationResult, simulate, status_message
+from ..loop._metrics import METRIC_NAMES, AbstractMetric, Metrics
+from ..loop._options import SimulationOptions
+from ..loop._references import check_reference
+from ..loop._sensors import AbstractSensor
 from ._uncertainty import Scenarios
 
 # Memory bound of one chunk's per-sample arrays (noise drawn up front, scan inputs).
@@ -108,7 +108,7 @@ class SweepResult(eqx.Module):
     def ok(self) -> np.ndarray:
         """Samples with status ok *and* finite metrics (the ones statistics are taken over)."""
         finite = np.all([np.isfinite(getattr(self.metrics, k)) for k in METRIC_NAMES], axis=0)
-        return (np.asarray(self.status) == STATUS_OK) & finite
+        return (np.asarray(self.status) == RESULTS.ok) & finite
 
     def failure_reasons(self) -> list[str]:
         """Reason per sample: ``"ok"``, ``status_message`` text or ``"non-finite metrics"``."""
@@ -117,7 +117,7 @@ class SweepResult(eqx.Module):
         for s, good in zip(np.asarray(self.status), ok, strict=True):
             if good:
                 out.append("ok")
-            elif s != STATUS_OK:
+            elif s != RESULTS.ok:
                 out.append(status_message(int(s)))
             else:
                 out.append("non-finite metrics")
@@ -422,7 +422,7 @@ def run_sweep(
     starts = range(0, n, chunk_size)
     bar = None
     if progress:
-        from ._cli import Progress
+        from ..io._cli import Progress
 
         # A "compiling" phase first: the rate and ETA start after the first compiled call.
         bar = Progress(n, "sweep", "sample")
@@ -498,7 +498,7 @@ def summarize(result: SweepResult, metrics: tuple[str, ...] | None = None) -> di
 
     ``{"samples": N, "succeeded": n_ok, "failed": {"count": n, "reasons": {text: count}},
     <metric>: {"mean", "p50", "p95", "p99", "max", "cvar90"}, ...}`` for every metric in
-    ``metrics`` (by default all of :data:`~jaxhydro.METRIC_NAMES`, which include
+    ``metrics`` (by default all of :data:`~jaxhydro.loop.METRIC_NAMES`, which include
     rms_position_error_m, rms_force_error_N and saturation_fraction, then the sweep's extra
     metrics). Statistics are over
     the successful samples only (status ok and finite metrics); a failed sample is never

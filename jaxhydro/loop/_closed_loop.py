@@ -2,17 +2,17 @@
 
 An outer ``lax.scan`` runs one control period ``T`` per iteration. At each sample ``t_k``:
 
-1. the **sensor** (:class:`~jaxhydro.AbstractSensor`) measures the plant;
-2. the **observer** (:class:`~jaxhydro.AbstractObserver`; the paper's eqs. 23-25 by default)
+1. the **sensor** (:class:`~jaxhydro.loop.AbstractSensor`) measures the plant;
+2. the **observer** (:class:`~jaxhydro.control.AbstractObserver`; the paper's eqs. 23-25 by default)
    estimates velocity, friction and their rates from the measured position and force, and
    advances digitally (one forward-Euler update per sample, as on a real controller);
-3. the **controller** (:class:`~jaxhydro.AbstractController`; eq. 20-21 by default) computes
-   the valve command from the **reference** (:class:`~jaxhydro.AbstractReference`) and the
+3. the **controller** (:class:`~jaxhydro.control.AbstractController`; eq. 20-21 by default) computes
+   the valve command from the **reference** (:class:`~jaxhydro.loop.AbstractReference`) and the
    estimates;
 4. the command is held (zero-order hold) and the plant, with the task **load**
-   (:class:`~jaxhydro.AbstractLoad`) in its force balance, is integrated over the period
-   (:func:`~jaxhydro.integrate_period`);
-5. every **metric** (:class:`~jaxhydro.AbstractMetric`) updates its accumulator, and the
+   (:class:`~jaxhydro.plant.AbstractLoad`) in its force balance, is integrated over the period
+   (:func:`~jaxhydro.plant.integrate_period`);
+5. every **metric** (:class:`~jaxhydro.loop.AbstractMetric`) updates its accumulator, and the
    run's status collects non-finite states, solver failures and physically implausible
    behaviour.
 
@@ -22,6 +22,7 @@ a batch of plants. The paper's configuration is the default composition.
 
 from __future__ import annotations
 
+import enum
 from typing import Any
 
 import equinox as eqx
@@ -29,43 +30,59 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, PRNGKeyArray
 
-from ._control import ControllerInput, ControlSystem, as_control_system
-from ._controller import Gains, NominalModel
-from ._integrate import PeriodArgs, integrate_period
-from ._loads import AbstractLoad, NoLoad
+from .._util import is_concrete as _is_concrete
+from ..control._gains import Gains, NominalModel
+from ..control._systems import ControllerInput, ControlSystem, as_control_system
+from ..plant._cylinder import PlantState, clip_pressures, hydraulic_force, initial_plant_state
+from ..plant._loads import AbstractLoad, NoLoad
+from ..plant._params import PlantParams
+from ..plant._period import PeriodArgs, integrate_period
+from ..plant._valve import spool_position
 from ._metrics import AbstractMetric, Metrics, StepSample, accumulate, finalize, init_accumulator
 from ._options import SimulationOptions
-from ._params import PlantParams, _is_concrete
-from ._plant import PlantState, clip_pressures, hydraulic_force, initial_plant_state
 from ._references import AbstractReference, check_reference, paper_reference
 from ._sensors import AbstractSensor, PressureNoiseSensor
-from ._valve import spool_position
 
-STATUS_OK = 0
-STATUS_NONFINITE = 1
-STATUS_SOLVER_FAILED = 2
-STATUS_NONFINITE_INPUT = 4
-STATUS_LEFT_STROKE = 8
-STATUS_OBSERVER_IMPLAUSIBLE = 16
-STATUS_PRESSURE_PINNED = 32
-STATUS_LARGE_ERROR = 64
-_STATUS_TEXT = {
-    STATUS_NONFINITE: "non-finite state",
-    STATUS_SOLVER_FAILED: "solver failure",
-    STATUS_NONFINITE_INPUT: "non-finite parameter or gain",
-    STATUS_LEFT_STROKE: "piston left the stroke",
-    STATUS_OBSERVER_IMPLAUSIBLE: "observer estimate implausible",
-    STATUS_PRESSURE_PINNED: "pressure pinned at a bound",
-    STATUS_LARGE_ERROR: "RMS error beyond max_rms_error_fraction of the stroke",
+
+class RESULTS(enum.IntFlag):
+    """Per-sample status of a run: a bit field, ``RESULTS.ok`` (0) when no check failed.
+
+    Status arrays (``SimulationResult.status``, ``SweepResult.status``) hold these bits as
+    integers, so ``status == RESULTS.ok`` and ``status & RESULTS.left_stroke`` work on NumPy and
+    JAX arrays alike; ``RESULTS(int(s)).message`` says in words which checks failed.
+    """
+
+    ok = 0
+    nonfinite_state = 1
+    solver_failed = 2
+    nonfinite_input = 4
+    left_stroke = 8
+    observer_implausible = 16
+    pressure_pinned = 32
+    large_error = 64
+
+    @property
+    def message(self) -> str:
+        """The failed checks in words, ``"ok"`` when none failed."""
+        if self == RESULTS.ok:
+            return "ok"
+        return ", ".join(_MESSAGES[flag] for flag in RESULTS if flag and flag in self)
+
+
+_MESSAGES = {
+    RESULTS.nonfinite_state: "non-finite state",
+    RESULTS.solver_failed: "solver failure",
+    RESULTS.nonfinite_input: "non-finite parameter or gain",
+    RESULTS.left_stroke: "piston left the stroke",
+    RESULTS.observer_implausible: "observer estimate implausible",
+    RESULTS.pressure_pinned: "pressure pinned at a bound",
+    RESULTS.large_error: "RMS error beyond max_rms_error_fraction of the stroke",
 }
 
 
 def status_message(status: int) -> str:
-    """Human-readable text for a status flag (bit field; 0 = ok)."""
-    status = int(status)
-    if status == STATUS_OK:
-        return "ok"
-    return ", ".join(text for bit, text in _STATUS_TEXT.items() if status & bit)
+    """:attr:`RESULTS.message` of an integer status (bit field; 0 = ok)."""
+    return RESULTS(int(status)).message
 
 
 class LoopState(eqx.Module):
@@ -128,14 +145,14 @@ class Trajectory(eqx.Module):
     def to_csv(self, path) -> None:
         """Write one run as CSV, one row per control instant, header with units
         (``t [s],position [m],...``), written atomically (mode 0644). No pandas needed;
-        ``jaxhydro.RecordedReference``'s CSV reader reads the ``t [s]`` and ``position [m]``
+        ``jaxhydro.loop.RecordedReference``'s CSV reader reads the ``t [s]`` and ``position [m]``
         columns back. ``ValueError`` for a batched trajectory (index one run first:
         ``jax.tree.map(lambda x: x[i], traj)``)."""
         import io
 
         import numpy as np
 
-        from ._io import atomic_write_text
+        from ..io._files import atomic_write_text
 
         data = self.to_dict()
         t = data["t"]
@@ -363,11 +380,11 @@ def simulate(
         pinned_time = jnp.where(at_bound, loop.pinned_time + period, 0.0)
         status = (
             status
-            | _flag(~finite, STATUS_NONFINITE)
-            | _flag(failed, STATUS_SOLVER_FAILED)
-            | _flag(left, STATUS_LEFT_STROKE)
-            | _flag(implausible, STATUS_OBSERVER_IMPLAUSIBLE)
-            | _flag(pinned_time > options.max_pinned_time, STATUS_PRESSURE_PINNED)
+            | _flag(~finite, RESULTS.nonfinite_state)
+            | _flag(failed, RESULTS.solver_failed)
+            | _flag(left, RESULTS.left_stroke)
+            | _flag(implausible, RESULTS.observer_implausible)
+            | _flag(pinned_time > options.max_pinned_time, RESULTS.pressure_pinned)
         )
         record = None
         if save_trajectory:
@@ -395,7 +412,7 @@ def simulate(
     # mass or boundary layer can leave the state finite, so check the inputs themselves.
     inputs = _inexact_leaves((plant, control, model, reference, load))
     inputs_finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in inputs]))
-    status0 = _flag(~inputs_finite, STATUS_NONFINITE_INPUT)
+    status0 = _flag(~inputs_finite, RESULTS.nonfinite_input)
     extra0 = tuple(m.init(dtype) for m in metrics)
     carry0 = (state0, init_accumulator(dtype), extra0, status0)
     # Per-step checkpoint: no effect on the forward pass or forward-mode AD; in reverse mode
@@ -407,7 +424,7 @@ def simulate(
     )
     result_metrics = finalize(acc)
     large = result_metrics.rms_position_error_m > options.max_rms_error_fraction * stroke
-    status = status | _flag(large, STATUS_LARGE_ERROR)
+    status = status | _flag(large, RESULTS.large_error)
     extra_metrics = {}
     for m, a in zip(metrics, extra, strict=True):
         extra_metrics.update(m.finalize(a))

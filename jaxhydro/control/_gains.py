@@ -15,9 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike
 
-from ._io import read_json
-from ._params import NOMINAL_FIELDS, PlantParams, chamber_volumes, hydraulic_force
-from ._valve import regularised_sqrt
+from ..io._files import read_json
+from ..plant._params import NOMINAL_FIELDS, PlantParams, chamber_volumes, hydraulic_force
+from ..plant._valve import regularised_sqrt
 
 
 class Gains(eqx.Module):
@@ -100,7 +100,8 @@ NominalModel = type(eqx.Module)(
         "__qualname__": "NominalModel",
         "__doc__": (
             "The controller's nominal model of the axis (the paper's hat values), SI units.\n\n"
-            "Fields: the plant fields marked ``nominal`` in :data:`~jaxhydro.PLANT_FIELD_INFO` "
+            "Fields: the plant fields marked ``nominal`` in "
+            ":data:`~jaxhydro.plant.PLANT_FIELD_INFO` "
             f"({', '.join(NOMINAL_FIELDS)}) and ``c_gain`` (C_gain_hat of eq. 8 "
             "[m^3 Pa^0.5/(s V)]). ``NominalModel.from_plant(plant, c_gain_scale=1.0)`` builds "
             "the model that matches a plant."

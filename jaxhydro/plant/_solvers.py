@@ -38,7 +38,7 @@ class ETDRK4:
     """Exponential RK4 (Cox-Matthews) with the laminar orifice modes as its linear part.
 
     Not a general-purpose diffrax solver: a name for ``SimulationOptions.solver`` that makes
-    :func:`jaxhydro.integrate_period` split the plant's vector field as ``L x + N(x)``, with
+    :func:`jaxhydro.plant.integrate_period` split the plant's vector field as ``L x + N(x)``, with
     ``L`` the diagonal pressure stiffness (:func:`jaxhydro._integrate.pressure_stiffness`),
     and integrate the stiff part exactly. Fixed steps only (``integrator="steps"``).
     """

@@ -39,7 +39,6 @@ import functools
 import itertools
 import math
 import tomllib
-import zlib
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -50,8 +49,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._io import config_number, read_toml
-from ._params import (
+from .._util import stream_id as _stream_id
+from ..io._files import config_number, read_toml
+from ..plant._cylinder import null_pressures
+from ..plant._params import (
     AXES,
     PLANT_FIELDS,
     UNCERTAIN_FIELDS,
@@ -59,7 +60,6 @@ from ._params import (
     PlantParams,
     check_plant_values,
 )
-from ._plant import null_pressures
 
 DISTRIBUTIONS = ("uniform", "log_uniform", "normal")
 MODES = ("relative", "absolute", "fraction")
@@ -166,10 +166,6 @@ class Uncertain(eqx.Module):
         if self.note:
             out["note"] = self.note
         return out
-
-
-def _stream_id(name: str) -> int:
-    return zlib.crc32(name.encode()) & 0x7FFFFFFF
 
 
 class UncertaintyModel(eqx.Module):

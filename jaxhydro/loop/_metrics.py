@@ -17,9 +17,12 @@ from typing import Any
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike
 
-from ._valve import valve_flows
+from ..control._design import SlidingConditionBox, _python_floats, sliding_gain_bound
+from ..control._gains import NominalModel
+from ..plant._valve import valve_flows
 
 METRIC_NAMES = (
     "rms_position_error_m",
@@ -278,3 +281,71 @@ class HydraulicEnergy(AbstractMetric):
 
     def finalize(self, acc):
         return {"hydraulic_energy_J": acc}
+
+
+class SlidingGainDemand(AbstractMetric):
+    """The eq. 19 sliding gain a run's own trajectory asks for, as a streaming metric [N/s].
+
+    At each control sample of the scored window (t >= metric_start) the bound of
+    :func:`sliding_gain_bound` is evaluated at the true position and chamber pressures, the
+    observer's velocity estimate and the controller's F_d' (as :func:`check_sliding_condition`
+    does on a saved trajectory). Names:
+
+    - ``sliding_gain_demand_N_s``: the power mean ``(mean(b^p))^(1/p)`` of the bound b with
+      ``p = power`` (8: between the 90th and the 99th percentile on a bounded signal, a
+      smooth stand-in for a high quantile that is differentiable and streams);
+    - ``sliding_gain_peak_N_s``: its maximum.
+
+    The sum of ``(b/scale)^p`` is kept (``scale`` [N/s] keeps it in range in float32).
+    ``model`` is the controller's nominal model (held as Python floats: a metric is static
+    configuration, hashed by :func:`~jaxhydro.run_sweep`); ``box`` the uncertainty of eqs. 9,
+    17-19.
+    """
+
+    model: NominalModel = eqx.field(static=True, converter=_python_floats)
+    box: SlidingConditionBox = eqx.field(static=True, default=SlidingConditionBox())
+    power: float = eqx.field(static=True, default=8.0)
+    scale: float = eqx.field(static=True, default=1.0e6)
+
+    def __check_init__(self):
+        if not (np.isfinite(self.power) and self.power >= 1):
+            raise ValueError(
+                f"SlidingGainDemand.power: must be finite and >= 1, got {self.power!r}"
+            )
+        if not (np.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"SlidingGainDemand.scale: must be finite and > 0, got {self.scale!r}")
+
+    @property
+    def names(self):
+        return ("sliding_gain_demand_N_s", "sliding_gain_peak_N_s")
+
+    def init(self, dtype):
+        z = jnp.zeros((), dtype)
+        return (z, z, z)
+
+    def update(self, acc, sample, plant):
+        count, sum_pow, peak = acc
+        bound = sliding_gain_bound(
+            sample.position,
+            sample.velocity_hat,
+            sample.p_cap,
+            sample.p_rod,
+            sample.force_desired_rate,
+            self.model,
+            self.box,
+        )
+        active = sample.active.astype(count.dtype)
+        return (
+            count + active,
+            sum_pow + active * (bound / self.scale) ** self.power,
+            jnp.where(sample.active, jnp.maximum(peak, bound), peak),
+        )
+
+    def finalize(self, acc):
+        count, sum_pow, peak = acc
+        mean = sum_pow / jnp.maximum(count, 1.0)
+        # (double where: a zero mean has no finite derivative of its 1/p-th power)
+        positive = mean > 0
+        safe = jnp.where(positive, mean, 1.0)
+        demand = jnp.where(positive, self.scale * safe ** (1.0 / self.power), 0.0)
+        return {"sliding_gain_demand_N_s": demand, "sliding_gain_peak_N_s": peak}

@@ -29,7 +29,7 @@ def regularised_sqrt(dp: ArrayLike, transition_pressure: ArrayLike):
 def regularised_sqrt_fraction(dp: ArrayLike, transition_pressure: ArrayLike) -> tuple:
     """:func:`regularised_sqrt` as the fraction ``(dp r^3, s)``, ``s = dp^2 + p_tr^2 > 0``,
     ``r = s^(1/4)``: for callers that fold the division into one they make anyway
-    (:func:`~jaxhydro.blocks.plant_vector_field`)."""
+    (:func:`~jaxhydro.plant.plant_vector_field`)."""
     s = dp * dp + transition_pressure**2
     r = jnp.sqrt(jnp.sqrt(s))
     return dp * (r * r * r), s

@@ -38,12 +38,12 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-from ._closed_loop import STATUS_OK, simulate
-from ._controller import NominalModel
+from ..control._gains import NominalModel
+from ..loop._closed_loop import RESULTS, simulate
+from ..loop._options import SimulationOptions
+from ..plant._cylinder import null_pressures
+from ..plant._params import PLANT_FIELDS, PlantParams
 from ._losses import LossConfig, sample_costs
-from ._options import SimulationOptions
-from ._params import PLANT_FIELDS, PlantParams
-from ._plant import null_pressures
 from ._uncertainty import INITIAL_PRESSURES, Scenarios, UncertaintyModel, sample_scenarios
 
 OBJECTIVES = ("rms_position_error", "cost")
@@ -134,7 +134,7 @@ def box_from_scenarios(scenarios: Scenarios, uncertainty: UncertaintyModel, nomi
 
 
 def _objective_value(result, objective, loss_config, scored_time):
-    valid = (result.status == STATUS_OK) & jnp.isfinite(result.metrics.rms_position_error_m)
+    valid = (result.status == RESULTS.ok) & jnp.isfinite(result.metrics.rms_position_error_m)
     if objective == "rms_position_error":
         x = result.metrics.rms_position_error_m
         safe = jnp.where(valid, x, jnp.zeros_like(x))

@@ -25,13 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, PRNGKeyArray
 
-
-class Measurement(eqx.Module):
-    """Sampled sensor readings."""
-
-    position: ArrayLike  # y_m [m]
-    p_cap: ArrayLike  # p1_m [Pa]
-    p_rod: ArrayLike  # p2_m [Pa]
+from ..control._systems import Measurement
 
 
 class AbstractSensor(eqx.Module):

@@ -1,7 +1,7 @@
 """Robust tracking losses over a batch of uncertain plants (for tuning and notebooks).
 
 A closed-loop run is scored by a **per-sample cost** built from its streaming
-:class:`~jaxhydro.Metrics` (so no trajectory has to be stored):
+:class:`~jaxhydro.loop.Metrics` (so no trajectory has to be stored):
 
     c = (e_rms / e_ref)^2                          normalised integral of the squared
                                                    position error, (1/T) int e^2 dt / e_ref^2
@@ -53,8 +53,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._closed_loop import STATUS_OK
-from ._metrics import Metrics
+from ..loop._closed_loop import RESULTS
+from ..loop._metrics import Metrics
 
 COST_TERMS = ("position", "force", "chattering", "saturation")
 
@@ -146,7 +146,7 @@ def sample_valid(metrics: Metrics, status: ArrayLike) -> Bool[Array, " N"]:
     finite = jnp.isfinite(metrics.rms_position_error_m)
     for name in ("rms_force_error_N", "control_total_variation_V", "saturation_fraction"):
         finite = finite & jnp.isfinite(getattr(metrics, name))
-    return finite & (jnp.asarray(status) == STATUS_OK)
+    return finite & (jnp.asarray(status) == RESULTS.ok)
 
 
 def sample_costs(
@@ -258,7 +258,7 @@ def robust_loss(
     """The robust loss of a batch of runs: per-sample costs, then mean + lambda CVaR.
 
     ``metrics`` and ``status`` are batched (leading axis N), e.g. from
-    :func:`~jaxhydro.simulate_scenarios`; ``scored_time = duration - metric_start`` [s].
+    :func:`~jaxhydro.batch.simulate_scenarios`; ``scored_time = duration - metric_start`` [s].
     Returns ``(loss, info)``. Pure and differentiable with respect to anything the metrics
     depend on.
     """

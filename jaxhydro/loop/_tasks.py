@@ -18,9 +18,9 @@ Kinds and their quantities (units; "fraction" means a fraction of the stroke L):
   (each move's end, drawn independently per move), ``move_duration`` [s] (per move),
   ``dwell`` [s] (rest after each move), ``start_time`` [s] (rest before the first); settings
   ``moves`` (number of moves; 0 = enough to fill the duration) and ``profile``. No load.
-- ``"digging"``: the cycle of :func:`~jaxhydro.digging_reference` for ``axis``, with
+- ``"digging"``: the cycle of :func:`~jaxhydro.loop.digging_reference` for ``axis``, with
   ``depth`` and ``drag`` [fraction] (travel past the soil contact), ``time_scale`` [-] (on the
-  phase durations), ``start_time`` [s], and a :class:`~jaxhydro.SoilContactLoad` of the soil
+  phase durations), ``start_time`` [s], and a :class:`~jaxhydro.plant.SoilContactLoad` of the soil
   ``soil`` with factors ``stiffness`` (on k), ``damping`` (on c), ``cutting`` (on a1 and a2)
   and ``ramp_time`` [s] (the soil window's ramps).
 
@@ -44,9 +44,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
-from ._io import parse_toml, pick_table
-from ._loads import AbstractLoad, NoLoad, SoilContactLoad, SoilParams, load_soil, soil_names
-from ._params import AXES, PlantParams, load_axis
+from .._util import stream_id as _stream_id
+from ..io._files import parse_toml, pick_table
+from ..plant._loads import AbstractLoad, NoLoad, SoilContactLoad, SoilParams, load_soil, soil_names
+from ..plant._params import AXES, PlantParams, load_axis
 from ._references import (
     DIGGING_CYCLES,
     PROFILES,
@@ -59,7 +60,6 @@ from ._references import (
     digging_reference,
     paper_reference,
 )
-from ._uncertainty import _stream_id
 
 KINDS = ("paper", "point_to_point", "digging")
 DISTRIBUTIONS = ("uniform", "log_uniform")
@@ -182,13 +182,13 @@ def digging_task(
     ramp_time=0.3,
     profile: str = "minimum_jerk",
 ) -> Task:
-    """A digging cycle (:func:`~jaxhydro.digging_reference`) against a soil contact load.
+    """A digging cycle (:func:`~jaxhydro.loop.digging_reference`) against a soil contact load.
 
-    The :class:`~jaxhydro.SoilContactLoad` has its contact at the end of the approach
+    The :class:`~jaxhydro.plant.SoilContactLoad` has its contact at the end of the approach
     (``ref.phase("penetrate").y_start``) and the axis's penetration direction; its window
     opens over ``ramp_time`` [s] from the start of the penetration (the contact builds up) and
     closes over ``ramp_time`` from the start of the lift (the other axes lift the tool out).
-    ``soil``: a shipped soil name, a soil TOML file or :class:`~jaxhydro.SoilParams`.
+    ``soil``: a shipped soil name, a soil TOML file or :class:`~jaxhydro.plant.SoilParams`.
     Scalars only; build a batch with :func:`sample_tasks` or ``jax.vmap``.
     """
     name, _ = _axis_and_stroke(axis_or_plant, axis)
@@ -614,7 +614,7 @@ def sample_tasks(
     dtype is that of ``nominal_plant.stroke``. Every array leaf has leading axis ``n`` and the
     static structure is the same for all samples (point-to-point: a fixed number of moves,
     ``moves`` or, if 0, as many as fill ``duration``), so the result vmaps. Each task is
-    checked with :func:`~jaxhydro.check_reference` over ``[0, duration]`` at every ``period``
+    checked with :func:`~jaxhydro.loop.check_reference` over ``[0, duration]`` at every ``period``
     (``ValueError`` naming the sample, time and value if it leaves the stroke).
     """
     if not isinstance(distribution, TaskDistribution):

@@ -16,12 +16,12 @@ from pathlib import Path
 from typing import Any
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike
 
-from ._io import read_toml
+from .._util import is_concrete as _is_concrete
+from ..io._files import read_toml
 
 AXES = ("boom", "stick", "bucket")
 
@@ -155,10 +155,6 @@ _POSITIVE = tuple(k for k, v in PLANT_FIELD_INFO.items() if v["sign"] == "positi
 _NON_NEGATIVE = tuple(k for k, v in PLANT_FIELD_INFO.items() if v["sign"] == "non_negative")
 
 
-def _is_concrete(x: Any) -> bool:
-    return not isinstance(x, jax.core.Tracer) and not isinstance(x, jax.ShapeDtypeStruct)
-
-
 def check_plant_values(values: dict[str, Any], where: str = "plant parameters") -> None:
     """Raise ``ValueError`` naming the first missing, unknown, non-finite or unphysical field."""
     missing = [k for k in PLANT_FIELDS if k not in values]
@@ -274,7 +270,7 @@ def hydraulic_natural_frequency(plant: PlantParams, position: ArrayLike | None =
 
 def fold_divisions(x) -> bool:
     """Whether the plant's equations are evaluated with fewer divisions for values like ``x``:
-    in float32 (and narrower), not in float64 (:func:`~jaxhydro.blocks.plant_vector_field`)."""
+    in float32 (and narrower), not in float64 (:func:`~jaxhydro.plant.plant_vector_field`)."""
     return jnp.finfo(jnp.result_type(x)).bits <= 32
 
 

@@ -22,6 +22,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 import tomllib
@@ -215,3 +216,77 @@ class OutputDir:
     def discard(self) -> None:
         """Drop the staged outputs (the directory keeps what it had)."""
         shutil.rmtree(self.staging, ignore_errors=True)
+
+
+_HEADER_CELL = re.compile(r"^\s*([^\[\]]*?)\s*\[\s*([^\[\]]*?)\s*\]\s*$")
+
+
+def read_samples_csv(
+    path: str | Path, columns: tuple[tuple[str, str], ...], min_rows: int = 2
+) -> tuple[np.ndarray, ...]:
+    """Read a CSV whose header names ``columns`` (``(name, unit)`` pairs, e.g. ``t [s]``).
+
+    The first column must be time, strictly increasing. Returns one float array per column.
+    Raises ``ValueError`` naming the file, column and row (data rows counted from 1, the
+    line number in parentheses) of a missing or extra column, a wrong or missing unit, a value
+    that is not a finite number, a time that does not increase, or too few rows.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (FileNotFoundError, IsADirectoryError):
+        raise ValueError(f"{path}: no such file") from None
+    text = text.removeprefix("\ufeff")  # a byte-order mark, as spreadsheets write
+    numbered = [
+        (i + 1, r) for i, r in enumerate(csv.reader(text.splitlines())) if any(c.strip() for c in r)
+    ]
+    lines = [i for i, _ in numbered]
+    rows = [r for _, r in numbered]
+    wanted = ", ".join(f"'{n} [{u}]'" for n, u in columns)
+    if not rows:
+        raise ValueError(f"{path}: empty file; expected a header {wanted}")
+    header = rows[0]
+    found: dict[str, tuple[int, str]] = {}
+    for i, cell in enumerate(header):
+        m = _HEADER_CELL.match(cell)
+        name, unit = (m.group(1), m.group(2)) if m else (cell.strip(), None)
+        if name in found:
+            raise ValueError(f"{path}: column {name!r} appears twice in the header")
+        found[name] = (i, unit)
+    index = []
+    for name, unit in columns:
+        if name not in found:
+            raise ValueError(f"{path}: missing column '{name} [{unit}]' (header: {header})")
+        i, got = found[name]
+        if got is None:
+            raise ValueError(f"{path}: column {name!r} has no unit; write '{name} [{unit}]'")
+        if got != unit:
+            raise ValueError(f"{path}: column '{name} [{got}]' has unit [{got}], expected [{unit}]")
+        index.append(i)
+    extra = [c for c in found if c not in dict(columns)]
+    if extra:
+        raise ValueError(f"{path}: unexpected column(s) {extra}; expected {wanted}")
+    data = np.empty((len(rows) - 1, len(columns)))
+    for r, row in enumerate(rows[1:]):
+        where = f"{path}: row {r + 1} (line {lines[r + 1]})"
+        if len(row) != len(header):
+            raise ValueError(f"{where}: {len(row)} values for {len(header)} columns")
+        for c, (i, (name, unit)) in enumerate(zip(index, columns, strict=True)):
+            try:
+                x = float(row[i])
+            except ValueError:
+                raise ValueError(
+                    f"{where}, column '{name} [{unit}]': not a number: {row[i]!r}"
+                ) from None
+            if not math.isfinite(x):
+                raise ValueError(f"{where}, column '{name} [{unit}]': not finite: {row[i]!r}")
+            data[r, c] = x
+        if r > 0 and not data[r, 0] > data[r - 1, 0]:
+            name, unit = columns[0]
+            raise ValueError(
+                f"{where}, column '{name} [{unit}]': {float(data[r, 0])!r} does not increase "
+                f"from the previous row's {float(data[r - 1, 0])!r} (time must increase strictly)"
+            )
+    if len(data) < min_rows:
+        raise ValueError(f"{path}: needs at least {min_rows} data rows, got {len(data)}")
+    return tuple(data[:, c] for c in range(len(columns)))

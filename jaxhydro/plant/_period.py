@@ -38,9 +38,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike
 
+from ._cylinder import PlantState, chamber_volumes, clip_pressures, plant_vector_field
 from ._loads import AbstractLoad, NoLoad
 from ._params import PlantParams
-from ._plant import PlantState, chamber_volumes, clip_pressures, plant_vector_field
 from ._solvers import SOLVERS
 from ._valve import spool_position
 
@@ -124,7 +124,7 @@ def pressure_stiffness(state: PlantState, spool, plant: PlantParams):
     """Diagonal of the pressure Jacobian, (d p1'/d p1, d p2'/d p2) [1/s] (both <= 0).
 
     ``-beta/V_i (k_v |s| r'(dp_i) + C_ip)`` with ``r`` the regularised root
-    (:func:`~jaxhydro.regularised_sqrt`) and ``dp_i`` the drop across chamber i's orifice:
+    (:func:`~jaxhydro.plant.regularised_sqrt`) and ``dp_i`` the drop across chamber i's orifice:
     the laminar orifice mode. At a vanishing drop ``r' = p_tr^(-1/2)`` and the mode reaches
     ``beta k_v u_max / (V_L sqrt(p_tr))``, up to 6.7e3 1/s in the default uncertainty box
     (boom) -- h lambda = 6.7 at h = 1 ms, beyond any explicit method's stability interval.

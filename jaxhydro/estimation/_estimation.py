@@ -1,9 +1,9 @@
 """Parameter estimation from machine logs through the differentiable plant model.
 
 :func:`estimate_parameters` fits chosen :class:`~jaxhydro.PlantParams` fields to one or more
-logged experiments (:class:`~jaxhydro.Log`) by replaying the logged valve command through the
-same plant (:func:`~jaxhydro.plant_vector_field`) and integrator
-(:func:`~jaxhydro.integrate_period`, command held over each sample interval, exact spool lag)
+logged experiments (:class:`~jaxhydro.io.Log`) by replaying the logged valve command through the
+same plant (:func:`~jaxhydro.plant.plant_vector_field`) and integrator
+(:func:`~jaxhydro.plant.integrate_period`, command held over each sample interval, exact spool lag)
 that the closed-loop simulation uses: an open-loop output-error fit.
 
 **Objective.** Weighted least squares of the position and both chamber pressures,
@@ -88,18 +88,18 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._integrate import PeriodArgs, integrate_period
-from ._logs import Log, validate_log
-from ._options import SimulationOptions
-from ._params import AXES, PLANT_FIELDS, UNITS, PlantParams, axis_provenance
-from ._plant import PlantState, clip_pressures, initial_plant_state
-from ._uncertainty import (
+from ..batch._uncertainty import (
     UNCERTAIN_QUANTITIES,
     Uncertain,
     UncertaintyModel,
     default_uncertainty,
 )
-from ._valve import spool_position
+from ..io._logs import Log, validate_log
+from ..loop._options import SimulationOptions
+from ..plant._cylinder import PlantState, clip_pressures, initial_plant_state
+from ..plant._params import AXES, PLANT_FIELDS, UNITS, PlantParams, axis_provenance
+from ..plant._period import PeriodArgs, integrate_period
+from ..plant._valve import spool_position
 
 # Fields that can be estimated, and how each is parametrised (module docstring).
 LOG_FIELDS = (
@@ -808,8 +808,8 @@ def estimate_parameters(
 
     **Arguments:**
 
-    - ``logs``: one :class:`~jaxhydro.Log` or several (same sampling interval), each validated
-      (:func:`~jaxhydro.validate_log`); bad data raise ``ValueError`` before any fitting;
+    - ``logs``: one :class:`~jaxhydro.io.Log` or several (same sampling interval), each validated
+      (:func:`~jaxhydro.io.validate_log`); bad data raise ``ValueError`` before any fitting;
     - ``nominal``: the plant the fit starts from and that supplies every fixed field (geometry,
       supply pressure unless ``ps`` is logged, ...);
     - ``free``: fields to estimate (``ESTIMABLE``); default valve gain, bulk modulus, Coulomb and

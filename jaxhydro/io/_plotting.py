@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from ._io import atomic_savefig
+from ._files import atomic_savefig
 
 
 def _plt():
@@ -323,7 +323,7 @@ def plot_sweep(
     """Distribution of ``metric`` over a sweep's successful samples: histogram and CDF.
 
     ``result``: a :class:`~jaxhydro.SweepResult` or ``{label: SweepResult}`` (overlaid).
-    ``metric``: a field of :class:`~jaxhydro.Metrics` or an extra metric of the sweep; lengths
+    ``metric``: a field of :class:`~jaxhydro.loop.Metrics` or an extra metric of the sweep; lengths
     (``..._m``) are plotted in mm. Log-spaced bins and a log axis when the values are
     positive. ``nominal``: a reference value (e.g. the nominal plant's, SI units) drawn as a
     dashed line. ``ax``: ``None`` (a new figure), a ``Figure``, or two ``Axes`` (histogram,

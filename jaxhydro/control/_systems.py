@@ -32,7 +32,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import ArrayLike
 
-from ._controller import (
+from ._gains import (
     Gains,
     NominalModel,
     desired_force,
@@ -40,7 +40,14 @@ from ._controller import (
     sliding_mode_control,
 )
 from ._observer import AbstractObserver, ObserverEstimate, SlidingObserver
-from ._sensors import Measurement
+
+
+class Measurement(eqx.Module):
+    """Sampled sensor readings."""
+
+    position: ArrayLike  # y_m [m]
+    p_cap: ArrayLike  # p1_m [Pa]
+    p_rod: ArrayLike  # p2_m [Pa]
 
 
 class ControllerInput(eqx.Module):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import equinox as eqx
 
-from ._solvers import SOLVERS
+from ..plant._solvers import SOLVERS
 
 INTEGRATORS = ("steps", "diffeqsolve", "adaptive", "reference")
 FORCE_RATE_METHODS = ("model", "difference")
