@@ -80,7 +80,7 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     import jaxhydro as jh
-    from jaxhydro.estimation import _estimation as est
+    from jaxhydro import estimation as est
 
     nominal = jh.load_axis("bucket")
     dt = 0.002

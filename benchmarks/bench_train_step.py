@@ -6,7 +6,7 @@
 
 One worker process with one host device per core (as ``python -m tuning.optimize`` makes
 them) builds each axis's default tuning setup and times the jitted update step
-(``tuning._run.make_update``: minibatch of 16 plants x 20 s, per-plant reverse-mode gradients,
+(``tuning._steps.make_update``: minibatch of 16 plants x 20 s, per-plant reverse-mode gradients,
 Adam) twice: with the per-plant gradients on one device (``Objective.sharded = False``) and
 split over the devices (the default). The two alternate in ``--rounds`` blocks of ``--steps``
 steps, so that a slow stretch of a shared host hits both; the table gives each one's median
@@ -60,7 +60,8 @@ def _worker(specs: list[dict]) -> None:
 
     jax.config.update("jax_enable_x64", True)
     from tuning._config import TuningConfig
-    from tuning._run import make_optimizer, make_setup, make_update, replicate
+    from tuning._setup import make_setup
+    from tuning._steps import make_optimizer, make_update, replicate
 
     for spec in specs:
         config = TuningConfig(axis=spec["axis"], **spec.get("config", {}))

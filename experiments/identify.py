@@ -3,10 +3,11 @@
     python -m experiments.identify --axis bucket --log run.csv [--log run2.csv]
         [--free a,b,...] [--out DIR] [--k-sigma 3] [--overwrite] [--segment 1.0]
         [--pressure-std 5e4] [--position-resolution 1e-5] [--position-std 2e-6]
-        [--keep-default-box] [--max-relative-se 0.25]
+        [--keep-default-box] [--max-relative-se 0.25] [--max-steps 100]
 
 Reads and validates the logs (:func:`jaxhydro.read_log_csv`: ``t [s],u [V],y [m],p1 [Pa],
-p2 [Pa][,ps [Pa]]``), fits the ``--free`` parameters of the ``--axis`` nominal (a shipped
+p2 [Pa][,ps [Pa]]``; columns in other accepted units are converted to SI, and the report says
+which), fits the ``--free`` parameters of the ``--axis`` nominal (a shipped
 axis or an axis TOML) by :func:`jaxhydro.estimate_parameters` (open-loop replay of the logged
 command, weighted least squares, Levenberg-Marquardt) and writes to ``--out`` (default
 ``runs/identify/<axis>/``; an existing non-empty directory is refused without
@@ -22,8 +23,12 @@ command, weighted least squares, Levenberg-Marquardt) and writes to ``--out`` (d
 - ``estimate.json``: the numbers of the report.
 
 Then ``python -m tuning.optimize --axis-file DIR/fitted.toml --config DIR/uncertainty.toml``
-tunes the controller on the identified model. User errors (bad log, unknown parameter,
-existing output) print one line and exit with code 2.
+tunes the controller on the identified model.
+
+Exit codes: 0 for a converged fit; 1 for a fit that did not converge within ``--max-steps``
+iterations (the outputs are written, the verdict printed; the estimates are not a
+least-squares optimum); 2 for a user error (bad log, unknown parameter, existing output),
+printed as one line.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ import shlex
 import sys
 from pathlib import Path
 
+EXIT_NOT_CONVERGED = 1  # the fit stopped at --max-steps: outputs written, estimates suspect
 DEFAULT_FREE = (
     "valve_flow_gain",
     "bulk_modulus",
@@ -65,6 +71,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--position-resolution", type=float, default=1e-5, help="position step [m]")
     p.add_argument("--position-std", type=float, default=2e-6, help="position noise std [m]")
     p.add_argument("--max-relative-se", type=float, default=0.25, help="identifiability limit")
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=100,
+        help="Levenberg-Marquardt iteration limit; a fit that reaches it exits with code 1",
+    )
     p.add_argument(
         "--keep-default-box",
         action="store_true",
@@ -100,6 +112,8 @@ def _check_args(args):
         v = getattr(args, name)
         if not (math.isfinite(v) and v >= 0):
             raise _UserError(f"--{name.replace('_', '-')}: must be a number >= 0, got {v!r}")
+    if args.max_steps < 1:
+        raise _UserError(f"--max-steps: must be an integer >= 1, got {args.max_steps!r}")
     if args.position_resolution == 0 and args.position_std == 0:
         raise _UserError("--position-std: give a position noise std or resolution > 0")
     free = tuple(f.strip() for f in args.free.split(",") if f.strip())
@@ -114,7 +128,7 @@ def _run(args, argv) -> int:
 
     jax.config.update("jax_enable_x64", True)
     import jaxhydro as jh
-    from jaxhydro.estimation import _estimation as est
+    from jaxhydro import estimation as est
 
     unknown = [f for f in free if f not in est.ESTIMABLE]
     if unknown:
@@ -144,16 +158,23 @@ def _run(args, argv) -> int:
 
 def _fit_and_write(args, free, nominal, axis_name, out, outdir, command) -> int:
     import jaxhydro as jh
-    from jaxhydro.estimation import _estimation as est
+    from jaxhydro import estimation as est
+    from jaxhydro.io import read_log_csv, read_log_units
     from jaxhydro.io._files import atomic_write_json, atomic_write_text
-    from jaxhydro.io._logs import read_log_csv
+    from jaxhydro.io._logs import SI_UNITS
 
-    logs = []
+    logs, conversions = [], []
     for path in args.log:
         try:
             logs.append(read_log_csv(path))
+            units = read_log_units(path)
         except ValueError as err:
             raise _UserError(str(err)) from None
+        conversions += [
+            f"{path.name}: {c} [{u}] converted to {SI_UNITS[c]}"
+            for c, u in units.items()
+            if u != SI_UNITS[c]
+        ]
     noise = est.SensorNoise(args.position_std, args.position_resolution, args.pressure_std)
     try:
         result = est.estimate_parameters(
@@ -163,6 +184,7 @@ def _fit_and_write(args, free, nominal, axis_name, out, outdir, command) -> int:
             noise=noise,
             segment_duration=args.segment,
             max_relative_se=args.max_relative_se,
+            max_steps=args.max_steps,
         )
     except ValueError as err:
         raise _UserError(str(err)) from None
@@ -182,18 +204,27 @@ def _fit_and_write(args, free, nominal, axis_name, out, outdir, command) -> int:
     jh.load_uncertainty(outdir.file("uncertainty.toml"))
     atomic_write_json(outdir.file("estimate.json"), _estimate_dict(result, command))
     _plots(outdir.staging, logs, result)
-    report = _report(result, logs, notes, args, out, command)
+    report = _report(result, logs, notes, conversions, args, out, command)
     atomic_write_text(outdir.file("report.md"), report)
     verdict = (
         "all identifiable"
         if not result.unidentifiable
         else ("NOT identifiable: " + ", ".join(result.unidentifiable))
     )
+    for line in conversions:
+        print(line)
     print(
         f"{axis_name}: fitted {len(result.names)} parameter(s) to {len(logs)} log(s) in "
         f"{result.wall_s:.1f} s ({result.iterations} iterations, "
         f"{'converged' if result.converged else 'NOT converged'}); {verdict}; outputs in {out}"
     )
+    if not result.converged:
+        print(
+            f"{axis_name}: the fit did not converge within --max-steps {args.max_steps}; the "
+            "estimates are not a least-squares optimum (exit code 1)",
+            file=sys.stderr,
+        )
+        return EXIT_NOT_CONVERGED
     return 0
 
 
@@ -253,7 +284,7 @@ def _plots(out: Path, logs, result) -> None:
     save_figure(fig, out / "residuals.png", title="residuals in sensor standard deviations")
 
 
-def _report(result, logs, notes, args, out: Path, command: str) -> str:
+def _report(result, logs, notes, conversions, args, out: Path, command: str) -> str:
     names = result.names
     lines = [
         f"# Parameter estimation: {Path(args.axis).stem} axis",
@@ -269,9 +300,17 @@ def _report(result, logs, notes, args, out: Path, command: str) -> str:
         f"{result.iterations} iterations, {'converged' if result.converged else 'NOT converged'}"
         f", {result.wall_s:.1f} s.",
         "",
-        "## Identifiability verdict",
-        "",
     ]
+    if conversions:
+        lines += ["Units converted to SI on reading: " + "; ".join(conversions) + ".", ""]
+    lines += ["## Identifiability verdict", ""]
+    if not result.converged:
+        lines += [
+            f"> **WARNING: the fit did not converge within {args.max_steps} iterations.** The"
+            " estimates, standard errors and files below are those of the last iterate, not a"
+            " least-squares optimum; raise `--max-steps` or check the logs and the start values.",
+            "",
+        ]
     if result.unidentifiable:
         lines += [
             f"> **WARNING: not identifiable from these logs: {', '.join(result.unidentifiable)}.**"

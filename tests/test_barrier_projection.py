@@ -16,7 +16,8 @@ from jax.flatten_util import ravel_pytree
 from scipy.optimize import minimize
 
 import tuning
-from tuning._run import make_optimizer, make_setup, make_update
+from tuning._setup import make_setup
+from tuning._steps import make_optimizer, make_update
 
 NAMES = ("damping", "force_loop", "modal", "modal_light", "observer")  # barrier_ratios, sorted
 
@@ -160,6 +161,7 @@ def test_several_violated_margins_meet_an_independent_constrained_solver(boom):
     np.testing.assert_allclose(got, ref.x, atol=1e-4 * dist_ref)
 
 
+@pytest.mark.slow  # compiles two training steps; the projection itself: the tests above
 def test_a_training_step_stays_at_the_onset_and_goes_past_without_the_projection(boom):
     setup, design, fixed = boom
     obj = setup.objective
@@ -176,6 +178,7 @@ def test_a_training_step_stays_at_the_onset_and_goes_past_without_the_projection
     assert np.all(results[True] <= onset + 1e-9)
 
 
+@pytest.mark.slow  # compiles three training steps; the relaxation math: tests above
 def test_barrier_step_moves_that_fraction_back_and_keeps_the_penalty_out_of_adam(boom):
     """``barrier_step = a``: from past the force loop's onset (log-linear in the gains), one
     step of negligible size (lr_scale 1e-11) leaves ``log q_F`` at ``(1 - a) log q0 + a log

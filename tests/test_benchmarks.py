@@ -1,4 +1,5 @@
-"""Smoke tests of the benchmark scripts (not benchmarks): --quick runs and writes its table.
+"""Smoke tests of the benchmark scripts (not benchmarks): --quick runs and writes its table,
+each script run as ``python -m benchmarks.NAME`` from the repository root.
 
 Each script spawns fresh worker processes (XLA options are fixed when JAX starts), so these
 tests take ~10-40 s on a loaded 2-core machine; the numbers they produce are not checked,
@@ -8,8 +9,12 @@ only that every configuration ran and the table has its rows.
 import re
 
 import pytest
+from _bench_helpers import run_benchmark
 
-from benchmarks import bench_closed_loop_accuracy, bench_integrators, bench_simulate, bench_sweep
+# benchmarks/bench_integrators.py: the methods and cases of its --quick run, and its reference
+QUICK_METHODS = ("rk4 x 2", "rk4 x 8", "reference tsit5 1e-10")
+QUICK_CASES = ("valve_steps", "extend_to_stop")
+REFERENCE = "reference tsit5 1e-10"
 
 
 def _table_rows(text: str) -> list[list[str]]:
@@ -21,7 +26,7 @@ def _table_rows(text: str) -> list[list[str]]:
 
 
 @pytest.mark.slow
-def test_bench_sweep_quick_writes_table(tmp_path, capsys):
+def test_bench_sweep_quick_writes_table(tmp_path):
     out = tmp_path / "sweep.md"
     # A stand-in for the yardstick's run.py (the real one lives outside the repository): the
     # same command line and JSON lines, a fixed throughput of 0.5 M sample-steps/s.
@@ -33,7 +38,8 @@ def test_bench_sweep_quick_writes_table(tmp_path, capsys):
         "    print(json.dumps(dict(kernel='yardstick', dtype=dt, N=int(sys.argv[1]),\n"
         "                          steps=int(sys.argv[2]), msteps_per_s=0.5)))\n"
     )
-    assert bench_sweep.main(["--quick", "--out", str(out), "--yardstick", str(fake)]) == 0
+    proc = run_benchmark("bench_sweep", ["--quick", "--out", str(out), "--yardstick", str(fake)])
+    assert proc.returncode == 0, proc.stderr
     text = out.read_text()
     assert "Against the yardstick" in text
     yard = [r for r in _table_rows(text) if r[0] == "float32" and len(r) == 5]
@@ -41,7 +47,7 @@ def test_bench_sweep_quick_writes_table(tmp_path, capsys):
     # ratio = run_sweep's throughput over the yardstick's, and the scipy factor beside it
     assert float(yard[0][3]) == pytest.approx(float(yard[0][1]) / 0.5, rel=0.02, abs=1e-3)
     assert float(yard[0][4]) > 0
-    assert text in capsys.readouterr().out  # printed as well
+    assert text in proc.stdout  # printed as well
     assert "Errors:" not in text
     rows = [r for r in _table_rows(text) if r[0] in ("run_sweep", "hand-written RK4")]
     assert {r[0] for r in rows} == {"run_sweep", "hand-written RK4"}
@@ -54,9 +60,11 @@ def test_bench_sweep_quick_writes_table(tmp_path, capsys):
     assert float(sweep[13]) < 1e-3
 
 
+@pytest.mark.slow
 def test_bench_simulate_quick_writes_table(tmp_path):
     out = tmp_path / "simulate.md"
-    assert bench_simulate.main(["--quick", "--out", str(out)]) == 0
+    proc = run_benchmark("bench_simulate", ["--quick", "--out", str(out)])
+    assert proc.returncode == 0, proc.stderr
     text = out.read_text()
     assert "Errors:" not in text
     rows = [r for r in _table_rows(text) if r[0] == "simulate"]
@@ -68,15 +76,16 @@ def test_bench_simulate_quick_writes_table(tmp_path):
 @pytest.mark.slow
 def test_bench_integrators_quick_writes_table(tmp_path):
     out = tmp_path / "integrators.md"
-    assert bench_integrators.main(["--quick", "--out", str(out)]) == 0
+    proc = run_benchmark("bench_integrators", ["--quick", "--out", str(out)])
+    assert proc.returncode == 0, proc.stderr
     open_loop, closed_loop = out.read_text().split("Closed loop:")
     rows = _table_rows(open_loop)
-    cases = [r for r in rows if r[0] in bench_integrators.QUICK_CASES]
-    assert {r[1] for r in cases} == set(bench_integrators.QUICK_METHODS)
+    cases = [r for r in rows if r[0] in QUICK_CASES]
+    assert {r[1] for r in cases} == set(QUICK_METHODS)
     assert all(r[7] == "0" for r in cases)  # no solver failure
-    worst = {r[0]: r for r in rows if r[0] in bench_integrators.QUICK_METHODS}
+    worst = {r[0]: r for r in rows if r[0] in QUICK_METHODS}
     assert "## Choice" in closed_loop
-    assert worst[bench_integrators.REFERENCE][4] == "yes"  # the reference mode is within tolerance
+    assert worst[REFERENCE][4] == "yes"  # the reference mode is within tolerance
     closed = {r[0]: r for r in _table_rows(closed_loop) if r[0] != "method"}
     assert set(closed) == {"rk4 x 2", "rk4 x 8"}
     assert all(float(r[3]) > 0 for r in closed.values())  # throughput measured
@@ -87,7 +96,8 @@ def test_bench_integrators_quick_writes_table(tmp_path):
 def test_bench_closed_loop_accuracy_small_run(tmp_path):
     out = tmp_path / "cla.md"
     argv = ["--samples", "3", "--check", "2", "--duration", "0.3", "--out", str(out)]
-    assert bench_closed_loop_accuracy.main(argv) == 0
+    proc = run_benchmark("bench_closed_loop_accuracy", argv)
+    assert proc.returncode == 0, proc.stderr
     text = out.read_text()
     rows = [r for r in _table_rows(text) if len(r) == 9 and r[0].isdigit()]
     assert len(rows) == 2

@@ -131,7 +131,8 @@ def test_training_programs_are_the_same_for_every_seed():
     from test_tuning import TINY
 
     import tuning
-    from tuning._run import make_optimizer, make_population_loss, make_update
+    from tuning._cmaes import make_population_loss
+    from tuning._steps import make_optimizer, make_update
 
     texts = []
     for seed in (0, 1):

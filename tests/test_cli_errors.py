@@ -15,7 +15,6 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import bench_simulate, bench_sweep
 from experiments import paper_simulation, robustness
 from jaxhydro.io._cli import Progress, check_memory, count_arg, sweep_memory_bytes
 
@@ -33,16 +32,6 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
     taken.mkdir()
     _write(taken / "summary.json", "{}")
     mass0 = _write(tmp / "mass0.toml", "[uncertainty.mass]\nlo = 0.0\nhi = 0.0\n")
-    run, calm = tmp / "run", tmp / "calm"  # tuning output folders, with and without cycles
-    for folder, plants in ((run, [{"index": 0}]), (calm, [])):
-        folder.mkdir()
-        _write(folder / "config.json", "{}")
-        _write(folder / "gains.json", json.dumps({"K": 1.0, "L2": 2.0}))
-        _write(folder / "validation.json", json.dumps({"limit_cycle_plants": {"plants": plants}}))
-    steps = [{"step": 1, "gain_K": 1.0}]
-    curve = {"train": steps, "validation": [{"step": 1, "failed": 0}]}
-    _write(run / "history.json", json.dumps(curve))
-    _write(calm / "history.json", json.dumps({"train": [], "validation": []}))
     return [
         (["experiments.robustness", "--config", str(mass0)], "uncertainty.mass.lo"),
         (["experiments.robustness", "--samples", "1000000000000"], "--samples"),
@@ -50,56 +39,84 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
         (["experiments.robustness", "--out", str(taken)], "--overwrite"),
         (["experiments.paper_simulation", "--duration", "1e9"], "--duration"),
         (["benchmarks.bench_sweep", "--sizes", "10**12"], "--sizes"),
+        (["benchmarks.bench_sweep", "--sizes", "1,x"], "--sizes"),
+        (["benchmarks.bench_sweep", "--sizes", "1000000000000"], "--sizes"),
+        (["benchmarks.bench_sweep", "--dtypes", "float16"], "--dtypes"),
+        (["benchmarks.bench_sweep", "--duration", "-1"], "--duration"),
+        (["benchmarks.bench_sweep", "--devices", "two"], "--devices"),
+        (["benchmarks.bench_sweep", "--quick", "--out", str(tmp)], f"--out: {tmp} is a directory"),
+        (["benchmarks.bench_simulate", "--duration", "1e9"], "--duration"),
+        (["benchmarks.bench_simulate", "--xla", "maybe"], "--xla"),
+        (["benchmarks.bench_simulate", "--repeats", "0"], "--repeats"),
         (["experiments.identify_chain", "--steps", "0"], "--steps"),
         (["experiments.identify_chain", "--out", str(taken)], "--overwrite"),
-        (["experiments.gain_swap", "--run", str(tmp / "none")], "not found"),
-        (["experiments.curve_failures", "--run", str(tmp / "none")], "not found"),
-        (["experiments.curve_failures", "--run", str(run)], "no curve point with failed"),
-        (["experiments.curve_failures", "--run", str(run), "--steps", "7"], "no training step 7"),
-        (["experiments.curve_failures", "--run", str(run), "--steps", "1,x"], "--steps"),
-        (["experiments.curve_failures", "--run", str(calm)], "no training steps"),
-        (["experiments.pool_path", "--run", str(tmp / "none")], "not found"),
-        (["experiments.pool_path", "--run", str(run), "--steps", "7"], "no training step 7"),
-        (["experiments.pool_path", "--run", str(run), "--steps", "1,x"], "--steps"),
-        (["experiments.pool_path", "--run", str(calm)], "no training steps"),
-        (["experiments.gain_swap", "--run", str(run), "--set", "X=1"], "--set"),
-        (["experiments.gain_swap", "--run", str(run), "--set", "L2=-1"], "must be > 0"),
-        (["experiments.gain_swap", "--run", str(calm)], "no limit-cycle plants"),
-        (["experiments.modal_damping", "--dir", str(tmp)], "no <axis>-<seed>/<method>/"),
-        (["experiments.sliding_demand", "--run", str(tmp / "none")], "not found"),
-        (["experiments.sliding_demand", "--run", str(run), "--threshold", "0"], "--threshold"),
-        (["experiments.early_curve", "--set", "adam_b1"], "expected NAME=VALUE"),
-        (["experiments.early_curve", "--set", "adam_b1=x"], "not a TOML value"),
-        (["experiments.early_curve", "--set", "bogus=1"], "unknown field(s) bogus"),
-        (["experiments.early_curve", "--set", "adam_b1=1.5"], "tuning.adam_b1"),
-        (["experiments.early_curve", "--stop", "0"], "--stop"),
-        (["experiments.early_curve", "--stop", "135"], "below tuning.steps"),
-        (["experiments.early_curve", "--compare", str(tmp / "none")], "not found"),
     ]
+
+
+# Runs each case's ``main(argv)`` in one Python process started from the repository root
+# (benchmarks are not importable from the tests): (exit code, stderr, stdout) per case.
+_ALL_IN_ONE_PROCESS = """
+import contextlib, importlib, io, json, sys
+results = []
+for module, *argv in json.loads(sys.argv[1]):
+    err, out = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+        try:
+            code = importlib.import_module(module).main(argv)
+        except SystemExit as exit:
+            code = exit.code
+    results.append([code, err.getvalue(), out.getvalue()])
+print(json.dumps(results))
+"""
+
+
+def _check_error(argv, expected, code, stderr, stdout):
+    assert code == 2, (argv, stderr)
+    assert "Traceback" not in stderr, (argv, stderr)
+    error = [line for line in stderr.splitlines() if ": error: " in line]
+    assert len(error) == 1, (argv, stderr)
+    assert expected in error[0], (argv, error[0])
+    assert stdout == ""
 
 
 def test_cli_user_errors_by_subprocess(tmp_path):
     cases = _cases(tmp_path)
     out = tmp_path / "out"  # the default output directories must not be created either
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-m", *argv] + (["--out", str(out)] if "--out" not in argv else []),
+    argvs = [argv + (["--out", str(out)] if "--out" not in argv else []) for argv, _ in cases]
+    env = {"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu"}
+    # The real command line (as a user meets it) for the first case of each CLI, started
+    # together so that their imports overlap; every case through main() in one more process.
+    first = {}
+    for i, argv in enumerate(argvs):
+        first.setdefault(argv[0], i)
+    procs = {
+        i: subprocess.Popen(
+            [sys.executable, "-m", *argvs[i]],
             cwd=tmp_path,
-            env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu"},
+            env=env,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
         )
-        for argv, _ in cases
-    ]
-    for (argv, expected), proc in zip(cases, procs, strict=True):
+        for i in first.values()
+    }
+    together = subprocess.Popen(
+        [sys.executable, "-c", _ALL_IN_ONE_PROCESS, json.dumps(argvs)],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    for i, proc in procs.items():
         stdout, stderr = proc.communicate(timeout=300)
-        assert proc.returncode == 2, (argv, stderr)
-        assert "Traceback" not in stderr, (argv, stderr)
-        error = [line for line in stderr.splitlines() if ": error: " in line]
-        assert len(error) == 1, (argv, stderr)
-        assert expected in error[0], (argv, error[0])
-        assert stdout == ""
+        _check_error(argvs[i], cases[i][1], proc.returncode, stderr, stdout)
+    stdout, stderr = together.communicate(timeout=300)
+    assert together.returncode == 0, stderr
+    results = json.loads(stdout)
+    assert len(results) == len(cases)
+    for (argv, expected), (code, err, printed) in zip(cases, results, strict=True):
+        _check_error(argv, expected, code, err, printed)
     assert not out.exists()
     assert not (tmp_path / "runs").exists()
 
@@ -174,37 +191,6 @@ def test_paper_simulation_refuses_a_taken_directory(tmp_path, capsys):
     assert (taken / "metrics.json").read_text() == "{}"  # untouched
 
 
-@pytest.mark.parametrize(
-    ("main", "argv", "name"),
-    [
-        (bench_sweep.main, ["--sizes", "1,x"], "--sizes"),
-        (bench_sweep.main, ["--sizes", "1000000000000"], "--sizes"),
-        (bench_sweep.main, ["--dtypes", "float16"], "--dtypes"),
-        (bench_sweep.main, ["--duration", "-1"], "--duration"),
-        (bench_sweep.main, ["--devices", "two"], "--devices"),
-        (bench_simulate.main, ["--duration", "1e9"], "--duration"),
-        (bench_simulate.main, ["--xla", "maybe"], "--xla"),
-        (bench_simulate.main, ["--repeats", "0"], "--repeats"),
-    ],
-)
-def test_benchmark_argument_errors(tmp_path, capsys, main, argv, name):
-    line = _in_process(main, [*argv, "--out", str(tmp_path / "t.md")], capsys)
-    assert name in line
-    assert not (tmp_path / "t.md").exists()
-
-
-def test_benchmark_out_must_be_a_file(tmp_path, capsys):
-    line = _in_process(bench_sweep.main, ["--quick", "--out", str(tmp_path)], capsys)
-    assert "--out" in line and "is a directory" in line
-
-
-def test_benchmarks_default_to_a_run_directory():
-    for module, name in ((bench_sweep, "sweep"), (bench_simulate, "simulate")):
-        args = module._parse(["--quick"])
-        assert args.out == Path("runs") / "bench" / f"{name}.md"
-        assert "benchmarks/results" not in str(args.out)
-
-
 def test_help_shows_defaults_and_no_internal_references():
     for module in (robustness, paper_simulation):
         text = module._parser().format_help()
@@ -229,12 +215,26 @@ def test_help_of_the_tuner_and_other_clis_shows_defaults_without_markup(capsys):
         assert "``" not in out and ":func:" not in out and "issue" not in out.lower()
 
 
-def test_help_of_benchmarks_has_no_markup(capsys):
-    for module in (bench_sweep, bench_simulate):
-        with pytest.raises(SystemExit):
-            module._parse(["--help"])
-        text = capsys.readouterr().out
-        assert "(default:" in text
+def test_help_of_benchmarks_shows_a_run_directory_default_and_no_markup():
+    """The benchmarks write under runs/bench/ unless --out names a file (their committed
+    tables change only then); their help has no markup."""
+    names = ("sweep", "simulate")
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", f"benchmarks.bench_{name}", "--help"],
+            cwd=REPO,
+            env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu"},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for name in names
+    ]
+    for name, proc in zip(names, procs, strict=True):
+        text, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr
+        assert f"(default: runs/bench/{name}.md)" in " ".join(text.split())
+        assert "benchmarks/results" not in text
         assert "issue" not in text.lower() and "``" not in text and ":func:" not in text
 
 

@@ -152,6 +152,25 @@ def test_nonfinite_input_flags_only_its_sample(bucket, short_runs):
         _assert_same_metrics(_item(result, i), single(_item(plants, i), gains))
 
 
+def test_chattering_is_flagged_from_the_valve_command(bucket, short_runs):
+    plant, model, gains = bucket
+    single, _ = short_runs
+    threshold = SHORT.max_valve_variation_fraction * 2 * float(plant.max_voltage)  # [V]
+
+    def mean_step(result):  # from the saved command, not from the streaming metric
+        t, u = np.asarray(result.trajectory.t), np.asarray(result.trajectory.u)
+        return np.mean(np.abs(np.diff(u))[t[1:] >= SHORT.metric_start])
+
+    design = single(plant, gains)
+    # phi -> 0: eq. 20's boundary layer vanishes and the command switches sign every sample.
+    bang_bang = single(plant, eqx.tree_at(lambda g: g.phi, gains, jnp.asarray(1e-9)))
+    assert mean_step(design) < 0.75 * threshold
+    assert not int(design.status) & jh.RESULTS.chattering
+    assert mean_step(bang_bang) > 1.1 * threshold
+    assert int(bang_bang.status) & jh.RESULTS.chattering
+    assert "chatters" in jh.loop.status_message(int(bang_bang.status))
+
+
 def test_steps_and_diffeqsolve_agree(bucket, short_runs):
     plant, model, gains = bucket
     steps = short_runs[0](plant, gains)

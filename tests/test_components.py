@@ -449,7 +449,8 @@ def test_noise_transform_is_finite_and_the_same_under_jit_for_every_word():
 
 def test_noise_is_independent_of_chunking_and_really_used():
     scen = jh.sample_scenarios(jax.random.key(5), PLANT, 4)
-    opts = jh.SimulationOptions(duration=0.3, metric_start=0.05)
+    # Substeps in a loop: three programs (chunks of 1 and 3, no noise) that compile faster.
+    opts = jh.SimulationOptions(duration=0.3, metric_start=0.05, unroll_substeps=False)
     a = jh.run_sweep(scen, GAINS, options=opts, chunk_size=1)
     b = jh.run_sweep(scen, GAINS, options=opts, chunk_size=3)
     # Equal to rounding (other vector widths compile to other kernels); another noise

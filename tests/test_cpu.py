@@ -52,13 +52,13 @@ def _probe(devices, xla_flags=None, multi_output_fusion=None):
 
 def test_sets_options_when_user_set_none():
     r = _probe(2)
-    option = f"{jh._cpu.SMALL_WHILE_LOOP_OPTION}={jh._cpu.DEFAULT_SMALL_WHILE_LOOP_BYTES}"
+    option = f"{jh.io._cpu.SMALL_WHILE_LOOP_OPTION}={jh.io._cpu.DEFAULT_SMALL_WHILE_LOOP_BYTES}"
     # multi-output fusion is opt-in (it slows reverse-mode gradients down)
     assert r["env"] == f"--xla_backend_extra_options={option}"
     assert r["devices"] == 2
     assert r["info"]["applied"] == [option, "jax_num_cpu_devices=2"]
     assert r["info"]["kept"] == []
-    assert jh._cpu.MULTI_OUTPUT_FUSION_OPTION == MOF
+    assert jh.io._cpu.MULTI_OUTPUT_FUSION_OPTION == MOF
     r = _probe(2, multi_output_fusion=True)
     assert r["env"] == f"--xla_backend_extra_options={option},{MOF}"
     assert r["info"]["applied"] == [option, MOF, "jax_num_cpu_devices=2"]
@@ -71,7 +71,7 @@ def test_keeps_and_merges_user_flags():
     )
     r = _probe(2, user, multi_output_fusion=True)
     assert r["devices"] == 3  # the user's device count wins over devices=2
-    option = f"{jh._cpu.SMALL_WHILE_LOOP_OPTION}={jh._cpu.DEFAULT_SMALL_WHILE_LOOP_BYTES}"
+    option = f"{jh.io._cpu.SMALL_WHILE_LOOP_OPTION}={jh.io._cpu.DEFAULT_SMALL_WHILE_LOOP_BYTES}"
     # merged into the user's own extra-options flag, nothing removed
     assert r["env"] == user + "," + option + "," + MOF
     assert any("device_count=3" in k for k in r["info"]["kept"])
@@ -112,10 +112,6 @@ CLI_MODULES = (
     "tuning.optimize",
     "tuning.compare",
     "experiments.worst_case",
-    "experiments.gain_swap",
-    "experiments.curve_failures",
-    "experiments.pool_path",
-    "experiments.modal_damping",
     "experiments.identify",
     "experiments.identify_chain",
     "experiments.digging",

@@ -35,16 +35,17 @@ def test_digging_cli_writes_the_comparison(tmp_path, capsys):
     assert err.value.code == 2
 
 
-@pytest.mark.parametrize(
-    ("extra", "message"),
-    [
-        (["--samples", "0"], "--samples"),
-        (["--duration", "0.5"], "--duration"),
-        (["--gains", "missing.json"], "not found"),
-        (["--out", "README.md"], "not a directory"),
-    ],
-)
-def test_digging_cli_user_errors(extra, message):
+CLI_ERRORS = [
+    (["--samples", "0"], "--samples"),
+    (["--duration", "0.5"], "--duration"),
+    (["--gains", "missing.json"], "not found"),
+    (["--out", "README.md"], "not a directory"),
+]
+
+
+def test_digging_cli_user_errors_by_subprocess():
+    # What a user sees: exit 2, the option named, no traceback.
+    extra, message = CLI_ERRORS[0]
     proc = subprocess.run(
         [sys.executable, "-m", "experiments.digging", "--samples", "2", *extra],
         cwd=ROOT,
@@ -55,3 +56,13 @@ def test_digging_cli_user_errors(extra, message):
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(("extra", "message"), CLI_ERRORS)
+def test_digging_cli_user_errors(extra, message, capsys, monkeypatch):
+    # The same code path in-process, without a JAX start per case.
+    monkeypatch.chdir(ROOT)
+    with pytest.raises(SystemExit) as err:
+        digging.main(["--samples", "2", *extra])
+    assert err.value.code == 2
+    assert message in capsys.readouterr().err

@@ -2,8 +2,7 @@
 identifiability, excitation, synthetic logs, the identify CLI and the chain to the tuner.
 
 Every fit here uses one problem shape (4 s logs at 2 ms, 1 s segments, the default free set),
-so the suite compiles the fit once. The 20 s / 50-seed numbers are measured by
-``benchmarks/bench_identify.py`` (``benchmarks/results/identify.md``).
+so the suite compiles the fit once. Longer logs and more seeds: ``benchmarks/bench_identify.py``.
 """
 
 import subprocess
@@ -18,8 +17,7 @@ import numpy as np
 import pytest
 
 import jaxhydro as jh
-from jaxhydro.estimation._estimation import (
-    DEFAULT_FREE,
+from jaxhydro.estimation import (
     SensorNoise,
     estimate_parameters,
     excitation_signal,
@@ -27,6 +25,7 @@ from jaxhydro.estimation._estimation import (
     simulate_log,
     uncertainty_from_estimate,
 )
+from jaxhydro.estimation._problem import DEFAULT_FREE
 from jaxhydro.io._logs import write_log_csv
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -221,8 +220,8 @@ def test_cli_user_errors_exit_2_with_one_line(tmp_path, truth, capsys):
         (["--log", str(good), "--axis", "shovel"], "--axis"),
         (["--log", str(good), "--no-such-option"], "unrecognized arguments"),
     ]
-    # Three as separate processes (what a user sees: one line, exit 2, no traceback) ...
-    for args, match in cases[:3]:
+    # One as a separate process (what a user sees: one line, exit 2, no traceback) ...
+    for args, match in cases[:1]:
         proc = _run_cli(*args)
         assert proc.returncode == 2, (args, proc.stderr)
         assert "Traceback" not in proc.stderr

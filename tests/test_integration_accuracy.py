@@ -4,7 +4,8 @@ The reference is independent of jaxhydro's model code: ``_reference_model.rhs_bo
 (NumPy, from docs/model.md, with the end stops and the pressure bounds) integrated by scipy
 DOP853 at rtol 1e-11, one solve per held control period. Plants: each axis at its nominal
 values and at the "stiff" and "soft" corners of the default uncertainty box
-(``benchmarks.bench_integrators.CORNERS``), without and with a 5 ms spool lag.
+(``_integrator_cases.CORNERS``, the cases ``python -m benchmarks.bench_integrators`` times),
+without and with a 5 ms spool lag.
 
 Tolerances (issue 8): positions within 0.1 % of the stroke and pressures within 0.1 % of P_S
 over every period of every case with the default options; the end-stop resting pressures
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import functools
 
+import _integrator_cases as bi
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -24,7 +26,6 @@ import pytest
 from _reference_model import as_floats, held_run, stop_force
 
 import jaxhydro as jh
-from benchmarks import bench_integrators as bi
 
 TOL = 1e-3  # of stroke / of P_S
 REST_TOL = 1e-2  # relative, end-stop resting pressures
@@ -61,7 +62,7 @@ def _run(case: str, index=None, **option_changes):
         **option_changes,
     )
     run = bi.open_loop_runner(jh, options)
-    plants = bi._stack([_plants()[i] for i in index])
+    plants = bi.stack_plants([_plants()[i] for i in index])
     got, failed = run(plants, jnp.asarray(x0s[index]), jnp.asarray(cmds))
     return np.asarray(got), np.asarray(failed)
 

@@ -135,7 +135,7 @@ def test_negative_modal_damping_is_the_nonlinear_loops_limit_cycle():
 
 
 def test_barrier_modal_margin():
-    from tuning._objective import make_barrier
+    from tuning._barriers import make_barrier
 
     plant, nominal = _bucket()
     unc = jh.default_uncertainty()
@@ -168,14 +168,14 @@ def test_barrier_modal_margin():
 
 # Boom gains of a default tuning run (seed 0) at steps 11 and 12 and at its end: at step 12 two
 # light (0.55x mass), soft-oil (0.54x bulk modulus) held-out plants latched into the end stops
-# (tuning/README.md, "Light corner"); the same plants were fine at steps 11 and 120.
+# (see docs/design.md, Light-corner margin); the same plants were fine at steps 11 and 120.
 BOOM_STEP_11 = dict(K=2901520.0, phi=7351.89, k_p=2685050.0, k_v=106646.0, L1=64.951, L2=3472.95)
 BOOM_STEP_12 = dict(K=3014170.0, phi=7076.45, k_p=2792770.0, k_v=101780.0, L1=61.7184, L2=3560.42)
 BOOM_STEP_120 = dict(K=2934380.0, phi=7217.33, k_p=5875120.0, k_v=130969.0, L1=98.0044, L2=2630.1)
 
 
 def test_barrier_light_corner_margin():
-    from tuning._objective import make_barrier
+    from tuning._barriers import make_barrier
 
     plant = jh.load_axis("boom")
     unc = jh.default_uncertainty()

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxhydro as jh
-from jaxhydro.io._logs import Log, read_log_csv, validate_log, write_log_csv
+from jaxhydro.io._logs import Log, read_log_csv, read_log_units, validate_log, write_log_csv
 
 HEADER = "t [s],u [V],y [m],p1 [Pa],p2 [Pa]"
 
@@ -61,6 +61,9 @@ def test_units_are_converted_to_si_and_extra_columns_ignored(tmp_path):
     np.testing.assert_allclose(log.p1, 3e6)
     np.testing.assert_allclose(log.p2, 4e6)
     assert log.ps is None
+    # ... and the header's units are reported, so that a report can say what was converted
+    units = read_log_units(tmp_path / "log.csv")
+    assert units == {"t": "ms", "u": "mV", "y": "mm", "p1": "MPa", "p2": "bar"}
 
 
 @pytest.mark.parametrize(
@@ -71,6 +74,9 @@ def test_units_are_converted_to_si_and_extra_columns_ignored(tmp_path):
         ("t [s],u [V],y [m],p1 [Pa],p2 [psi]", r"column 'p2' has unit 'psi'"),
         ("t [s],u [V],y [Pa],p1 [Pa],p2 [Pa]", r"column 'y' has unit 'Pa'"),
         ("t [h],u [V],y [m],p1 [Pa],p2 [Pa]", r"column 't' has unit 'h'"),
+        ("t [s],u [V],y [in],p1 [Pa],p2 [Pa]", r"column 'y' has unit 'in'; expected one of m, mm"),
+        ("t [s],u [V],y [cm],p1 [Pa],p2 [Pa]", r"column 'y' has unit 'cm'.*\(SI: m\)"),
+        ("t [s],u [V],y [m],p1 [psi],p2 [Pa]", r"column 'p1' has unit 'psi'; expected one of Pa"),
         ("t [s],u,y [m],p1 [Pa],p2 [Pa]", r"column 'u' has no unit"),
         ("t [s],u [V],y [m],y [m],p1 [Pa],p2 [Pa]", r"column 'y' appears twice"),
         ("t [s],u [V],y [m],p1 [Pa],p2 [Pa],1x", r"header column 6"),
@@ -106,6 +112,29 @@ def test_bad_row_names_the_column_and_row(tmp_path, i, text, match):
         read_log_csv(_write(tmp_path, [HEADER] + _with_row(_rows(), i, text)))
 
 
+@pytest.mark.parametrize("column, index", [("p1", 3), ("p2", 4)])
+def test_negative_absolute_pressure_is_refused_naming_column_and_row(tmp_path, column, index):
+    rows = _rows()
+    cells = rows[11].split(",")
+    cells[index] = "-5"
+    rows[11] = ",".join(cells)
+    header = HEADER.replace(f"{column} [Pa]", f"{column} [MPa]")
+    with pytest.raises(ValueError, match=rf"column '{column}', row 12: pressure -5000000.0 Pa"):
+        read_log_csv(_write(tmp_path, [header] + rows))
+    # the same check on a programmatic log (ps too), at the first impossible row
+    log = _log(ps=True)
+    for c in ("p1", "p2", "ps"):
+        cols = log.columns()
+        cols[c] = cols[c].copy()
+        cols[c][[7, 30]] = -5e6
+        with pytest.raises(ValueError, match=rf"column '{c}', row 8: pressure"):
+            validate_log(Log(**cols, source="x"))
+    # near-zero readings with sensor noise are not impossible
+    cols = log.columns()
+    cols["p2"] = np.full(log.n, -2e5)
+    validate_log(Log(**cols))
+
+
 def test_too_short_missing_and_empty_files(tmp_path):
     with pytest.raises(ValueError, match=r"column 't': 5 rows, need at least 10"):
         read_log_csv(_write(tmp_path, [HEADER] + _rows(5)))
@@ -132,7 +161,7 @@ def test_nothing_is_fitted_from_bad_data():
     t = np.asarray(log.t).copy()
     t[20] = t[19]
     nominal = jh.load_axis("bucket")
-    from jaxhydro.estimation._estimation import estimate_parameters
+    from jaxhydro.estimation import estimate_parameters
 
     with pytest.raises(ValueError, match=r"column 't', row 21"):
         estimate_parameters(Log(t, log.u, log.y, log.p1, log.p2), nominal)
@@ -188,6 +217,8 @@ def test_any_csv_loads_or_raises_a_value_error_naming_where(
 def test_round_trip_property(tmp_path_factory, n, dt, seed, with_ps):
     rng = np.random.default_rng(seed)
     cols = {c: rng.normal(0, 1e6, n) for c in ("u", "y", "p1", "p2", "ps")}
+    for c in ("p1", "p2", "ps"):  # absolute pressures: >= 0
+        cols[c] = np.abs(cols[c])
     if not with_ps:
         cols.pop("ps")
     log = Log(t=np.arange(n) * dt, **cols)

@@ -12,6 +12,8 @@ import re
 import tomllib
 from importlib import resources
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -240,6 +242,16 @@ def test_gains_non_finite_or_not_a_number(field, value):
 def test_gains_must_be_positive(field, value):
     with pytest.raises(ValueError, match=_names(field)):
         jh.control.gains_from_dict({**_gain_dict(), field: value})
+
+
+@pytest.mark.parametrize(("field", "value"), [("K", -1.0), ("phi", 0.0), ("M", math.nan)])
+def test_gains_constructor_refuses_concrete_values_outside_their_constraints(field, value):
+    with pytest.raises(ValueError, match=_names(field)):
+        jh.Gains(**{**_gain_dict(), field: value})
+    # L1 takes either sign; traced values (the run-time tier) are not checked.
+    assert jh.Gains(**{**_gain_dict(), "L1": -5.0}).L1 == -5.0
+    traced = jax.jit(lambda k: jh.Gains(**{**_gain_dict(), "K": k}).K)(jnp.asarray(-1.0))
+    assert float(traced) == -1.0
 
 
 def test_gains_missing_and_unknown():

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import jaxhydro as jh
-from jaxhydro.loop._references import read_samples_csv
+from jaxhydro.io._files import read_samples_csv
 
 matplotlib.use("Agg")
 

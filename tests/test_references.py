@@ -10,7 +10,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import jaxhydro.loop._digging as digging
 import jaxhydro.loop._references as refs
+from jaxhydro.loop._recorded import RecordedReference
 from jaxhydro.plant._params import load_axis
 
 STROKE = 0.3
@@ -158,7 +160,7 @@ def _paper_samples(rate=1000.0, duration=20.0):
 @pytest.fixture(scope="module")
 def recorded_paper():
     ref, t, y = _paper_samples()
-    return ref, refs.RecordedReference(t, y)
+    return ref, RecordedReference(t, y)
 
 
 def test_recorded_reproduces_the_sinusoid(recorded_paper):
@@ -199,11 +201,11 @@ def test_recorded_derivatives_match_jvp_and_hold_outside(recorded_paper):
 
 def test_recorded_input_errors():
     with pytest.raises(ValueError, match="sample 2"):
-        refs.RecordedReference([0.0, 1.0, 1.0, 2.0], [0.0, 0.1, 0.1, 0.2])
+        RecordedReference([0.0, 1.0, 1.0, 2.0], [0.0, 0.1, 0.1, 0.2])
     with pytest.raises(ValueError, match="at least 4"):
-        refs.RecordedReference([0.0, 1.0, 2.0], [0.0, 0.1, 0.2])
+        RecordedReference([0.0, 1.0, 2.0], [0.0, 0.1, 0.2])
     with pytest.raises(ValueError, match="finite"):
-        refs.RecordedReference([0.0, 1.0, 2.0, 3.0], [0.0, np.nan, 0.1, 0.2])
+        RecordedReference([0.0, 1.0, 2.0, 3.0], [0.0, np.nan, 0.1, 0.2])
 
 
 def _write(tmp_path, text, name="ref.csv"):
@@ -215,7 +217,7 @@ def _write(tmp_path, text, name="ref.csv"):
 def test_from_csv_round_trip(tmp_path):
     _, t, y = _paper_samples(rate=100.0, duration=2.0)
     body = "\n".join(f"{float(a)!r},{float(b)!r}" for a, b in zip(t, y, strict=True))
-    rec = refs.RecordedReference.from_csv(_write(tmp_path, "t [s],y [m]\n" + body + "\n"))
+    rec = RecordedReference.from_csv(_write(tmp_path, "t [s],y [m]\n" + body + "\n"))
     np.testing.assert_allclose(rec.times, t)
     assert float(rec(t[37])[0]) == pytest.approx(y[37], abs=1e-15)
 
@@ -237,12 +239,12 @@ def test_from_csv_round_trip(tmp_path):
 )
 def test_from_csv_errors_name_column_and_row(tmp_path, text, match):
     with pytest.raises(ValueError, match=match):
-        refs.RecordedReference.from_csv(_write(tmp_path, text))
+        RecordedReference.from_csv(_write(tmp_path, text))
 
 
 def test_from_csv_missing_file(tmp_path):
     with pytest.raises(ValueError, match="no such file"):
-        refs.RecordedReference.from_csv(tmp_path / "absent.csv")
+        RecordedReference.from_csv(tmp_path / "absent.csv")
 
 
 @settings(
@@ -267,16 +269,16 @@ def test_from_csv_corrupted_cell_is_reported(tmp_path, n, row, bad, column):
     text = "t [s],y [m]\n" + "\n".join(",".join(c) for c in cells) + "\n"
     name = ("t [s]", "y [m]")[column]
     with pytest.raises(ValueError) as err:
-        refs.RecordedReference.from_csv(_write(tmp_path, text, "h.csv"))
+        RecordedReference.from_csv(_write(tmp_path, text, "h.csv"))
     assert f"row {row + 1} (line {row + 2}), column '{name}'" in str(err.value)
 
 
 @pytest.mark.parametrize("axis", ["boom", "stick", "bucket"])
 def test_digging_reference_phases_and_stroke(axis):
     plant = load_axis(axis)
-    ref = refs.digging_reference(axis, depth=0.05, drag=0.03)
-    assert ref.labels == refs.DIGGING_PHASES
-    cyc = refs.DIGGING_CYCLES[axis]
+    ref = digging.digging_reference(axis, depth=0.05, drag=0.03)
+    assert ref.labels == digging.DIGGING_PHASES
+    cyc = digging.DIGGING_CYCLES[axis]
     pen, drag = ref.phase("penetrate"), ref.phase("drag")
     L = float(plant.stroke)
     assert float(pen.y_start) == pytest.approx(cyc.contact * L, rel=1e-12)
@@ -284,7 +286,7 @@ def test_digging_reference_phases_and_stroke(axis):
     assert float(drag.y_end - drag.y_start) == pytest.approx(cyc.direction * 0.03 * L, rel=1e-12)
     np.testing.assert_allclose(ref.durations, cyc.durations)
     phases = ref.phases()
-    assert tuple(phases) == refs.DIGGING_PHASES
+    assert tuple(phases) == digging.DIGGING_PHASES
     ends = [float(p.end) for p in phases.values()]
     starts = [float(p.start) for p in phases.values()]
     assert starts[1:] == pytest.approx(ends[:-1], abs=1e-12)  # back to back
@@ -292,7 +294,7 @@ def test_digging_reference_phases_and_stroke(axis):
     assert float(ref.phase("return").y_end) == pytest.approx(cyc.start * L)
     refs.check_reference(ref, plant.stroke, 12.0)
     # The same cycle from a plant: its stroke, the named axis's poses.
-    from_plant = refs.digging_reference(plant, axis=axis, depth=0.05, drag=0.03)
+    from_plant = digging.digging_reference(plant, axis=axis, depth=0.05, drag=0.03)
     np.testing.assert_allclose(from_plant.waypoints, ref.waypoints)
     _check_against_jvp(
         ref,
@@ -304,9 +306,9 @@ def test_digging_reference_phases_and_stroke(axis):
 
 def test_digging_reference_errors():
     with pytest.raises(ValueError, match="unknown axis"):
-        refs.digging_reference("arm")
+        digging.digging_reference("arm")
     with pytest.raises(ValueError, match="phase durations"):
-        refs.digging_reference("bucket", durations=[1.0, 2.0])
+        digging.digging_reference("bucket", durations=[1.0, 2.0])
 
 
 def test_check_reference_raises_with_time_and_value():
@@ -348,9 +350,7 @@ def test_check_reference_batched_names_the_sample(recorded_paper):
     refs.check_reference(batch, jnp.array([0.3, 0.3, 0.32]), 2.0)  # per-sample strokes
     # A batch that only evaluates per sample (spline lookups) is vmapped.
     t = np.linspace(0.0, 1.0, 11)
-    recs = jax.vmap(refs.RecordedReference)(
-        jnp.stack([t, t]), jnp.stack([0.1 + 0 * t, 0.2 + 0.11 * t])
-    )
+    recs = jax.vmap(RecordedReference)(jnp.stack([t, t]), jnp.stack([0.1 + 0 * t, 0.2 + 0.11 * t]))
     refs.check_reference(recs, 0.32, 1.0)
     with pytest.raises(ValueError, match=r"\(sample 1 of the batch\): y_d = 0.3"):
         refs.check_reference(recs, 0.3, 1.0)
@@ -366,12 +366,14 @@ def test_check_reference_needs_concrete_values():
 
 
 def test_references_vmap_and_grad_over_parameters():
-    batch = jax.vmap(lambda d: refs.digging_reference("bucket", depth=d))(jnp.array([0.03, 0.05]))
+    batch = jax.vmap(lambda d: digging.digging_reference("bucket", depth=d))(
+        jnp.array([0.03, 0.05])
+    )
     y = jax.jit(jax.vmap(lambda r: r(2.4)[0]))(batch)
     assert y.shape == (2,) and float(y[1]) > float(y[0])  # deeper penetration, further out
 
     def position(depth, t):
-        return refs.digging_reference("bucket", depth=depth)(t)[0]
+        return digging.digging_reference("bucket", depth=depth)(t)[0]
 
     g = jax.jit(jax.grad(position))(0.05, 3.0)  # end of penetration: y = L (contact + depth)
     assert float(g) == pytest.approx(0.3, rel=1e-12)

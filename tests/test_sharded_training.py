@@ -15,7 +15,7 @@ SCRIPT = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     import tuning
-    from tuning._run import minibatch
+    from tuning._steps import minibatch
 
     config = tuning.config_from_dict(
         {"steps": 3, "batch": 4, "samples_train": 8, "samples_val": 4,
@@ -45,7 +45,7 @@ SCRIPT = textwrap.dedent(
     out["trace_count"] = run.trace_count
     # Compiled executables of the update step: one (a second would mean the inputs of
     # the second step came with other shardings than the first's).
-    from tuning._run import _CACHE
+    from tuning._setup import _CACHE
     (update,) = [v[1][1] for k, v in _CACHE.items() if k[0] == "adam_update"]
     out["compiled"] = update._cache_size()
     out["theta_devices"] = sorted({len(x.sharding.device_set) for x in jax.tree.leaves(run.theta)})

@@ -17,7 +17,9 @@ NOMINAL = jh.load_axis("bucket")
 GAINS = jh.design_gains(NOMINAL)
 # 0.4 s horizon (200 control periods): long enough for the initial-pressure transient and
 # noise to matter, short enough for the suite.
-OPTIONS = jh.SimulationOptions(duration=0.4, metric_start=0.1)
+# Substeps in a loop (the same arithmetic as run_sweep's unrolled default, which
+# test_closed_loop.py and test_components.py run): programs that compile faster.
+OPTIONS = jh.SimulationOptions(duration=0.4, metric_start=0.1, unroll_substeps=False)
 N = 5
 
 
@@ -60,6 +62,30 @@ def test_sweep_equals_python_loop_of_simulate(scenarios, sweep):
     # The samples really differ (the sweep is not N copies of one run).
     rms = np.asarray(sweep.metrics.rms_position_error_m)
     assert np.unique(rms).size == N
+
+
+def test_options_that_are_numbers_share_one_compiled_program(scenarios, sweep):
+    # metric_start and the validity thresholds are arguments of the sweep's program: a run
+    # that changes only them compiles nothing, and still sees the new values.
+    compiles = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    options = eqx.tree_at(
+        lambda o: (o.metric_start, o.max_rms_error_fraction), OPTIONS, (0.3, 1e-9)
+    )
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        other = jh.run_sweep(scenarios, GAINS, options=options, chunk_size=2)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []
+    # A later metric_start scores a different window; a threshold no run meets fails all.
+    assert not np.allclose(other.metrics.rms_position_error_m, sweep.metrics.rms_position_error_m)
+    assert np.all(np.asarray(other.status) & jh.RESULTS.large_error)
+    assert np.all(np.asarray(sweep.status) == jh.RESULTS.ok)
 
 
 def test_chunked_equals_unchunked(scenarios, sweep):
@@ -167,12 +193,14 @@ def test_chunk_size_rules():
     assert auto(100_000, opts, itemsize=4, cache_bytes=512 * kib) == 128
     assert auto(100_000, opts, itemsize=8, cache_bytes=2048 * kib) == 256
     assert auto(100_000, opts, itemsize=8, cache_bytes=600 * kib) == 64  # 120 -> 64
-    assert auto(100_000, opts, itemsize=8, cache_bytes=1) == jh._sweep.MIN_CHUNK_SIZE
-    assert auto(100_000, opts, itemsize=4, cache_bytes=2**40) == jh._sweep.MAX_CHUNK_SIZE
+    assert auto(100_000, opts, itemsize=8, cache_bytes=1) == jh.batch._chunks.MIN_CHUNK_SIZE
+    assert auto(100_000, opts, itemsize=4, cache_bytes=2**40) == jh.batch._chunks.MAX_CHUNK_SIZE
     c = auto(100_000, opts, itemsize=8)  # this host's cache
-    assert c & (c - 1) == 0 and jh._sweep.MIN_CHUNK_SIZE <= c <= jh._sweep.MAX_CHUNK_SIZE
+    assert (
+        c & (c - 1) == 0 and jh.batch._chunks.MIN_CHUNK_SIZE <= c <= jh.batch._chunks.MAX_CHUNK_SIZE
+    )
     assert auto(100_000, opts, itemsize=4) >= c
-    assert jh._sweep.l2_cache_bytes() > 0
+    assert jh.batch._chunks.l2_cache_bytes() > 0
     # A small memory budget wins over the cache rule.
     small = auto(100_000, opts, budget_bytes=64 * 1024 * 40, cache_bytes=2**40)
     assert small == 32
@@ -201,7 +229,8 @@ SHARDED_SCRIPT = textwrap.dedent(
 
     plant = jh.load_axis("bucket")
     gains = jh.design_gains(plant)
-    options = jh.SimulationOptions(duration=0.4, metric_start=0.1)
+    # Substeps in a loop: the same arithmetic as unrolled, a program that compiles faster.
+    options = jh.SimulationOptions(duration=0.4, metric_start=0.1, unroll_substeps=False)
     scen = jh.sample_scenarios(jax.random.key(5), plant, 7)
     single = jh.run_sweep(scen, gains, options=options, chunk_size=4)
     single_devices = sorted(set(seen)); seen.clear()

@@ -11,8 +11,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import jaxhydro.loop._tasks as tasks
-from jaxhydro.loop._references import DIGGING_CYCLES, paper_reference
+import jaxhydro.loop as tasks
+from jaxhydro.loop._digging import DIGGING_CYCLES
+from jaxhydro.loop._references import paper_reference
+from jaxhydro.loop._task_distribution import KINDS, task_distribution_from_dict
 from jaxhydro.plant._loads import NoLoad, SoilContactLoad, load_soil
 from jaxhydro.plant._params import load_axis
 
@@ -28,7 +30,7 @@ def bucket():
 def sampled(bucket):
     return {
         kind: tasks.sample_tasks(jax.random.key(3), bucket, N, kind, duration=12.0)
-        for kind in tasks.KINDS
+        for kind in KINDS
     }
 
 
@@ -207,9 +209,9 @@ def test_task_astype_and_round_trip_dict(sampled):
         return y, v, a, j, task.load(t, y, v)
 
     assert all(x.dtype == jnp.float32 for x in evaluate(f32))
-    for kind in tasks.KINDS:
+    for kind in KINDS:
         dist = tasks.default_task_distribution(kind)
-        assert tasks.task_distribution_from_dict(dist.to_dict()) == dist
+        assert task_distribution_from_dict(dist.to_dict()) == dist
 
 
 def test_load_task_distribution_file(tmp_path, bucket):
@@ -342,10 +344,10 @@ def test_sample_tasks_argument_errors(bucket):
 def test_sample_tasks_checks_the_stroke(bucket, monkeypatch):
     # Validated distributions keep their tasks inside the stroke; a cycle whose lift pose is
     # outside it (patched in) is caught by the per-sample check_reference.
-    import jaxhydro.loop._references as refs
+    import jaxhydro.loop._digging as digging
 
-    bad = refs.DIGGING_CYCLES["bucket"]._replace(lift=1.05)
-    monkeypatch.setitem(refs.DIGGING_CYCLES, "bucket", bad)
+    bad = digging.DIGGING_CYCLES["bucket"]._replace(lift=1.05)
+    monkeypatch.setitem(digging.DIGGING_CYCLES, "bucket", bad)
     with pytest.raises(ValueError, match=r"sample_tasks \(digging\): reference leaves the stroke"):
         tasks.sample_tasks(jax.random.key(0), bucket, 3, "digging", duration=12.0)
     # ... but not when the horizon ends before the lift

@@ -136,7 +136,7 @@ def test_parametrisation_of_any_gains_pytree():
 
 
 def test_outlier_clipping_caps_each_plant_at_a_multiple_of_the_median():
-    from tuning._objective import clip_outliers
+    from tuning._gradients import clip_outliers
 
     g = {"a": jnp.asarray([[1.0, 0.0], [0.0, 2.0], [300.0, 400.0], [3.0, 0.0], [jnp.nan, 1.0]])}
     valid = jnp.asarray([True, True, True, True, False])
@@ -184,7 +184,10 @@ def test_gradient_matches_finite_differences_through_the_whole_loss():
     pool = setup.pool
     batch = eqx.tree_at(lambda s: s.plant.mass, pool, pool.plant.mass.at[4].set(jnp.nan))
     theta = setup.param.init(jnp.float64)
-    step = jh.Gains(0.05, -0.05, 0.1, 0.05, 0.0, 0.1, -0.1, 0.0)  # away from the design point
+    # A step in the parametrisation's (log) coordinates, away from the design point.
+    step = jax.tree.unflatten(
+        jax.tree.structure(theta), [0.05, -0.05, 0.1, 0.05, 0.0, 0.1, -0.1, 0.0]
+    )
     theta = jax.tree.map(lambda x, d: x + d, theta, step)
     trainable, fixed = setup.param.partition(theta)
 
@@ -310,7 +313,7 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path, capsys):
     assert _without_wall_time(again) == _without_wall_time(history)
     # The update step compiled once for all three invocations (same config, one process).
     setup = tuning.make_setup(tuning.load_config(tiny_config))
-    counter, update, _ = tuning._run.cached(setup, "adam_update", lambda: None)
+    counter, update, _ = tuning._setup.cached(setup, "adam_update", lambda: None)
     assert counter.count == 1 and update._cache_size() == 1
 
     # Resuming with another configuration is refused, naming the setting that differs.
@@ -344,9 +347,9 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     assert _main(tiny_config, split, "--method", "cmaes", "--stop-after", "1") == 0
     assert _main(tiny_config, split, "--method", "cmaes", "--resume") == rc
     assert json.loads((split / "gains.json").read_text()) == gains
-    # The options only Adam reads (bench_tuning.ADAM_ONLY_FIELDS: a benchmark reuses a CMA-ES
+    # The options only Adam reads (tuning._reuse.ADAM_ONLY_FIELDS: a benchmark reuses a CMA-ES
     # run across them) leave the CMA-ES run as it was, every one changed at once.
-    from benchmarks.bench_tuning import ADAM_ONLY_FIELDS, BUDGET_FIELDS
+    from tuning._reuse import ADAM_ONLY_FIELDS, BUDGET_FIELDS
 
     adam_only = {
         "adam_b1": 0.5,
@@ -443,10 +446,10 @@ def test_early_phase_takes_small_minibatches_then_the_full_size(tmp_path):
     assert run.trace_count == 2  # one program per minibatch size
     # The first step's loss: the design gains on the first 2-plant draw (not on 4 plants).
     key = jax.random.key(config.seed)
-    paired = tuning._run.uses_paired_test(setup)
+    paired = tuning._steps.uses_paired_test(setup)
     theta0 = setup.param.init(jnp.float64)
     for size, expect_equal in ((2, True), (4, False)):
-        batch = tuning._run.minibatch(setup.pool, key, jnp.asarray(0), size, overlap=paired)
+        batch = tuning._steps.minibatch(setup.pool, key, jnp.asarray(0), size, overlap=paired)
         loss, _ = setup.objective.loss(theta0, batch)
         close = float(loss) == pytest.approx(train[0]["loss"], rel=1e-9)
         assert close == expect_equal, size
@@ -479,7 +482,7 @@ def test_learning_curve_is_the_first_validation_plants_and_the_ends_the_whole_se
 def test_limit_cycle_plants_are_named_with_their_place_in_the_box():
     from types import SimpleNamespace
 
-    from tuning._report import limit_cycle_plants
+    from tuning._checks import limit_cycle_plants
 
     setup = tuning.make_setup(tuning.config_from_dict(dict(TINY)))
     error = np.full(TINY["samples_val"], 1e-4)
@@ -498,7 +501,7 @@ def test_limit_cycle_plants_are_named_with_their_place_in_the_box():
 
 
 def test_stability_barrier_margins_against_their_formulas():
-    from tuning._objective import make_barrier
+    from tuning._barriers import make_barrier
 
     nominal = jh.load_axis("bucket")
     unc = jh.default_uncertainty()
@@ -574,30 +577,30 @@ def test_too_many_failures_stop_the_run(tiny_config, tmp_path):
         tuning.run_adam(broken, tmp_path, progress=False)
 
 
-def test_benchmarked_modal_barrier_config_is_the_default():
-    """The 5-seed table was run with tuning/configs/modal_barrier.toml before its value became
-    the default; a default run must be that run."""
+def _default_config_file():
     from pathlib import Path
 
+    return Path(__file__).resolve().parents[1] / "tuning" / "configs" / "default.toml"
+
+
+def test_default_config_file_has_the_modal_barrier_on():
+    """tuning/configs/default.toml writes out the default; the default setup's barrier has the
+    modal-damping margin on."""
     from tuning._config import TuningConfig, load_config
 
-    path = Path(__file__).resolve().parents[1] / "tuning" / "configs" / "modal_barrier.toml"
+    path = _default_config_file()
     assert load_config(path, TuningConfig()) == TuningConfig()
     assert TuningConfig().barrier_modal_scale > 0
     setup_barrier = tuning.make_setup(tuning.config_from_dict(TINY)).objective.barrier
     assert setup_barrier.modal_scale == TuningConfig().barrier_modal_scale
 
 
-def test_benchmarked_light_corner_config_is_the_default():
-    """The benchmark table before the learning-rate change (benchmarks/results/
-    tuning_180dce2.md) was run with tuning/configs/light_corner.toml before its value became
-    the default; its value is the default's, and the default setup's barrier must have the
-    light-corner margin on."""
-    from pathlib import Path
-
+def test_default_config_file_has_the_light_corner_margin_on():
+    """tuning/configs/default.toml's values are the default's, and the default setup's barrier
+    has the light-corner margin on."""
     from tuning._config import TuningConfig, load_config
 
-    path = Path(__file__).resolve().parents[1] / "tuning" / "configs" / "light_corner.toml"
+    path = _default_config_file()
     assert load_config(path, TuningConfig()) == TuningConfig()
     assert load_config(path) == TuningConfig()
     assert TuningConfig().barrier_light_modal_scale > 0
@@ -605,15 +608,12 @@ def test_benchmarked_light_corner_config_is_the_default():
     assert setup_barrier.light_modal_scale == TuningConfig().barrier_light_modal_scale
 
 
-def test_benchmarked_learning_rate_config_is_the_default():
-    """The benchmark table (benchmarks/results/tuning.md) was run with
-    tuning/configs/learning_rate_0.08.toml before its values became the default; a default run
-    must be that run, and the default optimiser must peak at that learning rate."""
-    from pathlib import Path
-
+def test_default_config_file_sets_the_peak_learning_rate():
+    """tuning/configs/default.toml is the default, and the default optimiser peaks at its
+    learning rate."""
     from tuning._config import TuningConfig, load_config
 
-    path = Path(__file__).resolve().parents[1] / "tuning" / "configs" / "learning_rate_0.08.toml"
+    path = _default_config_file()
     assert load_config(path) == TuningConfig()
     assert TuningConfig().learning_rate == 0.08
     _, schedule = tuning.make_optimizer(TuningConfig())
@@ -621,39 +621,37 @@ def test_benchmarked_learning_rate_config_is_the_default():
     assert peak == pytest.approx(0.08, rel=1e-6)
 
 
-def test_every_shipped_config_loads_and_the_screens_pin_their_defaults():
-    """Each tuning/configs/*.toml is a valid config; the screens run before the early phase
-    and the sliding-demand penalty became the default name the values they ran with (a
-    screen's command must rerun the screen, not today's default)."""
-    from pathlib import Path
-
+def test_every_shipped_config_loads():
+    """Each tuning/configs/*.toml is a valid config (load_config refuses unknown fields and
+    bad values); compare.toml, the one tuning/compare.py names, keeps the equal-budget
+    comparison's constant minibatch and no sliding-demand penalty."""
     from tuning._config import load_config
 
-    root = Path(__file__).resolve().parents[1] / "tuning" / "configs"
+    root = _default_config_file().parent
     paths = sorted(root.glob("*.toml"))
-    assert len(paths) >= 20
-    current = {"early_batch_8_sliding.toml", "learning_rate_0.08.toml", "light_corner.toml"}
-    current |= {"modal_barrier.toml", "adam_b1_0.7.toml"}
+    assert {"compare.toml", "default.toml"} <= {path.name for path in paths}
     for path in paths:
-        config = load_config(path)
-        if path.name not in current:
-            assert config.sliding_weight == 0.0, path.name
+        load_config(path)
+    compare = load_config(root / "compare.toml")
+    assert (compare.early_steps, compare.sliding_weight) == (0, 0.0)
+    assert compare.train_trajectories == load_config(root / "default.toml").train_trajectories
+    # default.toml spells these out: a changed default fails the tests comparing it with
+    # TuningConfig().
+    import tomllib
+
+    written = set(tomllib.loads((root / "default.toml").read_text())["tuning"])
+    assert written >= {"steps", "early_batch", "early_steps", "warmup_steps", "val_steps"}
+    assert written >= {"learning_rate", "adam_b1", "adam_b2", "sliding_weight"}
+    assert written >= {"barrier_modal_scale", "barrier_light_modal_scale"}
 
 
-def test_benchmarked_momentum_config_is_the_default():
-    """The benchmark table (benchmarks/results/tuning.md) was run with
-    tuning/configs/adam_b1_0.7.toml before its values became the default; a default run must
-    be that run: momentum 0.7, the early phase and the sliding-demand penalty on. The previous
-    table's file (early_batch_8_sliding.toml) is the default with momentum 0.9."""
-    from pathlib import Path
-
+def test_default_config_file_has_the_momentum_early_phase_and_sliding_penalty():
+    """tuning/configs/default.toml is the default: momentum 0.7, the early phase and the
+    sliding-demand penalty on; the default setup's objective carries that penalty."""
     from tuning._config import TuningConfig, load_config
 
-    root = Path(__file__).resolve().parents[1] / "tuning" / "configs"
-    assert load_config(root / "adam_b1_0.7.toml") == TuningConfig()
+    assert load_config(_default_config_file()) == TuningConfig()
     assert TuningConfig().adam_b1 == 0.7
-    previous = load_config(root / "early_batch_8_sliding.toml")
-    assert previous == TuningConfig().replace(adam_b1=0.9)
     default = TuningConfig()
     assert (default.early_batch, default.early_steps, default.sliding_weight) == (8, 30, 1.0)
     sliding = tuning.make_setup(tuning.config_from_dict(TINY)).objective.sliding
@@ -867,7 +865,7 @@ def test_adversarial_training_and_the_worst_case_check_carry_the_tasks(tmp_path)
     """With a task distribution, the adversarial search runs each start under its pool
     plant's task, the buffer (plants and tasks) survives a checkpoint: an interrupted and
     resumed run ends with the same gains; the final worst-case check runs held-out tasks."""
-    from tuning._report import worst_case_check
+    from tuning._checks import worst_case_check
 
     config = tuning.config_from_dict(
         dict(

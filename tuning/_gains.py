@@ -43,13 +43,10 @@ DEFAULT_TRAINABLE = tuple(k for k in jh.control.GAIN_NAMES if k not in DEFAULT_F
 # every loop at a deliberate margin (force-loop slope, bandwidth ratios); a factor of 10 either
 # way leaves the optimiser room without letting it reach gains no design rule would consider.
 DEFAULT_BOUNDS = (0.1, 10.0)
-# Except the observer's switching gain M: the design rules size it so that the observer keeps
-# sliding for velocity errors up to M/m (eq. 25; notes "Friction observer"), which the initial
-# transient from arbitrary chamber pressures needs. Below it the loss is flat for typical
-# plants (a smaller M passes less sensor noise) until the observer of a rare plant loses
-# sliding and the loop diverges: a cliff the minibatch gradient can not see coming (measured:
-# unbounded runs drifted to M = 0.4-0.7x design and then diverged on 0.1-10 % of the
-# validation plants). So M may rise but not fall below its design value.
+# Except the observer's switching gain M, which may rise but not fall below its design value:
+# the design rules size it so that the observer keeps sliding for velocity errors up to M/m
+# (eq. 25), which the initial transient from arbitrary chamber pressures needs. See
+# docs/design.md, Lower bound of M.
 GAIN_BOUNDS = {"M": (1.0, 10.0)}
 
 

@@ -28,7 +28,7 @@ import json
 from pathlib import Path
 
 from ._io import atomic_write_text
-from ._run import trajectories_to_reach, validation_record
+from ._validate import trajectories_to_reach, validation_record
 
 
 def _previous_point(run: dict, reached: int) -> str:

@@ -46,7 +46,8 @@ from pathlib import Path
 
 import jax
 
-from ._config import DTYPES, METHODS, TuningConfig, load_config
+from ._config import TuningConfig, load_config
+from ._config_checks import DTYPES, METHODS
 
 
 class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -86,10 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m tuning.optimize",
         description=__doc__.split("\n\n")[0].replace("``", ""),
-        epilog="Every other setting: a [tuning] table in --config (fields of TuningConfig in "
-        "tuning/_config.py). Exit codes: 0 tuned gains not worse than the design-rule gains, "
-        "2 an error, 3 tuned gains worse than the design-rule gains somewhere (validation.json "
-        "says where).",
+        epilog="Every other setting: a [tuning] table in --config (the fields of "
+        "tuning.TuningConfig; docs/tuning.md). Exit codes: 0 tuned gains not worse than the "
+        "design-rule gains, 2 an error, 3 tuned gains worse than the design-rule gains somewhere "
+        "(validation.json says where).",
         formatter_class=_HelpFormatter,
     )
     p.add_argument("--axis", choices=("boom", "stick", "bucket"), default=None, help="axis")
@@ -106,7 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples-val", type=int, help="held-out validation plants")
     p.add_argument("--samples-train", type=int, help="training pool size")
     p.add_argument("--seed", type=int, help="seed of the training pool (validation: seed + offset)")
-    p.add_argument("--config", type=Path, help="TOML file with a [tuning] table")
+    p.add_argument(
+        "--config", type=Path, help="TOML file with a [tuning] table (examples: tuning/configs/)"
+    )
     p.add_argument(
         "--out",
         type=Path,
@@ -130,7 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-compile-cache",
         action="store_true",
         help="do not use the persistent XLA compilation cache (default: on, in "
-        "$JAXHYDRO_CACHE_DIR or ~/.cache/jaxhydro/xla; later runs skip ~45-60 s of compiling)",
+        "$JAXHYDRO_CACHE_DIR or ~/.cache/jaxhydro/xla; a later run with the same settings "
+        "loads the compiled programs instead of compiling them again)",
     )
     # Stops after N steps of this invocation, as an interruption would (tests of --resume).
     p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
@@ -190,9 +194,11 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     config = config_from_args(args, parser)
 
+    from ._adam import run_adam
+    from ._cmaes import run_cmaes
     from ._io import ResumeError, prepare_out_dir
     from ._report import write_outputs
-    from ._run import make_setup, run_adam, run_cmaes
+    from ._setup import make_setup
 
     name = config.axis if config.axis in jh.AXES else Path(config.axis).stem
     if config.task != "paper":
@@ -231,7 +237,7 @@ def main(argv=None) -> int:
         print(f"stopped after {args.stop_after} step(s); checkpoint in {out} (use --resume)")
         return 0
     validation = write_outputs(out, setup, run, method=config.method, command=command)
-    from ._report import EXIT_NOT_IMPROVED
+    from ._checks import EXIT_NOT_IMPROVED
 
     lim = validation["limits"]
     b = validation["before"]["rms_position_error_m"]["cvar90"]

@@ -2,7 +2,7 @@
 search.
 """
 
-from ._losses import COST_TERMS as COST_TERMS
+from ._chunks import auto_chunk_size as auto_chunk_size
 from ._losses import LossConfig as LossConfig
 from ._losses import LossInfo as LossInfo
 from ._losses import SampleCosts as SampleCosts
@@ -14,23 +14,22 @@ from ._losses import robust_loss as robust_loss
 from ._losses import sample_costs as sample_costs
 from ._losses import sample_valid as sample_valid
 from ._losses import scored_time as scored_time
+from ._scenarios import Scenarios as Scenarios
+from ._scenarios import nominal_scenario as nominal_scenario
+from ._scenarios import sample_scenarios as sample_scenarios
+from ._summary import summarize as summarize
 from ._sweep import SweepResult as SweepResult
-from ._sweep import auto_chunk_size as auto_chunk_size
 from ._sweep import nominal_model as nominal_model
 from ._sweep import run_sweep as run_sweep
 from ._sweep import simulate_scenario as simulate_scenario
 from ._sweep import simulate_scenarios as simulate_scenarios
-from ._sweep import summarize as summarize
 from ._sweep import sweep_dtype as sweep_dtype
 from ._uncertainty import UNCERTAIN_QUANTITIES as UNCERTAIN_QUANTITIES
-from ._uncertainty import Scenarios as Scenarios
 from ._uncertainty import Uncertain as Uncertain
 from ._uncertainty import UncertaintyModel as UncertaintyModel
 from ._uncertainty import check_uncertainty_bounds as check_uncertainty_bounds
 from ._uncertainty import default_uncertainty as default_uncertainty
 from ._uncertainty import load_uncertainty as load_uncertainty
-from ._uncertainty import nominal_scenario as nominal_scenario
-from ._uncertainty import sample_scenarios as sample_scenarios
 from ._uncertainty import uncertainty_from_dict as uncertainty_from_dict
 from ._worst_case import WorstCaseResult as WorstCaseResult
 from ._worst_case import box_from_scenarios as box_from_scenarios
@@ -43,7 +42,6 @@ __all__ = [
     "box_from_scenarios",
     "check_failures",
     "check_uncertainty_bounds",
-    "COST_TERMS",
     "cvar",
     "default_uncertainty",
     "load_uncertainty",

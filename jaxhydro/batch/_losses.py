@@ -20,28 +20,22 @@ weight, so the value is continuous in the costs).
 
 Defaults (:class:`LossConfig`): e_ref = 1 mm, w_F = 0.01 with F_ref = 1 kN, w_TV = 0.25 with
 TV_ref = 1000 V/s (a +-1 V oscillation at the 250 Hz Nyquist frequency of T = 2 ms), w_sat = 1,
-alpha = 0.9, lambda = 1. The chattering weight sets the trade-off between tracking and the
-valve command's noise (with 0-0.1 MPa pressure-sensor noise, a stiffer force loop passes more
-of it to u). Measured on the bucket (seed 0, 60 Adam steps of 32 plants, 1024 held-out plants):
-with w_TV = 1 the chattering term was twice the position term at the tuned point (0.11 vs 0.05
-on 512 training plants), and the tuned gains ended at a validation CVaR90 of 0.44 mm with a p95
-total variation of u of 4.4 kV (design rules: 38.6 kV); with w_TV = 0.25, 0.35 mm at 7.2 kV, still
-5x below the design rules' chattering (``tuning/README.md``). On the boom, an earlier version
-measured w_TV = 0.05 / 0.2 / 0.5 at 10.6x / 8.0x / 6.7x below the design gains' CVaR90 with the
-p95 total variation 3.6x / 2.3x / 1.6x above theirs; the tuner's verdict checks the tuned
-gains' chattering against 1.25x the design's.
+alpha = 0.9, lambda = 1. The chattering weight w_TV sets the trade-off between tracking and the
+valve command's noise (with pressure-sensor noise, a stiffer force loop passes more of it to
+u); see docs/design.md, "Loss weights". The tuner's verdict checks the tuned gains'
+chattering against 1.25x the design's.
 
 The saturation fraction is piecewise constant in the gains (zero gradient); it scores
 candidates (CMA-ES, validation) while the force term, which grows whenever the valve
 saturates (F can not follow F_d), carries the gradient.
 
-**Failed samples.** A sample whose status is not ok (any bit: non-finite state, solver
-failure, and the simulation's validity bits -- left the stroke, implausible observer estimate,
-pressure pinned at a bound, RMS error beyond a fraction of the stroke) or whose metrics are not
-finite is masked: its metrics are replaced *before* any arithmetic (the "double where" trick) so
-that no NaN reaches a gradient, in forward or reverse mode; it is counted; and it takes part in
-the mean and the CVaR with the constant ``failure_cost`` (no derivative), so that invalid never
-scores better than valid (``failure_cost = 0``: left out instead).
+**Failed samples.** A sample whose status is not ok (any bit: non-finite state, solver failure,
+and the simulation's validity bits -- left the stroke, implausible observer estimate, pressure
+pinned at a bound, RMS error beyond a fraction of the stroke, chattering) or whose metrics are
+not finite is masked: its metrics are replaced *before* any arithmetic (the "double where"
+trick) so that no NaN reaches a gradient, in forward or reverse mode; it is counted; and it
+takes part in the mean and the CVaR with the constant ``failure_cost`` (no derivative), so that
+invalid never scores better than valid (``failure_cost = 0``: left out instead).
 :func:`check_failures` raises :class:`TooManyFailuresError` when the failed share
 exceeds ``LossConfig.max_failure_fraction``.
 """

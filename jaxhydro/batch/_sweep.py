@@ -12,8 +12,8 @@ placed with a ``NamedSharding`` over a 1-D ``Mesh`` of all ``jax.devices()`` (ax
 ``"batch"``, the batch axis split; gains and the nominal model replicated), and
 ``jax.shard_map`` runs the same vmapped program of ``chunk_size`` samples on every device. A
 device runs the per-sample computation of the single-device run on a chunk of the same size:
-the status flags and the accumulated sums are bitwise identical. One caveat, measured and
-tested: the final division of a sum by the (sample-independent) step count may differ by
+the status flags and the accumulated sums are bitwise identical. One caveat (tested): the
+final division of a sum by the (sample-independent) step count may differ by
 1 ulp, because XLA rewrites ``x / broadcast(count)`` as ``x * (1 / count)`` in the
 single-partition program but keeps the division in the SPMD-partitioned one (relative
 difference <= 2e-16 in float64). On a CPU,
@@ -42,8 +42,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from pathlib import Path
-from typing import Any
 
 import equinox as eqx
 import jax
@@ -59,37 +57,9 @@ from ..loop._metrics import METRIC_NAMES, AbstractMetric, Metrics
 from ..loop._options import SimulationOptions
 from ..loop._references import check_reference
 from ..loop._sensors import AbstractSensor
-from ._uncertainty import Scenarios
+from ._chunks import auto_chunk_size
+from ._scenarios import Scenarios
 
-# Memory bound of one chunk's per-sample arrays (noise drawn up front, scan inputs).
-DEFAULT_CHUNK_BYTES = 256 * 2**20
-MAX_CHUNK_SIZE = 4096
-MIN_CHUNK_SIZE = 32
-# Values per sample that every control step reads and writes (plant, spool, observer and
-# controller states, stage temporaries, metric accumulators): ~40 scalars.
-STATE_VALUES_PER_SAMPLE = 40
-# Fraction of a core's L2 cache that one chunk's state may fill on a CPU. Measured
-# (``python -m benchmarks.bench_chunks``, AMD EPYC, 512 KiB L2 per core, N = 4096). Without
-# multi-output fusion (``benchmarks/results/chunks_amd.md``) the best chunks were float32 128
-# and float64 64 (a state of 20 KiB), 40-80 KiB within ~10 %, and throughput fell by 18-29 %
-# at 160 KiB. With it (``jaxhydro.configure_cpu(multi_output_fusion=True)``, more values
-# live per sample: ``benchmarks/results/chunks_amd_mof.md``) the knee is earlier: 20 KiB
-# best again, 40 KiB 0.87x in float32, 80 KiB 0.71x in float64. 1/16 puts both dtypes at the
-# 20 KiB chunk. Below 64 samples the per-step overhead shows (chunk 32: 0.82-0.84x the best).
-L2_FRACTION = 1 / 16
-# Measured at the default RK4 x 6. At RK4 x 2 (``benchmarks/results/chunks_amd_x2.md``, two
-# rounds, noisy) float32 chunks of 512-1024 ran up to 1.2x chunk 128 and float64 was flat;
-# a rule with a 3x larger budget at x 2 (float32 512, float64 256), timed against this one
-# interleaved (``benchmarks/results/throughput_chunk_x2.md``), gave 1.03x in float32 and
-# 0.98x in float64: within the host's noise, so the rule does not depend on the substeps.
-# Per-core L2 assumed where the operating system does not report it: the smallest of current
-# x86 server and laptop cores.
-FALLBACK_L2_BYTES = 512 * 1024
-# Per-sample memory of a chunk: the scan's carry and the vmapped temporaries of one step
-# (noise is drawn in the loop; nothing grows with the horizon when no trajectory is saved).
-_PER_SAMPLE_BYTES = 64 * 1024
-SUMMARY_METRICS = ("rms_position_error_m", "rms_force_error_N", "saturation_fraction")
-STATISTICS = ("mean", "p50", "p95", "p99", "max", "cvar90")
 _BATCH_AXIS = "batch"
 
 
@@ -221,15 +191,16 @@ def simulate_scenarios(
 def _chunk_function(
     options: SimulationOptions, gains_axis, with_noise: bool, key_impl, mesh, sensor, metrics
 ):
-    """Jitted (plant, p1, p2, key data, task, gains, model) -> (metrics, status, extra) for
-    one chunk.
+    """Jitted (plant, p1, p2, key data, task, gains, model, numbers) -> (metrics, status,
+    extra) for one chunk. ``options`` is the static part of the run's options (its numbers
+    ``None``); ``numbers`` the other part, combined with it inside the program.
 
     With a ``mesh``, ``shard_map`` runs the same vmapped per-sample program on each device's
     block of the batch (gains and model replicated), so a device computes exactly what the
     single-device function computes for a block of the same size.
     """
 
-    def one(plant, p1, p2, key_data, task, gains, model):
+    def one(plant, p1, p2, key_data, task, gains, model, numbers):
         key = None
         if with_noise and key_impl is None:
             key = key_data
@@ -239,7 +210,7 @@ def _chunk_function(
             plant,
             gains,
             model,
-            options=options,
+            options=eqx.combine(numbers, options),
             task=task,
             sensor=sensor,
             metrics=metrics,
@@ -249,73 +220,20 @@ def _chunk_function(
         )
         return result.metrics, result.status, result.extra_metrics
 
-    fn = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, gains_axis, None))
+    fn = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, gains_axis, None, None))
     if mesh is not None:
         batch, shared = PartitionSpec(_BATCH_AXIS), PartitionSpec()
         gains_spec = shared if gains_axis is None else batch
         fn = jax.shard_map(
             fn,
             mesh=mesh,
-            in_specs=(batch, batch, batch, batch, batch, gains_spec, shared),
+            in_specs=(batch, batch, batch, batch, batch, gains_spec, shared, shared),
             out_specs=batch,
             # The scan's initial carry is built from replicated values and becomes
             # per-device inside the loop; the body has no collectives to check.
             check_vma=False,
         )
     return jax.jit(fn)
-
-
-@functools.cache
-def l2_cache_bytes() -> int:
-    """Per-core L2 cache of this host [bytes], from Linux sysfs; else :data:`FALLBACK_L2_BYTES`."""
-    root = Path("/sys/devices/system/cpu/cpu0/cache")
-    try:
-        for index in sorted(root.glob("index*")):
-            level = (index / "level").read_text().strip()
-            kind = (index / "type").read_text().strip()
-            if level == "2" and kind in ("Unified", "Data"):
-                text = (index / "size").read_text().strip().upper()
-                scale = {"K": 1024, "M": 2**20}.get(text[-1:], 1)
-                return int(text.rstrip("KM")) * scale
-    except (OSError, ValueError):
-        pass
-    return FALLBACK_L2_BYTES
-
-
-def auto_chunk_size(
-    n: int,
-    options: SimulationOptions,
-    itemsize: int = 8,
-    devices: int = 1,
-    budget_bytes: int = DEFAULT_CHUNK_BYTES,
-    cache_bytes: int | None = None,
-) -> int:
-    """Samples per device per compiled call, from the cache size and the dtype.
-
-    On a CPU, the largest power of two whose per-step state (:data:`STATE_VALUES_PER_SAMPLE`
-    values of ``itemsize`` bytes per sample) fills at most :data:`L2_FRACTION` of a core's L2
-    cache (``cache_bytes``; default :func:`l2_cache_bytes`), at least
-    :data:`MIN_CHUNK_SIZE`: on the AMD EPYC host (512 KiB) 64 samples in float64 and 128 in
-    float32, the best chunks measured with and without XLA's multi-output fusion
-    (``benchmarks/results/chunks_amd_mof.md``, ``chunks_amd.md``; see :data:`L2_FRACTION`).
-    On an accelerator, :data:`MAX_CHUNK_SIZE`. Both within ``budget_bytes`` of memory per
-    device (:data:`_PER_SAMPLE_BYTES` per sample) and no larger than needed to hold N samples
-    on ``devices`` devices.
-
-    Sensor noise is drawn inside the loop, so a chunk's memory does not grow with the horizon
-    (``options`` is kept for the signature and a future trajectory-saving mode). Chunking does
-    not change results beyond rounding (other vector widths compile to other kernels).
-    """
-    del options
-    if jax.default_backend() == "cpu":
-        cache = l2_cache_bytes() if cache_bytes is None else int(cache_bytes)
-        fit = int(cache * L2_FRACTION) // (STATE_VALUES_PER_SAMPLE * int(itemsize))
-        best = max(MIN_CHUNK_SIZE, fit)
-    else:
-        best = MAX_CHUNK_SIZE
-    size = max(1, min(MAX_CHUNK_SIZE, best, budget_bytes // _PER_SAMPLE_BYTES))
-    size = 2 ** int(np.floor(np.log2(size)))
-    return max(1, min(size, -(-n // devices)))
 
 
 def _batch_mesh() -> Mesh:
@@ -404,7 +322,12 @@ def run_sweep(
     gains_np = jax.tree.map(np.asarray, gains)
     task_np = jax.tree.map(np.asarray, scenarios.task)
     mesh = _batch_mesh() if sharded else None
-    fn = _chunk_function(options, gains_axis, with_noise, key_impl, mesh, sensor, tuple(metrics))
+    # The options' numbers (tolerances, thresholds, metric_start) are arguments of the
+    # compiled program; only the static fields key it.
+    numbers, program_options = eqx.partition(options, lambda _: True)
+    fn = _chunk_function(
+        program_options, gains_axis, with_noise, key_impl, mesh, sensor, tuple(metrics)
+    )
     if sharded:
         batch_sharding = NamedSharding(mesh, PartitionSpec(_BATCH_AXIS))
         replicated = NamedSharding(mesh, PartitionSpec())
@@ -455,6 +378,7 @@ def run_sweep(
                 jax.tree.map(take, task_np),
                 gains_dev if gains_axis is None else jax.tree.map(take, gains_np),
                 model_dev,
+                numbers,
             )
             # Dispatch this chunk (asynchronous), then fetch the previous one: at most two
             # chunks in flight, and the host work overlaps the computation.
@@ -477,69 +401,9 @@ def run_sweep(
     )
 
 
-def _statistics(values: np.ndarray) -> dict[str, float | None]:
-    if values.size == 0:
-        return {k: None for k in STATISTICS}
-    v = np.sort(values.astype(np.float64))
-    worst = v[-max(1, int(np.ceil(0.1 * v.size))) :]  # the worst 10 % (at least one sample)
-    p50, p95, p99 = np.percentile(v, [50, 95, 99])
-    return {
-        "mean": float(np.mean(v)),
-        "p50": float(p50),
-        "p95": float(p95),
-        "p99": float(p99),
-        "max": float(v[-1]),
-        "cvar90": float(np.mean(worst)),
-    }
-
-
-def summarize(result: SweepResult, metrics: tuple[str, ...] | None = None) -> dict[str, Any]:
-    """Summary of a sweep (the content of ``summary.json``).
-
-    ``{"samples": N, "succeeded": n_ok, "failed": {"count": n, "reasons": {text: count}},
-    <metric>: {"mean", "p50", "p95", "p99", "max", "cvar90"}, ...}`` for every metric in
-    ``metrics`` (by default all of :data:`~jaxhydro.loop.METRIC_NAMES`, which include
-    rms_position_error_m, rms_force_error_N and saturation_fraction, then the sweep's extra
-    metrics). Statistics are over
-    the successful samples only (status ok and finite metrics); a failed sample is never
-    folded in. ``cvar90`` is the mean of the worst (largest) 10 %, at least one sample.
-    Percentiles interpolate linearly (``numpy.percentile``). Statistics are ``None`` when
-    no sample succeeded.
-    """
-    ok = result.ok
-    reasons: dict[str, int] = {}
-    for r in result.failure_reasons():
-        if r != "ok":
-            reasons[r] = reasons.get(r, 0) + 1
-    out: dict[str, Any] = {
-        "samples": result.size,
-        "succeeded": int(ok.sum()),
-        "failed": {"count": int((~ok).sum()), "reasons": reasons},
-    }
-    if metrics is None:
-        metrics = METRIC_NAMES + tuple(result.extra_metrics)
-    for name in metrics:
-        if name in result.extra_metrics:
-            values = result.extra_metrics[name]
-        elif name in METRIC_NAMES:
-            values = getattr(result.metrics, name)
-        else:
-            raise ValueError(f"summarize: unknown metric {name!r}")
-        out[name] = _statistics(np.asarray(values)[ok])
-    return out
-
-
-def failed_indices(result: SweepResult) -> Int[np.ndarray, " F"]:
-    """Indices of the failed samples."""
-    return np.flatnonzero(~result.ok)
-
-
 __all__ = [
     "SweepResult",
     "run_sweep",
     "simulate_scenario",
     "simulate_scenarios",
-    "summarize",
-    "auto_chunk_size",
-    "failed_indices",
 ]

@@ -44,7 +44,8 @@ from ..loop._options import SimulationOptions
 from ..plant._cylinder import null_pressures
 from ..plant._params import PLANT_FIELDS, PlantParams
 from ._losses import LossConfig, sample_costs
-from ._uncertainty import INITIAL_PRESSURES, Scenarios, UncertaintyModel, sample_scenarios
+from ._scenarios import Scenarios, sample_scenarios
+from ._uncertainty import INITIAL_PRESSURES, UncertaintyModel
 
 OBJECTIVES = ("rms_position_error", "cost")
 

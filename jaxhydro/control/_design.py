@@ -5,7 +5,7 @@ The design rules give a working controller without tuning and the tuner's baseli
 1. Force loop. Inside the boundary layer eq. 20 makes S' ~ -(C/C_hat)(K/phi) S: the slope
    ``lambda_F = K/phi`` acts as a discrete-time loop gain at the sampling period T. It is
    capped so that ``lambda_F T (C_max/C_hat) = force_loop_gain_margin`` (0.5): near 1-2 the
-   loop chatters at the Nyquist frequency (notes "What a quick prototype showed").
+   loop chatters at the Nyquist frequency (docs/model.md, "Sampled-data effects").
 2. K from eq. 19 over the uncertainty box, evaluated along the reference (states that track
    y_d exactly, pressures that hold the required force), so the sliding condition holds
    outside the boundary layer; then ``phi = K / lambda_F``.
@@ -22,10 +22,8 @@ The design rules give a working controller without tuning and the tuner's baseli
    ``lambda_o = M/(m gamma) = 4 omega_o`` with ``gamma = 1 mm``, so the switching gain
    ``M = lambda_o m gamma`` keeps sliding for velocity errors up to ``M/m = lambda_o gamma``
    (0.36 m/s on the bucket). That capture range must cover the kick of an initial chamber
-   pressure imbalance: with gamma = 0.1 mm (0.036 m/s) about 9 % of the default uncertainty
-   box (initial pressures anywhere in [P_T, P_S]) lost the velocity estimate and wound up the
-   loop; with 1 mm none did (2048 samples, 20 s). Inside the boundary layer the observer is
-   linear, so gamma does not change its poles.
+   pressure imbalance (see docs/design.md, Observer boundary layer). Inside the boundary
+   layer the observer is linear, so gamma does not change its poles.
 """
 
 from __future__ import annotations
@@ -270,9 +268,8 @@ def design_pid(
     constant speed), gives the feedforward ``k_ff = 1/G`` [V s/m]. With it, ``u = k_ff y_d' +
     k_p e`` leaves ``e' = -G k_p e``: a position bandwidth ``omega_c = G k_p``, chosen a
     fraction of the hydraulic natural frequency (``omega_c = 0.05 omega_h``) so the loop stays
-    clear of the oil-column resonance, which a PID does not damp (on the light bucket axis
-    0.15 omega_h ends in a limit cycle at the 2 ms sampling and 0.075 still rings; 0.05 is
-    smooth on every axis). The integral gain removes steady load errors at
+    clear of the oil-column resonance, which a PID does not damp (see docs/design.md, PID
+    bandwidth). The integral gain removes steady load errors at
     ``omega_i = omega_c / 10``: ``k_i = k_p omega_i``.
     """
     if model is None:

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike
 
+from .._util import is_concrete
 from ..io._files import read_json
 from ..plant._params import NOMINAL_FIELDS, PlantParams, chamber_volumes, hydraulic_force
 from ..plant._valve import regularised_sqrt
@@ -32,8 +33,38 @@ class Gains(eqx.Module):
     M: ArrayLike  # observer switching gain, eq. 25 [kg m/s]
     gamma: ArrayLike  # observer boundary layer on the position error, eq. 25 [m]
 
+    def __check_init__(self):
+        # Concrete values only: traced ones (inside jit/vmap/grad) are the run-time tier,
+        # reported by the simulation's status (RESULTS.nonfinite_input).
+        values = {k: getattr(self, k) for k in GAIN_NAMES}
+        if all(is_concrete(v) for v in values.values()):
+            check_gain_values(values)
+
 
 GAIN_NAMES = ("K", "phi", "k_p", "k_v", "L1", "L2", "M", "gamma")
+# Sign constraints: L1 = 2 omega_o - w/m (design rule) may take either sign; the rest are > 0.
+_ANY_SIGN = ("L1",)
+
+
+def check_gain_values(values: Mapping, where: str = "gains") -> None:
+    """Raise ``ValueError`` naming the first non-numeric, non-finite or non-positive gain.
+
+    ``values`` maps every name of :data:`GAIN_NAMES` to a number or array; every gain but
+    ``L1`` must be > 0 (``K`` and ``phi`` set eq. 20's switching term, ``k_p``, ``k_v`` eq.
+    21's position loop, ``L2``, ``M``, ``gamma`` the observer, eqs. 23-25).
+    """
+    for k in GAIN_NAMES:
+        v = values[k]
+        if isinstance(v, (bool, np.bool_, str)):
+            raise ValueError(f"{where}: field {k!r} is not a number: {v!r}")
+        try:
+            a = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(f"{where}: field {k!r} is not a number: {v!r}") from None
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{where}: field {k!r} must be finite, got {v!r}")
+        if k not in _ANY_SIGN and not np.all(a > 0):
+            raise ValueError(f"{where}: field {k!r} must be > 0, got {v!r}")
 
 
 def gains_from_dict(values: dict) -> Gains:
@@ -57,10 +88,7 @@ def gains_from_dict(values: dict) -> Gains:
             out[k] = float(v)
         except OverflowError:  # an integer beyond the float range
             raise ValueError(f"gains: field {k!r} must be finite, got {v!r}") from None
-        if not (jnp.isfinite(out[k]) and out[k] > 0) and k != "L1":
-            raise ValueError(f"gains: field {k!r} must be finite and > 0, got {values[k]!r}")
-        if not jnp.isfinite(out[k]):
-            raise ValueError(f"gains: field {k!r} must be finite, got {values[k]!r}")
+    check_gain_values(out)
     return Gains(**out)
 
 

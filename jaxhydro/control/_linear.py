@@ -18,15 +18,14 @@ ratios of mass, valve flow gain, bulk modulus and viscous friction. State
 Here ``m``, ``w`` and ``k_h = beta (A1^2/V1 + A2^2/V2)`` are the nominal mass, viscous
 friction and oil-column stiffness. At the nominal plant (all ratios 1) the observer error is
 autonomous, so the spectrum is the position loop's ``m s^2 + k_v s + k_p``, the force loop's
-``-K/phi`` and the observer's error polynomial (:func:`observer_error_polynomial`) --
-``tests/test_linear.py`` checks exactly that.
+``-K/phi`` and the observer's error polynomial (:func:`observer_error_polynomial`).
 
 Off nominal, eq. 21's friction estimate closes a second loop: with a heavier true mass the
 observer reads the missing acceleration as friction (``Ff_hat ~ (1 - m/m_true) F``), which
 eq. 21 feeds back, and with a stiff, fast force loop over soft oil (rho > 1, r_b < 1) the
 over-cancelled hydraulic damping adds to it. The smallest damping ratio of the linear
 spectrum at the box's heavy, fast-valve, soft-oil, low-friction corner is what
-:class:`tuning._objective.StabilityBarrier` bounds (tuning/README.md, "Modal damping").
+:class:`tuning._barriers.StabilityBarrier` bounds (docs/tuning.md).
 """
 
 from __future__ import annotations

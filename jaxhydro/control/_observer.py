@@ -1,4 +1,4 @@
-"""Friction and velocity sliding observer (paper eqs. 23-25, notes "Friction observer").
+"""Friction and velocity sliding observer (paper eqs. 23-25; docs/model.md, observer).
 
 The printed signs of eq. 23 do not give a stable observer; this is the consistent reading:
 

@@ -89,7 +89,7 @@ class AbstractController(eqx.Module):
 def _sliding_mode(inputs, state, model, options, k_p, k_v, K, phi):
     """Eqs. 20-21 with the given position-loop gains; state = previous F_d."""
     est, meas, ref = inputs.estimate, inputs.measurement, inputs.reference
-    gains = Gains(K, phi, k_p, k_v, 0.0, 0.0, 0.0, 0.0)
+    gains = Gains(K, phi, k_p, k_v, 0.0, 1.0, 1.0, 1.0)  # observer gains unused by eqs. 20-21
     f_d = desired_force(
         ref,
         meas.position,

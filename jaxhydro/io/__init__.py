@@ -6,6 +6,7 @@ from ._cache import configure_compilation_cache as configure_compilation_cache
 from ._cpu import configure_cpu as configure_cpu
 from ._logs import Log as Log
 from ._logs import read_log_csv as read_log_csv
+from ._logs import read_log_units as read_log_units
 from ._logs import validate_log as validate_log
 from ._logs import write_log_csv as write_log_csv
 from ._plotting import plot_sweep as plot_sweep
@@ -18,6 +19,7 @@ __all__ = [
     "plot_sweep",
     "plot_trajectory",
     "read_log_csv",
+    "read_log_units",
     "validate_log",
     "write_log_csv",
 ]

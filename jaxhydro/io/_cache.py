@@ -1,14 +1,14 @@
 """Persistent XLA compilation cache for the command-line tools.
 
 A default tuning run compiles a few large programs (the training step's gradient through a
-20 s closed loop, the worst-case search's gradient, the validation sweep): about 45-60 s of
-a ~5 min run on a 2-core CPU (measured with ``JAX_LOG_COMPILES=1``). They depend on the
-shapes, the dtype and the static configuration, not on the plant values or the seed, so a
-second run (another seed, a resumed run, the benchmark's next seed) can load them from disk.
+20 s closed loop, the worst-case search's gradient, the validation sweep); see
+docs/design.md, Compilation cache. They depend on the shapes, the dtype and the static
+configuration, not on the plant values or the seed, so a second run (another seed, a resumed
+run, the benchmark's next seed) can load them from disk.
 :func:`configure_compilation_cache` points JAX's persistent compilation cache
 (``jax_compilation_cache_dir``) at a per-user directory. JAX keys every entry by the
 program, the JAX / jaxlib version, the XLA flags and the devices, so a stale entry is never
-used; the results are bit-identical with or without the cache (``tests/test_cache.py``).
+used; the results are bit-identical with or without the cache.
 """
 
 from __future__ import annotations

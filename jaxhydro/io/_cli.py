@@ -76,7 +76,7 @@ def sweep_memory_bytes(
       sampled batch, its host copy and the results);
     - per compiled chunk: at least one sample per device, each holding its pressure noise
       and a few scan carries of ``num_steps x 2`` values (as
-      :func:`jaxhydro._sweep.auto_chunk_size` counts them);
+      :func:`~jaxhydro.batch.auto_chunk_size` counts them);
     - ``trajectories`` runs re-simulated with their trajectories saved (``15`` values per
       step, on the device and copied to the host).
     """

@@ -1,26 +1,22 @@
 """XLA CPU settings that make the closed loop fast, applied before JAX starts its backend.
 
-Process-wide settings that matter on a CPU (measured in ``benchmarks/``):
+Process-wide settings that matter on a CPU (see docs/design.md, CPU settings):
 
 - **Small while loops as one kernel.** XLA:CPU runs each iteration of a ``while`` loop (our
   ``lax.scan`` over 10,000 control periods) as a sequence of separately dispatched kernels
   unless the loop is "small"; the byte threshold of that test,
   ``xla_cpu_small_while_loop_byte_threshold`` (1 kB by default), is passed through
-  ``--xla_backend_extra_options``. Raising it compiles the whole scan into one kernel: a
-  single float64 trajectory goes from ~200 ms to ~15 ms, ``jax.grad`` through it ~20x
-  faster, and batched sweeps stop paying the thread pool's dispatch and spin overhead.
+  ``--xla_backend_extra_options``. Raising it compiles the whole scan into one kernel, so
+  neither single runs nor batched sweeps pay the thread pool's per-kernel dispatch and spin
+  overhead.
 - **Multi-output fusion (opt-in, forward-only work).** By default XLA:CPU fuses a cheap
   elementwise producer into each of its consumers, computing it once per consumer: in the
   unrolled Runge-Kutta stages of a sweep (each stage's rates feed the next stage and the
-  step's final combination) the compiled loop body held about 2.5x the multiplications and
-  additions that one evaluation of each stage needs (HLO after optimisation, bucket, RK4 x
-  6). The backend option ``xla_cpu_use_multi_output_fusion`` runs XLA's multi-output fusion
-  pass, which fuses such a producer once with its consumers into one kernel with several
-  outputs: ``run_sweep`` 1.59x faster in float64 and 1.68x in float32
-  (``python -m benchmarks.bench_sweep``, ``benchmarks/results/sweep.md``). The tuner's
-  reverse-mode update step, though, ran 11x slower with it (7.65 against 0.684 s; ``python -m
-  benchmarks.bench_train_step --axes bucket --multi-output-fusion``,
-  ``benchmarks/results/train_step_mof.md``), and the option holds for every program of the
+  step's final combination) the compiled loop body holds several times the multiplications
+  and additions that one evaluation of each stage needs. The backend option
+  ``xla_cpu_use_multi_output_fusion`` runs XLA's multi-output fusion pass, which fuses such a
+  producer once with its consumers into one kernel with several outputs: faster forward
+  sweeps, much slower reverse-mode gradients. The option holds for every program of the
   process: off by default, for processes that only run forward sweeps.
 - **One host device per core.** ``jax_num_cpu_devices`` (the
   ``--xla_force_host_platform_device_count`` flag) splits the CPU into devices, so that a

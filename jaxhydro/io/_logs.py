@@ -17,14 +17,21 @@ t [s],u [V],y [m],p1 [Pa],p2 [Pa],ps [Pa]
   ``supply_pressure`` when present.
 
 Each header cell is ``name [unit]``. Accepted units (converted to SI on reading): ``t``: s, ms;
-``u``: V, mV; ``y``: m, mm; pressures: Pa, kPa, MPa, bar. Other columns are ignored (machine
-loggers record more channels). Non-uniform sampling is **rejected**, not resampled: the fit
-replays the command as held between samples, and interpolating a command would invent one the
-valve never saw; resample on the logger side (or with ``numpy.interp`` knowingly) instead.
+``u``: V, mV; ``y``: m, mm; pressures: Pa, kPa, MPa, bar; any other unit is refused.
+:func:`read_log_units` returns the units a file's header names, so that a report can say what
+was converted. Other columns are ignored (machine loggers record more channels).
+
+Non-uniform sampling is **rejected**, not resampled: the fit replays the command as held
+between samples, and interpolating a command would invent one the valve never saw; resample on
+the logger side (or with ``numpy.interp`` knowingly) instead.
+
+Pressures are absolute: a value below ``MIN_PRESSURE`` (-1 MPa; the margin below 0 admits
+sensor noise and offset near zero) is impossible and refused.
 
 Every defect raises ``ValueError`` naming the file, the column and the row (1-based data row and
 file line): a missing or duplicated column, a missing or wrong unit, a non-numeric, empty, NaN
-or infinite value, a short row, non-increasing time or an irregular time step. Nothing is fitted
+or infinite value, a short row, an impossible pressure, non-increasing time or an irregular
+time step. Nothing is fitted
 from a log that does not pass :func:`validate_log`.
 """
 
@@ -56,6 +63,10 @@ MIN_SAMPLES = 10
 # Relative tolerance on the time step: logger clocks stamp with finite resolution (a 2 ms step
 # written with 6 decimals is exact to 1e-6 s, 5e-4 relative); larger deviations are irregular.
 SAMPLING_RTOL = 1e-3
+PRESSURE_COLUMNS = ("p1", "p2", "ps")
+# Lowest accepted absolute pressure [Pa]: 0 less a margin for sensor noise and offset near
+# zero (see docs/design.md, log validation).
+MIN_PRESSURE = -1e6
 _HEADER_CELL = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(?:\[\s*([^\]]*?)\s*\])?\s*$")
 
 
@@ -109,9 +120,13 @@ def _where(source: str) -> str:
 
 
 def validate_log(log: Log) -> Log:
-    """Check a :class:`Log` (shapes, finite values, increasing uniform time); returns it.
+    """Check a :class:`Log` (shapes, finite values, pressures, increasing uniform time).
 
-    Raises ``ValueError`` naming the column and the 1-based data row of the first defect.
+    Returns ``log``. Raises ``ValueError`` naming the column and the 1-based data row of the
+    first defect: a missing required column, a non-numeric or non-1-D column, columns of
+    different lengths, fewer than ``MIN_SAMPLES`` rows, a NaN or infinite value, a pressure
+    below ``MIN_PRESSURE`` [Pa], non-increasing time, or a time step that differs from the
+    mean step by more than ``SAMPLING_RTOL`` (relative).
     """
     where = _where(log.source)
     cols = {}
@@ -141,6 +156,17 @@ def validate_log(log: Log) -> Log:
             raise ValueError(
                 f"{where}column {c!r}, row {i + 1}: value {float(a[i])!r} is not finite"
             )
+    for c in PRESSURE_COLUMNS:
+        if c not in cols:
+            continue
+        bad = np.flatnonzero(cols[c] < MIN_PRESSURE)
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(
+                f"{where}column {c!r}, row {i + 1}: pressure {float(cols[c][i])!r} Pa is "
+                f"impossible (absolute pressures are >= 0; accepted down to {MIN_PRESSURE:g} Pa "
+                "for sensor noise); check the column's unit and the sensor's offset"
+            )
     t = cols["t"]
     dt = np.diff(t)
     bad = np.flatnonzero(dt <= 0)
@@ -162,8 +188,9 @@ def validate_log(log: Log) -> Log:
     return log
 
 
-def _parse_header(row: list[str], where: str) -> dict[str, tuple[int, float]]:
-    found: dict[str, tuple[int, float]] = {}
+def _parse_header(row: list[str], where: str) -> dict[str, tuple[int, float, str]]:
+    """``{column: (index, factor to SI, unit as written)}`` of the known columns of ``row``."""
+    found: dict[str, tuple[int, float, str]] = {}
     for j, cell in enumerate(row):
         m = _HEADER_CELL.match(cell)
         if m is None:
@@ -182,9 +209,10 @@ def _parse_header(row: list[str], where: str) -> dict[str, tuple[int, float]]:
         factors = UNIT_FACTORS[name]
         if unit not in factors:
             raise ValueError(
-                f"{where}column {name!r} has unit {unit!r}; expected one of {', '.join(factors)}"
+                f"{where}column {name!r} has unit {unit!r}; expected one of {', '.join(factors)} "
+                f"(SI: {SI_UNITS[name]})"
             )
-        found[name] = (j, factors[unit])
+        found[name] = (j, factors[unit], unit)
     missing = [c for c in REQUIRED_COLUMNS if c not in found]
     if missing:
         raise ValueError(
@@ -194,13 +222,8 @@ def _parse_header(row: list[str], where: str) -> dict[str, tuple[int, float]]:
     return found
 
 
-def read_log_csv(path: str | Path) -> Log:
-    """Read and validate a log CSV (module docstring): a :class:`Log` in SI units.
-
-    Raises ``ValueError`` naming the file, column and row of the first defect.
-    """
-    path = Path(path)
-    where = f"{path}: "
+def _read_rows(path: Path) -> tuple[list[list[str]], int]:
+    """The CSV rows of ``path`` from its header on, and the 0-based line of the header."""
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -218,13 +241,38 @@ def read_log_csv(path: str | Path) -> Log:
         rows = list(csv.reader(lines[first:]))
     except csv.Error as err:
         raise ValueError(f"{path}: not valid CSV (row {err}): {err}") from None
+    return rows, first
+
+
+def read_log_units(path: str | Path) -> dict[str, str]:
+    """The units of the known columns of a log CSV's header, ``{column: unit}`` as written.
+
+    :func:`read_log_csv` converts every column to the SI unit of ``SI_UNITS``; this tells a
+    report which columns were converted (e.g. ``{"y": "mm", ...}``). Raises ``ValueError``
+    as :func:`read_log_csv` does for a missing file or a bad header.
+    """
+    path = Path(path)
+    rows, _ = _read_rows(path)
+    return {c: unit for c, (_, _, unit) in _parse_header(rows[0], f"{path}: ").items()}
+
+
+def read_log_csv(path: str | Path) -> Log:
+    """Read and validate a log CSV (module docstring): a :class:`Log` in SI units.
+
+    Columns in other accepted units (``ms``, ``mV``, ``mm``, ``kPa``, ``MPa``, ``bar``) are
+    converted to SI (:func:`read_log_units` names them). Raises ``ValueError`` naming the
+    file, column and row of the first defect.
+    """
+    path = Path(path)
+    where = f"{path}: "
+    rows, first = _read_rows(path)
     header = _parse_header(rows[0], where)
     values = {c: [] for c in header}
     for i, row in enumerate(rows[1:]):
         line = first + 2 + i
         if not row or all(cell.strip() == "" for cell in row):
             raise ValueError(f"{where}row {i + 1} (line {line}) is empty")
-        for c, (j, factor) in header.items():
+        for c, (j, factor, _) in header.items():
             if j >= len(row):
                 raise ValueError(
                     f"{where}column {c!r}, row {i + 1} (line {line}): missing value "
@@ -265,4 +313,12 @@ def write_log_csv(path: str | Path, log: Log) -> Path:
     return path
 
 
-__all__ = ["Log", "read_log_csv", "write_log_csv", "validate_log", "COLUMNS", "SI_UNITS"]
+__all__ = [
+    "Log",
+    "read_log_csv",
+    "read_log_units",
+    "write_log_csv",
+    "validate_log",
+    "COLUMNS",
+    "SI_UNITS",
+]

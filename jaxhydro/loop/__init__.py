@@ -4,40 +4,38 @@ from ._closed_loop import RESULTS as RESULTS
 from ._closed_loop import LoopState as LoopState
 from ._closed_loop import SimulationResult as SimulationResult
 from ._closed_loop import Trajectory as Trajectory
-from ._closed_loop import initial_loop_state as initial_loop_state
 from ._closed_loop import simulate as simulate
 from ._closed_loop import status_message as status_message
+from ._digging import digging_reference as digging_reference
+from ._digging import digging_task as digging_task
 from ._metrics import METRIC_NAMES as METRIC_NAMES
 from ._metrics import AbstractMetric as AbstractMetric
 from ._metrics import HydraulicEnergy as HydraulicEnergy
 from ._metrics import Metrics as Metrics
-from ._metrics import MetricsAccumulator as MetricsAccumulator
 from ._metrics import MotionRestError as MotionRestError
 from ._metrics import PressureMetrics as PressureMetrics
 from ._metrics import SettlingTime as SettlingTime
 from ._metrics import SlidingGainDemand as SlidingGainDemand
 from ._metrics import StepSample as StepSample
 from ._options import SimulationOptions as SimulationOptions
+from ._recorded import RecordedReference as RecordedReference
 from ._references import AbstractReference as AbstractReference
 from ._references import PointToPointReference as PointToPointReference
-from ._references import RecordedReference as RecordedReference
 from ._references import SinusoidReference as SinusoidReference
 from ._references import TrapezoidalReference as TrapezoidalReference
 from ._references import check_reference as check_reference
-from ._references import digging_reference as digging_reference
 from ._references import paper_reference as paper_reference
 from ._sensors import AbstractSensor as AbstractSensor
 from ._sensors import PressureNoiseSensor as PressureNoiseSensor
 from ._sensors import pressure_noise as pressure_noise
-from ._tasks import Sampled as Sampled
+from ._task_distribution import Sampled as Sampled
+from ._task_distribution import TaskDistribution as TaskDistribution
+from ._task_distribution import default_task_distribution as default_task_distribution
+from ._task_distribution import load_task_distribution as load_task_distribution
+from ._task_sampling import sample_tasks as sample_tasks
 from ._tasks import Task as Task
-from ._tasks import TaskDistribution as TaskDistribution
-from ._tasks import default_task_distribution as default_task_distribution
-from ._tasks import digging_task as digging_task
-from ._tasks import load_task_distribution as load_task_distribution
 from ._tasks import paper_task as paper_task
 from ._tasks import point_to_point_task as point_to_point_task
-from ._tasks import sample_tasks as sample_tasks
 
 __all__ = [
     "AbstractMetric",
@@ -48,12 +46,10 @@ __all__ = [
     "digging_reference",
     "digging_task",
     "HydraulicEnergy",
-    "initial_loop_state",
     "load_task_distribution",
     "LoopState",
     "METRIC_NAMES",
     "Metrics",
-    "MetricsAccumulator",
     "MotionRestError",
     "paper_reference",
     "paper_task",

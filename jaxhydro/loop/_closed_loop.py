@@ -60,6 +60,7 @@ class RESULTS(enum.IntFlag):
     observer_implausible = 16
     pressure_pinned = 32
     large_error = 64
+    chattering = 128
 
     @property
     def message(self) -> str:
@@ -77,6 +78,7 @@ _MESSAGES = {
     RESULTS.observer_implausible: "observer estimate implausible",
     RESULTS.pressure_pinned: "pressure pinned at a bound",
     RESULTS.large_error: "RMS error beyond max_rms_error_fraction of the stroke",
+    RESULTS.chattering: "valve command chatters beyond max_valve_variation_fraction",
 }
 
 
@@ -416,15 +418,17 @@ def simulate(
     extra0 = tuple(m.init(dtype) for m in metrics)
     carry0 = (state0, init_accumulator(dtype), extra0, status0)
     # Per-step checkpoint: no effect on the forward pass or forward-mode AD; in reverse mode
-    # the scan stores only each step's carry and recomputes the body in the backward pass,
-    # which on CPU is ~2x faster than storing every residual and ~16x smaller
-    # (benchmarks/bench_gradient.py).
+    # the scan stores only each step's carry and recomputes the body in the backward pass
+    # (see docs/design.md, "Checkpointed scan").
     (final, acc, extra, status), traj = jax.lax.scan(
         jax.checkpoint(step, prevent_cse=False), carry0, jnp.arange(n)
     )
     result_metrics = finalize(acc)
     large = result_metrics.rms_position_error_m > options.max_rms_error_fraction * stroke
     status = status | _flag(large, RESULTS.large_error)
+    mean_step = acc.total_variation / jnp.maximum(acc.count, 1.0)  # mean |u_k - u_{k-1}| [V]
+    chatters = mean_step > options.max_valve_variation_fraction * 2 * plant.max_voltage
+    status = status | _flag(chatters, RESULTS.chattering)
     extra_metrics = {}
     for m, a in zip(metrics, extra, strict=True):
         extra_metrics.update(m.finalize(a))

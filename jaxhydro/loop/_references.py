@@ -12,11 +12,11 @@ Concrete references (equinox's abstract/final pattern: each of these is final):
 - :class:`SinusoidReference`: the paper's sinusoid (Section V), ``paper_reference``;
 - :class:`PointToPointReference`: smooth rest-to-rest moves through waypoints (minimum-jerk
   quintic, or a septic profile with continuous jerk), e.g. the digging cycle of
-  :func:`digging_reference`;
+  :func:`~jaxhydro.loop.digging_reference` (``_digging.py``);
 - :class:`TrapezoidalReference`: trapezoidal velocity with smoothed corners (triangular when a
   move is too short to reach the maximum velocity);
-- :class:`RecordedReference`: a C2 cubic spline (interpax) through samples ``(t, y)``, e.g.
-  from a CSV file.
+- :class:`~jaxhydro.loop.RecordedReference` (``_recorded.py``): a C2 cubic spline (interpax)
+  through samples ``(t, y)``, e.g. from a CSV file.
 
 :func:`check_reference` verifies, for concrete values, that a reference stays inside the stroke
 ``[0, L]`` at every control instant. Extension point: subclass :class:`AbstractReference` and
@@ -27,11 +27,9 @@ from __future__ import annotations
 
 import abc
 import math
-from pathlib import Path
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import equinox as eqx
-import interpax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -40,11 +38,8 @@ from jaxtyping import Array, ArrayLike, Float
 from .._util import all_concrete as _all_concrete
 from .._util import float_array as _float_array
 from .._util import is_concrete as _is_concrete
-from ..io._files import read_samples_csv
-from ..plant._params import AXES, PlantParams, load_axis
 
 PROFILES = ("minimum_jerk", "septic")
-DIGGING_PHASES = ("approach", "penetrate", "drag", "lift", "dump", "return")
 
 
 class AbstractReference(eqx.Module):
@@ -341,192 +336,6 @@ class TrapezoidalReference(AbstractReference):
         return y, v, a, j
 
 
-# --- recorded samples ---------------------------------------------------------------------------
-
-BC_TYPES = ("not-a-knot", "natural", "clamped")
-
-
-class RecordedReference(AbstractReference):
-    """A reference through recorded samples ``(t_i, y_i)``: a C2 cubic spline.
-
-    Built with interpax's ``CubicSpline`` (the scipy algorithm in JAX; ``bc_type``
-    "not-a-knot" by default, "clamped" for zero end slopes, or "natural"); derivatives are
-    those of the spline (y_d''' is piecewise constant: it jumps at the samples). Outside
-    ``[t_0, t_N]`` the reference holds its end value with zero derivatives. With samples at
-    1 kHz of a smooth signal the position error is at rounding level; each further derivative
-    loses about one power of the sample spacing (tests/test_references.py).
-
-    Array leaves may carry leading batch axes (same number of samples).
-    """
-
-    times: Float[Array, "*batch n"]  # sample times, strictly increasing [s]
-    coefficients: Float[Array, "*batch 4 n-1"]  # per interval, highest power first [m/s^(3-i)]
-
-    def __init__(self, times, positions, bc_type: str = "not-a-knot"):
-        times, positions = _float_array(times), _float_array(positions)
-        if bc_type not in BC_TYPES:
-            raise ValueError(f"RecordedReference.bc_type: unknown {bc_type!r}; choose {BC_TYPES}")
-        if times.ndim != 1 or positions.shape != times.shape:
-            raise ValueError(
-                "RecordedReference: times and positions must be 1-D of equal length, got "
-                f"shapes {times.shape} and {positions.shape} (batch with jax.vmap)"
-            )
-        if times.shape[0] < 4:
-            raise ValueError(f"RecordedReference: needs at least 4 samples, got {times.shape[0]}")
-        if _all_concrete(times, positions):
-            t, y = np.asarray(times), np.asarray(positions)
-            if not np.all(np.isfinite(t)) or not np.all(np.isfinite(y)):
-                raise ValueError("RecordedReference: times and positions must be finite")
-            bad = np.flatnonzero(np.diff(t) <= 0)
-            if bad.size:
-                i = int(bad[0]) + 1
-                raise ValueError(
-                    f"RecordedReference.times: sample {i} (t = {t[i]!r}) does not increase "
-                    f"from sample {i - 1} (t = {t[i - 1]!r})"
-                )
-        # interpax builds the spline with implicit rank promotion.
-        with jax.numpy_rank_promotion("allow"), jax.numpy_dtype_promotion("standard"):
-            spline = interpax.CubicSpline(times, positions, bc_type=bc_type, check=False)
-        self.times = spline.x
-        self.coefficients = spline.c
-
-    @classmethod
-    def from_csv(cls, path: str | Path, bc_type: str = "not-a-knot") -> RecordedReference:
-        """Load samples from a CSV file with header ``t [s],y [m]`` (time increasing).
-
-        ``ValueError`` names the column and row of a bad file (missing column, wrong unit,
-        non-numeric or non-finite value, time not increasing, fewer than 4 rows).
-        """
-        t, y = read_samples_csv(path, (("t", "s"), ("y", "m")), min_rows=4)
-        return cls(t, y, bc_type)
-
-    def __call__(self, t):
-        times, c = self.times, self.coefficients
-        t = jnp.asarray(t, times.dtype)
-        tc = jnp.clip(t, times[0], times[-1])
-        i = jnp.clip(jnp.searchsorted(times, tc, side="right"), 1, times.shape[0] - 1) - 1
-        h = tc - times[i]
-        c3, c2, c1, c0 = c[0, i], c[1, i], c[2, i], c[3, i]
-        inside = (t >= times[0]) & (t <= times[-1])
-        y = c0 + h * (c1 + h * (c2 + h * c3))
-        v = jnp.where(inside, c1 + h * (2.0 * c2 + 3.0 * h * c3), 0.0)
-        a = jnp.where(inside, 2.0 * c2 + 6.0 * h * c3, 0.0)
-        j = jnp.where(inside, 6.0 * c3, 0.0)
-        return y, v, a, j
-
-
-# --- digging cycle --------------------------------------------------------------------------------
-
-
-class DiggingCycle(NamedTuple):
-    """Per-axis rest poses (fractions of the stroke) and phase durations of a digging cycle.
-
-    ``direction``: +1 if the axis pushes the tool into the soil by extending, -1 by
-    retracting. ``contact``: pose where the tool meets the soil (end of "approach").
-    ``durations`` [s]: approach, penetrate, drag, lift, dump, return. Engineering estimates
-    (E): poses of a typical backhoe cycle, durations chosen so that no phase's peak velocity
-    (1.875 x distance / duration) exceeds about 55 % of the axis's valve-limited no-load
-    speed at +-10 V (bucket 0.15-0.18 m/s, stick 0.19-0.22 m/s, boom 0.22 m/s), which
-    leaves the controller authority to reject the soil load.
-    """
-
-    direction: int
-    start: float
-    contact: float
-    lift: float
-    dump: float
-    durations: tuple[float, float, float, float, float, float]
-
-
-# Typical backhoe conventions (E): the bucket cylinder curls the bucket by extending, the
-# stick cylinder crowds the stick in by extending, the boom cylinder lowers the boom by
-# retracting. Each cycle starts and ends at ``start``, on the free side of the contact pose,
-# so the approach moves towards the soil.
-DIGGING_CYCLES: dict[str, DiggingCycle] = {
-    "bucket": DiggingCycle(1, 0.20, 0.30, 0.70, 0.25, (1.5, 1.0, 1.5, 2.0, 3.0, 1.0)),
-    "stick": DiggingCycle(1, 0.15, 0.20, 0.60, 0.30, (1.5, 1.0, 1.5, 2.0, 2.0, 1.5)),
-    "boom": DiggingCycle(-1, 0.60, 0.45, 0.75, 0.70, (1.5, 1.0, 1.5, 2.5, 1.0, 1.5)),
-}
-
-
-def _axis_and_stroke(axis_or_plant, axis: str | None) -> tuple[str, Any]:
-    if isinstance(axis_or_plant, PlantParams):
-        name = "bucket" if axis is None else axis
-        stroke = axis_or_plant.stroke
-    elif isinstance(axis_or_plant, str):
-        if axis is not None and axis != axis_or_plant:
-            raise ValueError(f"axis: {axis!r} contradicts {axis_or_plant!r}")
-        name = axis_or_plant
-        if name not in AXES:
-            raise ValueError(f"axis: unknown axis {name!r}; choose from {AXES}")
-        stroke = load_axis(name).stroke
-    else:
-        raise ValueError(f"expected an axis name or PlantParams, got {type(axis_or_plant)}")
-    if name not in DIGGING_CYCLES:
-        raise ValueError(f"axis: unknown axis {name!r}; choose from {tuple(DIGGING_CYCLES)}")
-    return name, stroke
-
-
-def digging_reference(
-    axis_or_plant: str | PlantParams,
-    *,
-    axis: str | None = None,
-    depth: ArrayLike = 0.06,
-    drag: ArrayLike = 0.04,
-    durations: ArrayLike | None = None,
-    time_scale: ArrayLike = 1.0,
-    start_time: ArrayLike = 0.5,
-    cycle: DiggingCycle | None = None,
-    profile: str = "minimum_jerk",
-) -> PointToPointReference:
-    """One digging cycle of an axis: approach, penetrate, drag, lift, dump, return.
-
-    A :class:`PointToPointReference` with ``labels = DIGGING_PHASES``, moving back to back
-    (rest-to-rest at each phase boundary) through the rest poses of ``DIGGING_CYCLES[axis]``
-    (fractions of the stroke L; or ``cycle``):
-
-        start -> contact -> contact + dir depth -> contact + dir (depth + drag) -> lift
-              -> dump -> start
-
-    ``depth`` and ``drag`` are fractions of the stroke travelled past the soil contact while
-    penetrating and dragging, in the axis's penetration direction ``dir``; ``durations`` [s]
-    the six phase durations (default ``cycle.durations``), multiplied by ``time_scale``;
-    ``start_time`` [s] the rest before the approach. ``axis_or_plant``: an axis name (its
-    shipped stroke) or a plant (its stroke; the cycle of ``axis``, default "bucket").
-
-    Phase boundaries: ``ref.phase("penetrate")`` etc. (times and positions); the soil contact
-    position is ``ref.phase("penetrate").y_start``. Scalar arguments only; build a batch with
-    ``jax.vmap`` (as :func:`~jaxhydro.sample_tasks` does).
-    """
-    name, stroke = _axis_and_stroke(axis_or_plant, axis)
-    c = DIGGING_CYCLES[name] if cycle is None else cycle
-    return _cycle_reference(stroke, c, depth, drag, durations, time_scale, start_time, profile)
-
-
-def _cycle_reference(stroke, c, depth, drag, durations, time_scale, start_time, profile):
-    stroke = _float_array(stroke)
-    dtype = stroke.dtype
-    depth, drag = jnp.asarray(depth, dtype), jnp.asarray(drag, dtype)
-    d = float(c.direction)
-    fractions = [
-        jnp.asarray(c.start, dtype),
-        jnp.asarray(c.contact, dtype),
-        c.contact + d * depth,
-        c.contact + d * (depth + drag),
-        jnp.asarray(c.lift, dtype),
-        jnp.asarray(c.dump, dtype),
-        jnp.asarray(c.start, dtype),
-    ]
-    waypoints = stroke * jnp.stack(fractions)
-    durs = jnp.asarray(c.durations if durations is None else durations, dtype)
-    if durs.shape != (len(DIGGING_PHASES),):
-        raise ValueError(f"durations: need {len(DIGGING_PHASES)} phase durations, got {durs}")
-    durs = durs * jnp.asarray(time_scale, dtype)
-    return PointToPointReference.from_moves(
-        waypoints, durs, 0.0, jnp.asarray(start_time, dtype), profile, DIGGING_PHASES
-    )
-
-
 # --- stroke check ---------------------------------------------------------------------------------
 
 
@@ -543,6 +352,8 @@ def _sample_positions(reference, times, batched: bool):
 
 def _core_leaf(reference) -> Array | None:
     """A leaf of a shipped reference whose unbatched rank is 1 (None for other references)."""
+    from ._recorded import RecordedReference  # _recorded.py builds on this module
+
     if isinstance(reference, (PointToPointReference, TrapezoidalReference)):
         return reference.waypoints
     if isinstance(reference, RecordedReference):
@@ -600,17 +411,12 @@ def check_reference(
 
 
 __all__ = [
+    "PROFILES",
     "AbstractReference",
-    "SinusoidReference",
-    "PointToPointReference",
-    "TrapezoidalReference",
-    "RecordedReference",
     "Phase",
-    "DiggingCycle",
-    "DIGGING_CYCLES",
-    "DIGGING_PHASES",
-    "paper_reference",
-    "digging_reference",
+    "PointToPointReference",
+    "SinusoidReference",
+    "TrapezoidalReference",
     "check_reference",
-    "read_samples_csv",
+    "paper_reference",
 ]

@@ -51,12 +51,8 @@ def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
     - in a float32 run, the two words give both normals at once by the Box-Muller transform
       (:func:`box_muller_from_bits`; tails cut at ``sqrt(2 ln 2^23) = 5.65``): a logarithm, a
       square root and two short polynomials where ``erfinv`` costs a ``log1p`` and two
-      degree-8 polynomials per normal. Float32 sweeps ran 1.21x faster with it, on a loaded
-      host (``benchmarks/results/noise_transform.md``, rounds 1.09-1.74x; float32's loop
-      body 1256 operations against 1300, ``hlo_ops_noise.md``); float64 runs, the tuner's and its
-      published tables among them, keep the transform of earlier versions and their results
-      bit for bit. So a float32 and a float64 run of one scenario see other noise of the same
-      distribution.
+      degree-8 polynomials per normal. A float32 and a float64 run of one scenario therefore
+      see other noise of the same distribution. See docs/design.md, Noise transform per dtype.
 
     Distinct steps are distinct counters, so the draws are independent across steps and
     channels (tested in both dtypes: mean, variance, lag-1 autocorrelation, cross
@@ -67,8 +63,7 @@ def pressure_noise(key: PRNGKeyArray, step: ArrayLike, dtype) -> tuple:
     The block is computed by :func:`threefry_2x32_unrolled`, bit for bit
     ``jax.extend.random.threefry_2x32(key, (step, 0))`` (tested), whose CPU lowering is a
     loop of its five rounds: a loop inside the sweep's step loop, which XLA does not fuse with
-    the step's arithmetic; with it float32 sweeps ran 1.21x slower
-    (``benchmarks/results/throughput_threefry.md``).
+    the step's arithmetic. See docs/design.md, Unrolled Threefry.
     """
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         if "threefry" not in str(jax.random.key_impl(key)):
@@ -115,9 +110,8 @@ def normal_from_bits(bits: ArrayLike) -> ArrayLike:
     ``sqrt(2) erfinv(u)``, ``|z| <= 5.3``.
 
     ``u`` is built in integer arithmetic and converted once, exactly, so no floating-point
-    rewrite by the compiler can move it onto +-1. (An earlier ``2 x - 3 + 2^-23`` from the
-    float ``x`` in [1, 2) was rewritten under ``jit`` so that ``k = 0`` gave ``u = -1`` and
-    ``z = -inf``: one draw in 2^23, a non-finite pressure reading in ~0.2 % of 20 s runs.)
+    rewrite by the compiler can move it onto +-1 (where ``z`` would be infinite). See
+    docs/design.md, Exact uniforms for the noise.
     """
     k = (jnp.asarray(bits, jnp.uint32) >> jnp.uint32(9)).astype(jnp.int32)  # [0, 2^23)
     u = (2 * k + (1 - 2**23)).astype(jnp.float32) * jnp.float32(2.0**-23)  # exact

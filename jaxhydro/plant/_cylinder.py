@@ -1,4 +1,4 @@
-"""Asymmetric single-rod cylinder with a 4-way servo valve (paper eqs. 1-3, notes "Plant").
+"""Asymmetric single-rod cylinder with a 4-way servo valve (paper eqs. 1-3, docs/model.md, "Plant").
 
 State ``[y, v, p1, p2]``: piston displacement from full retraction [m], velocity [m/s], cap-side
 pressure [Pa], rod-side pressure [Pa].
@@ -55,8 +55,8 @@ def plant_vector_field(
 ) -> PlantState:
     """Time derivative of the plant state for effective spool opening ``spool`` [V].
 
-    ``task_load``: a task force opposing extension [N] (:mod:`jaxhydro._loads`), on top of
-    the plant's constant ``external_load``.
+    ``task_load``: a task force opposing extension [N] (:class:`~jaxhydro.plant.AbstractLoad`),
+    on top of the plant's constant ``external_load``.
 
     **Divisions in float32.** A division costs many multiplications on a CPU. In float32
     the field divides once per evaluation, where eqs. 1-3 as written divide seven times:
@@ -64,13 +64,9 @@ def plant_vector_field(
     ``1 / v_s`` and ``1 / v_eps`` in the friction: reciprocals of loop-invariant parameters are
     computed once per run, since XLA hoists them out of the loop and the Runge-Kutta stages
     share them), and the two flows' and the two chambers' quotients come from one division
-    (below). Float32 sweeps ran 1.26x faster (``benchmarks/results/throughput_divisions.md``);
-    the rates differ from the quotients' by rounding only (tested against the equations as
-    written, within 32 eps of the scale of their terms). Float64 keeps the quotients as
-    written, bit for bit the results of earlier versions: the tuner runs in float64, and its
-    published tables (``benchmarks/results/tuning.md``) reproduce to the last digit only with
-    the same rounding (with this form in float64 too, the default bucket run's result moved
-    from 0.259 to 0.255 mm).
+    (below). The rates differ from the quotients' by rounding only (within 32 eps of the
+    scale of their terms). Float64 keeps the quotients as written (eqs. 1-3), so float64
+    results keep their rounding. See docs/design.md, Divisions in float32.
     """
     y, v, p1, p2 = state.position, state.velocity, state.p_cap, state.p_rod
     v1, v2 = chamber_volumes(y, plant)

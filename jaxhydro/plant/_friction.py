@@ -1,4 +1,4 @@
-"""Cylinder friction: viscous + smooth Coulomb (+ optional Stribeck) (notes "Plant")."""
+"""Cylinder friction: viscous + smooth Coulomb (+ optional Stribeck) (docs/model.md, "Plant")."""
 
 from __future__ import annotations
 

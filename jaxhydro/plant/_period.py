@@ -13,19 +13,18 @@ spool's start position held (zero-order hold). Integrators (``SimulationOptions.
 - ``"diffeqsolve"`` calls :func:`diffrax.diffeqsolve` once per period with
   ``ConstantStepSize``, and ``"adaptive"`` with a ``PIDController``.
 - ``"reference"``: the reference-accuracy mode (:func:`_reference_period`): adaptive steps
-  with an error estimate on the state scaled by (stroke, 1 m/s, P_S), for every case of
-  ``benchmarks/bench_integrators.py`` (gates, end stops, valve steps) without failure.
+  with an error estimate on the state scaled by (stroke, 1 m/s, P_S), the accuracy reference
+  for the fixed-step integrators.
 
 Stiffness. Near a vanishing orifice drop (a chamber at the tank or the supply
 pressure: resting against an end stop, a start at 0 Pa) the laminar orifice mode
 ``lambda = beta k_v |u| / (V sqrt(p_tr))`` (:func:`pressure_stiffness`) reaches 4.0e3 1/s
 for the nominal boom and 6.7e3 1/s at the box corner (k_v x1.4, beta x1.2): with RK4 (real
-stability limit h lambda = 2.785) that needs h <= 0.42 ms, 5 substeps of a 2 ms period; the
-earlier default of 2 was unstable there and settled to spurious states. End-stop contact
-(k = 1e8 N/m on a 150 kg bucket: 0.8e3 rad/s) and the pressure gates are resolved by accuracy,
-not stability. The default (``SimulationOptions``: RK4, 6 substeps, h = 0.33 ms, h lambda
-<= 2.23 at the box corner) is the cheapest setting measured within 0.1 % of stroke and of
-P_S on every case and corner (``benchmarks/results/integrators.md``).
+stability limit h lambda = 2.785) that needs h <= 0.42 ms, at least 5 substeps of a 2 ms
+period. End-stop contact (k = 1e8 N/m on a 150 kg bucket: 0.8e3 rad/s) and the pressure gates
+are resolved by accuracy, not stability. The default (``SimulationOptions``: RK4, 6 substeps,
+h = 0.33 ms, h lambda <= 2.23 at the box corner) stays within 0.1 % of stroke and of P_S of
+the reference integrator. See docs/design.md, Integrator substeps.
 """
 
 from __future__ import annotations
@@ -97,8 +96,8 @@ def _explicit_rk_step(tableau, elapsed: float, h: float, y, args):
     ``elapsed``: start of the step after the period start [s] (static). The same arithmetic
     as the diffrax solver's ``step`` (``y_i = y0 + h sum_j a_ij k_j``, ``y1 = y0 + h sum_j
     b_j k_j``), but diffrax runs the stages in a ``while`` loop over a stacked stage array;
-    unrolled, a period is a few fused elementwise kernels: on CPU several times faster for
-    batched runs and about 20x faster under ``jax.grad``.
+    unrolled, a period is a few fused elementwise kernels. See docs/design.md, Unrolled
+    Runge-Kutta stages.
     """
     a_lower, b_sol, c = tableau
 
@@ -267,12 +266,10 @@ def _reference_period(state: PlantState, t0, t1, args: PeriodArgs, options):
     L-stable ESDIRK, for the laminar orifice modes at any step; slower per step). The state
     is divided by (stroke, 1 m/s, P_S, P_S), so ``options.reference_rtol``/``_atol`` are
     relative to those scales (1e-10: 0.04 nm of a 0.4 m stroke, 1.4 mPa of 14 MPa);
-    unscaled, an atol in pascals near p = 0 drives the step size to nothing. At 1e-8 Tsit5
-    accepted a step whose stages all lay beyond the relief gate (boom valve steps at the
-    stiff corner: 1.3e-3 of P_S off); 1e-10 costs about the same per period (the per-period
-    overhead of ``diffeqsolve`` dominates) and agrees with scipy to 1e-8. The PID
+    unscaled, an atol in pascals near p = 0 drives the step size to nothing. See
+    docs/design.md, Reference integrator tolerance. The PID
     controller rejects steps across the pressure gates' and the end stops' kinks (the
-    end-stop force is continuous, :func:`~jaxhydro._plant.end_stop_force`), so no event
+    end-stop force is continuous, :func:`~jaxhydro.plant.end_stop_force`), so no event
     location is needed.
     """
     scale = _scales(args.plant)
@@ -316,18 +313,17 @@ def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options):
                 state = _explicit_rk_step(tableau, elapsed, h, state, args)
                 # Project onto [0, relief] after every step, not only per period: a step that
                 # crosses a pressure gate overshoots it, and the overshoot (a negative
-                # pressure the gate then holds) would persist to the period's end. Measured
-                # on the boom valve steps at the stiff corner, RK4 x 8: 7.2e-4 -> 5.6e-5 of P_S.
+                # pressure the gate then holds) would persist to the period's end. See
+                # docs/design.md, Per-substep pressure projection.
                 return clip_pressures(state, args.plant)
 
             if options.unroll_substeps:  # None (auto) outside run_sweep: the loop
                 for i in range(options.substeps):
                     state = substep(i * h, state)
             else:
-                # One substep in a fori_loop: the same arithmetic with a traced offset. The
-                # program is substeps times smaller: on the bucket with 6 substeps, jit of one
-                # trajectory compiled in 1.4 s instead of 73 s and jit(grad) in 12 s instead of
-                # 139 s (loaded 2-core CPU); a vmapped sweep runs ~1.5x slower than unrolled.
+                # One substep in a fori_loop: the same arithmetic with a traced offset, and a
+                # program substeps times smaller (faster to compile, slower to run). See
+                # docs/design.md, Substep loop or unrolled substeps.
                 state = jax.lax.fori_loop(
                     0, options.substeps, lambda i, s: substep(i * h, s), state
                 )

@@ -39,7 +39,7 @@ class ETDRK4:
 
     Not a general-purpose diffrax solver: a name for ``SimulationOptions.solver`` that makes
     :func:`jaxhydro.plant.integrate_period` split the plant's vector field as ``L x + N(x)``, with
-    ``L`` the diagonal pressure stiffness (:func:`jaxhydro._integrate.pressure_stiffness`),
+    ``L`` the diagonal pressure stiffness (:func:`~jaxhydro.plant.pressure_stiffness`),
     and integrate the stiff part exactly. Fixed steps only (``integrator="steps"``).
     """
 

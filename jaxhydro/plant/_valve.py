@@ -1,4 +1,4 @@
-"""4-way critically-centred servo valve: turbulent orifice flows (paper eq. 3, notes "Plant")."""
+"""4-way critically-centred servo valve: turbulent orifice flows (paper eq. 3; docs/model.md)."""
 
 from __future__ import annotations
 
@@ -18,9 +18,7 @@ def regularised_sqrt(dp: ArrayLike, transition_pressure: ArrayLike):
     (two square roots, one division; relative error within the first-order rounding bound
     of 6 eps, tested against 50-digit decimal arithmetic). The algebraically equal
     ``dp / sqrt(sqrt(s))`` or ``dp sqrt(1 / sqrt(s))`` is rewritten by XLA into a reciprocal
-    square root, which on a CPU costs about 7x as much in float64 and was the most expensive
-    operation of the closed loop: float64 sweeps ran 2.3x slower with it
-    (``python -m benchmarks.bench_orifice_root``, ``benchmarks/results/orifice_root.md``).
+    square root, which is expensive on a CPU. See docs/design.md, Orifice root formulation.
     """
     numerator, s = regularised_sqrt_fraction(dp, transition_pressure)
     return numerator / s

@@ -1,0 +1,74 @@
+"""The state of a tuning run in its checkpoint (:mod:`tuning._io` writes the files).
+
+Reproducibility and ``--resume``: the training pool, the validation set and every minibatch
+are functions of the seed and the step index only (``fold_in(key, step)``), and a checkpoint
+holds the optimiser state (Adam moments and step count; for CMA-ES the losses it was told, from
+which the strategy is rebuilt by replaying its ask/tell sequence from the seed, checked
+against digests of the candidates) and the history, with no pickle. A resumed run therefore
+repeats the computation an uninterrupted run would do, bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+import jaxhydro as jh
+
+from ._config import TuningConfig
+from ._io import ResumeError, save_checkpoint
+
+
+def check_resume(payload: dict, config: TuningConfig, out_dir: Path):
+    """Raise :class:`tuning._io.ResumeError` (naming up to four differing fields) unless the
+    checkpoint ``payload`` was written with ``config``."""
+    saved = payload.get("config")
+    current = json.loads(json.dumps(config_key(config)))  # as the checkpoint holds it
+    if saved != current:
+        saved = saved if isinstance(saved, dict) else {}
+        differ = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+        detail = "; ".join(
+            f"{k}: checkpoint {saved.get(k)!r}, now {current.get(k)!r}" for k in differ[:4]
+        )
+        raise ResumeError(
+            f"--resume: the checkpoint in {out_dir} was written with another configuration "
+            f"({detail}{'; ...' if len(differ) > 4 else ''}); resume with the same arguments "
+            "and config file, or start afresh without --resume"
+        )
+
+
+def config_key(config: TuningConfig) -> dict:
+    """The configuration as a checkpoint records it (:meth:`TuningConfig.to_dict`)."""
+    return config.to_dict()
+
+
+def extra_arrays(extra):
+    """The adversarial buffer as plain arrays (PRNG keys as their key data; the tasks, if
+    any) for checkpoints."""
+    if extra is None:
+        return None
+    return (extra.plant, extra.initial_pressures, jax.random.key_data(extra.noise_key), extra.task)
+
+
+def extra_from_arrays(arrays, nominal):
+    """The adversarial buffer rebuilt from :func:`extra_arrays` (``None`` stays ``None``)."""
+    if arrays is None:
+        return None
+    plant, p0, key_data, task = arrays
+    keys = jax.random.wrap_key_data(jnp.asarray(key_data))
+    return jh.Scenarios(plant, tuple(p0), keys, nominal, task)
+
+
+def save_state(out_dir, config, step, history, before, arrays, on_checkpoint, extra=None):
+    """Write the checkpoint of step ``step`` (JSON payload: config, step, history, the design
+    gains' validation ``before`` and ``extra``; ``arrays``: the optimiser state), then call
+    ``on_checkpoint(step)`` if given."""
+    payload = {"config": config_key(config), "step": step, "history": history, "before": before}
+    if extra:
+        payload.update(extra)
+    save_checkpoint(out_dir, payload, arrays)
+    if on_checkpoint is not None:
+        on_checkpoint(step)

@@ -1,0 +1,280 @@
+"""The checks of a finished tuning run: the stated limits, the worst-case search, the eq. 19
+sliding condition along simulated trajectories, limit-cycle plants and the verdict."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxhydro as jh
+
+from ._setup import Setup, cached
+
+EXIT_NOT_IMPROVED = 3  # CLI exit code: the tuned gains are worse than the design gains
+
+
+def uncertainty_box(uncertainty: jh.UncertaintyModel) -> jh.control.SlidingConditionBox:
+    """The eq. 19 box (true/nominal ratios) spanned by an uncertainty model.
+
+    The true C_gain is ``valve_flow_gain * bulk_modulus`` (eq. 8), so its ratio spans the
+    product of the two relative ranges; quantities not in the model stay at ratio 1.
+    """
+
+    def ratio(name):
+        if name in uncertainty.names and uncertainty[name].mode == "relative":
+            return uncertainty[name].lo, uncertainty[name].hi
+        return 1.0, 1.0
+
+    vg, bm, lk = ratio("valve_flow_gain"), ratio("bulk_modulus"), ratio("leakage")
+    return jh.control.SlidingConditionBox(
+        c_gain_min=vg[0] * bm[0],
+        c_gain_max=vg[1] * bm[1],
+        bulk_modulus_min=bm[0],
+        bulk_modulus_max=bm[1],
+        leakage_min=lk[0],
+        leakage_max=lk[1],
+    )
+
+
+def limits_check(before: dict, after: dict, config) -> dict:
+    """Improvement of the CVaR90 position error and the stated saturation/chattering limits."""
+    cvar_b = before["rms_position_error_m"]["cvar90"]
+    cvar_a = after["rms_position_error_m"]["cvar90"]
+    sat_b = before["saturation_fraction"]["mean"]
+    sat_a = after["saturation_fraction"]["mean"]
+    tv_b = before["control_total_variation_V"]["p95"]
+    tv_a = after["control_total_variation_V"]["p95"]
+    sat_limit = sat_b + config.saturation_limit_increase
+    tv_limit = tv_b * config.chattering_limit_ratio
+    return {
+        "cvar90_rms_position_improvement": cvar_b / cvar_a if cvar_a else None,
+        "saturation_mean_before": sat_b,
+        "saturation_mean_after": sat_a,
+        "saturation_limit": sat_limit,
+        "saturation_ok": bool(sat_a <= sat_limit),
+        "control_tv_p95_before_V": tv_b,
+        "control_tv_p95_after_V": tv_a,
+        "control_tv_limit_V": tv_limit,
+        "chattering_ok": bool(tv_a <= tv_limit),
+        "failed_before": before["failed"]["count"],
+        "failed_after": after["failed"]["count"],
+    }
+
+
+def worst_case_check(setup: Setup, theta_before, theta_after) -> dict:
+    """Worst-case search (:func:`jaxhydro.worst_case`) for the design and the tuned gains.
+
+    The same random starts of the uncertainty box for both, ``check_worst_case_steps``
+    ascent steps of the RMS position error over the training horizon (every per-sample run
+    through :func:`tuning._objective.simulate_one`). With a task distribution, start ``i``
+    runs the task of validation scenario ``i`` (held-out tasks).
+    """
+    from jaxhydro.batch._worst_case import worst_case
+
+    from ._objective import simulate_one
+
+    config = setup.config
+    if not config.check_worst_case_starts:
+        return {"searched": False}
+    out = {
+        "searched": True,
+        "starts": config.check_worst_case_starts,
+        "steps": config.check_worst_case_steps,
+        "horizon_s": config.train_duration_s,
+    }
+    task = None
+    if setup.val.task is not None:
+        n = min(config.check_worst_case_starts, setup.val.size)
+        which = np.arange(config.check_worst_case_starts) % n
+        task = setup.val.take(which).task
+        out["tasks"] = "held-out validation tasks"
+    for label, theta in (("before", theta_before), ("after", theta_after)):
+        res = worst_case(
+            setup.param.gains(theta),
+            setup.nominal,
+            setup.uncertainty,
+            setup.model,
+            options=setup.objective.options,
+            key=jax.random.key(config.seed + 77),
+            starts=config.check_worst_case_starts,
+            steps=config.check_worst_case_steps,
+            simulate_fn=simulate_one,
+            dtype=setup.dtype,
+            task=task,
+        )
+        out[label] = {
+            "worst_rms_position_error_m": res.worst,
+            "invalid_found": res.invalid_found,
+            "evaluations": res.evaluations,
+            "worst_plant": res.parameters(0),
+        }
+    return out
+
+
+def verdict(before: dict, after: dict, limits: dict, worst: dict) -> dict:
+    """``{"improved": bool, "reasons": [...], "improvements": {...}}`` (never silently worse)."""
+    reasons = []
+    pb, pa = before["rms_position_error_m"], after["rms_position_error_m"]
+    if pb["cvar90"] is None or pa["cvar90"] is None:
+        reasons.append("no valid validation sample")
+    else:
+        if pa["cvar90"] > pb["cvar90"]:
+            reasons.append(
+                f"validation CVaR90 of the RMS position error got worse: "
+                f"{pb['cvar90'] * 1e3:.4g} -> {pa['cvar90'] * 1e3:.4g} mm"
+            )
+        if pa["max"] > pb["max"]:
+            reasons.append(
+                f"validation max RMS position error got worse: {pb['max'] * 1e3:.4g} -> "
+                f"{pa['max'] * 1e3:.4g} mm"
+            )
+        if pa["max"] > 5.0 * pa["cvar90"]:
+            reasons.append(
+                f"a validation plant looks like a limit cycle: max {pa['max'] * 1e3:.4g} mm > "
+                f"5 x CVaR90 ({pa['cvar90'] * 1e3:.4g} mm)"
+            )
+    if after["failed"]["count"] > before["failed"]["count"]:
+        reasons.append(
+            f"more invalid validation runs: {before['failed']['count']} -> "
+            f"{after['failed']['count']} ({after['failed']['reasons']})"
+        )
+    if worst.get("searched"):
+        wb, wa = worst["before"], worst["after"]
+        if wa["worst_rms_position_error_m"] > wb["worst_rms_position_error_m"]:
+            reasons.append(
+                "worst-case search error got worse: "
+                f"{wb['worst_rms_position_error_m'] * 1e3:.4g} -> "
+                f"{wa['worst_rms_position_error_m'] * 1e3:.4g} mm"
+            )
+        if wa["invalid_found"] > wb["invalid_found"]:
+            reasons.append(
+                f"the worst-case search found more invalid plants: {wb['invalid_found']} -> "
+                f"{wa['invalid_found']}"
+            )
+    improvements = {}
+    for stat in ("cvar90", "p95", "mean", "max"):
+        if pb.get(stat) and pa.get(stat):
+            improvements[f"rms_position_{stat}"] = pb[stat] / pa[stat]
+    if worst.get("searched") and worst["after"]["worst_rms_position_error_m"] > 0:
+        improvements["worst_case_search"] = (
+            worst["before"]["worst_rms_position_error_m"]
+            / worst["after"]["worst_rms_position_error_m"]
+        )
+    warnings = []
+    if not limits["saturation_ok"]:
+        warnings.append("mean saturated share above its limit")
+    if not limits["chattering_ok"]:
+        warnings.append("p95 control total variation above its limit")
+    return {
+        "improved": not reasons,
+        "reasons": reasons,
+        "warnings": warnings,
+        "improvements": improvements,
+    }
+
+
+def limit_cycle_plants(setup: Setup, result, summary: dict, limit: int = 20) -> dict:
+    """The valid validation plants the verdict's limit-cycle rule flags (RMS position error
+    above 5x the CVaR90), and where they sit in the uncertainty box: each uncertain
+    quantity's value over its nominal (or absolute, for absolute-mode quantities)."""
+    cvar = summary["rms_position_error_m"]["cvar90"]
+    if cvar is None:
+        return {"count": 0, "threshold_m": None, "plants": [], "ranges": {}}
+    error = np.asarray(result.metrics.rms_position_error_m, np.float64)
+    ok = np.asarray(result.status) == 0
+    index = np.nonzero(ok & (error > 5.0 * cvar))[0]
+    index = index[np.argsort(-error[index])]
+    values = setup.val.values(setup.uncertainty.names)
+    factors = {}
+    for name in setup.uncertainty.names:
+        v = np.asarray(values[name], np.float64)[index]
+        spec = setup.uncertainty[name]
+        nominal = getattr(setup.nominal, name, None)
+        if spec.mode == "relative" and nominal is not None and float(nominal) != 0:
+            v = v / float(nominal)
+        factors[name] = v
+    plants = [
+        {
+            "index": int(i),
+            "rms_position_error_m": float(error[i]),
+            "quantities": {k: float(v[j]) for k, v in factors.items()},
+        }
+        for j, i in enumerate(index[:limit])
+    ]
+    ranges = {k: [float(v.min()), float(v.max())] for k, v in factors.items() if v.size}
+    return {
+        "count": int(index.size),
+        "threshold_m": 5.0 * cvar,
+        "plants": plants,
+        "ranges": ranges,
+    }
+
+
+def report_scenarios(setup: Setup, result_before, result_after):
+    """Nominal plant, worst validation plant before and after, then eq. 19 sample plants."""
+    rms_b = np.where(result_before.ok, result_before.metrics.rms_position_error_m, -np.inf)
+    rms_a = np.where(result_after.ok, result_after.metrics.rms_position_error_m, -np.inf)
+    worst_b, worst_a = int(np.argmax(rms_b)), int(np.argmax(rms_a))
+    n_sl = min(setup.config.report_sliding_samples, setup.val.size)
+    index = np.array([worst_b, worst_a, *range(n_sl)])
+    nominal = jh.batch.nominal_scenario(setup.nominal, 1)
+    nominal = jax.tree.map(
+        lambda x: x.astype(setup.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+        (nominal.plant, nominal.initial_pressures),
+    )
+    picked = setup.val.take(index)
+    plant = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), nominal[0], picked.plant)
+    p0 = tuple(
+        jnp.concatenate([a, b]) for a, b in zip(nominal[1], picked.initial_pressures, strict=False)
+    )
+    keys = jnp.concatenate([jax.random.split(jax.random.key(0), 1), picked.noise_key])
+    task = None
+    if picked.task is not None:  # the nominal plant runs the first picked plant's task
+        task = jax.tree.map(lambda t: jnp.concatenate([t[:1], t]), picked.task)
+    scen = jh.Scenarios(plant, p0, keys, setup.val.nominal, task)
+    labels = ["nominal", f"worst before (#{worst_b})", f"worst after (#{worst_a})"]
+    return scen, labels, index
+
+
+def simulate_report_trajectories(setup: Setup, theta_before, theta_after, res_b, res_a):
+    """Trajectories of the report's plants (:func:`report_scenarios`) with both gain sets:
+    ``(scenarios, labels, index, trajectories_before, trajectories_after)``."""
+    scen, labels, index = report_scenarios(setup, res_b, res_a)
+
+    def build():
+        return jax.jit(
+            lambda s, g: jh.batch.simulate_scenarios(
+                s, g, setup.model, options=setup.val_options, save_trajectory=True
+            )
+        )
+
+    fn = cached(setup, "report_trajectories", build)
+    traj_b = fn(scen, setup.param.gains(theta_before))
+    traj_a = fn(scen, setup.param.gains(theta_after))
+    return scen, labels, index, traj_b, traj_a
+
+
+def sliding_condition_table(setup: Setup, gains: jh.Gains, sim, box) -> dict:
+    """eq. 19 along each simulated trajectory (nominal + sliding samples)."""
+    n = int(np.shape(sim.status)[0])
+    rows = []
+    for i in [0, *range(3, n)]:
+        if int(sim.status[i]) != 0:
+            continue
+        traj = jax.tree.map(lambda x, i=i: np.asarray(x[i], np.float64), sim.trajectory)
+        model = jax.tree.map(lambda x: np.asarray(x, np.float64), setup.model)
+        rows.append(
+            jh.control.check_sliding_condition(jax.tree.map(float, gains), traj, model, box)
+        )
+    if not rows:
+        return {"trajectories": 0}
+    return {
+        "trajectories": len(rows),
+        "K": rows[0]["K"],
+        "K_required_max": max(r["K_required_max"] for r in rows),
+        "satisfied_fraction_mean": float(np.mean([r["satisfied_fraction"] for r in rows])),
+        "satisfied_fraction_min": float(np.min([r["satisfied_fraction"] for r in rows])),
+        "satisfied_all": bool(all(r["satisfied"] for r in rows)),
+        "satisfied_trajectories": int(sum(r["satisfied"] for r in rows)),
+    }

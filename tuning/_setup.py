@@ -1,0 +1,178 @@
+"""The fixed inputs of a tuning run (:class:`Setup`), its result (:class:`RunResult`) and the
+per-setup cache of compiled functions (:func:`cached`).
+
+Both methods (:func:`tuning.run_adam`, :func:`tuning.run_cmaes`) minimise the same robust loss
+(:mod:`jaxhydro.batch._losses`) of minibatches drawn from the same training pool, and are
+validated on the same held-out plants (another seed), with the full 20 s task, through
+:func:`jaxhydro.run_sweep` and :func:`jaxhydro.summarize`. Budgets are counted in simulated
+trajectories (one plant simulated once over the training horizon): Adam uses ``steps x
+batch``; CMA-ES gets as many (``generations x popsize x cmaes_batch``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxhydro as jh
+
+from ._barriers import SlidingBarrier, make_barrier
+from ._config import TuningConfig
+from ._gains import GainParametrisation
+from ._objective import Objective, cast_floats
+
+
+@dataclasses.dataclass
+class Setup:
+    """Everything fixed for one run (built by :func:`make_setup`)."""
+
+    config: TuningConfig
+    nominal: jh.PlantParams
+    param: GainParametrisation
+    objective: Objective  # training horizon
+    pool: jh.Scenarios  # training pool
+    val: jh.Scenarios  # held-out validation plants
+    val_options: jh.SimulationOptions
+    uncertainty: jh.UncertaintyModel
+    dtype: Any
+
+    @property
+    def model(self) -> jh.NominalModel:
+        return self.objective.model
+
+
+@functools.lru_cache(maxsize=8)
+def make_setup(config: TuningConfig) -> Setup:
+    """Sample the training pool and validation set and build the objective.
+
+    Cached on the (hashable, frozen) config: the same config gives the same :class:`Setup`
+    object, so that compiled functions (:func:`cached`) are reused across runs in one
+    process (tests, ``--resume`` in a notebook). Use ``dataclasses.replace`` to vary it.
+    """
+    dtype = jnp.dtype(config.dtype)
+    nominal = jh.load_axis(config.axis)
+    uncertainty = config.uncertainty_model()
+    param = GainParametrisation(jh.design_gains(nominal), config.trainable, config.gain_bounds())
+    # Sample in float64 (when enabled) and cast, so float32 runs see the same plants.
+    tasks = config.task_distribution()
+    horizon = max(config.train_duration_s, config.val_duration_s)
+
+    def draw(seed, n):
+        key = jax.random.key(seed)
+        task = None
+        if tasks is not None:  # each scenario its own task; held out with the seed
+            task = jh.sample_tasks(jax.random.fold_in(key, 0x7A5C), nominal, n, tasks, horizon)
+        return jh.sample_scenarios(key, nominal, n, uncertainty, task=task)
+
+    pool = draw(config.seed, config.samples_train)
+    if config.edge_fraction > 0:
+        pool = edge_weighted(pool, nominal, uncertainty, config)
+    val = draw(config.seed + config.val_seed_offset, config.samples_val)
+    pool, val = cast_floats(pool, dtype), cast_floats(val, dtype)
+    model = cast_floats(jh.NominalModel.from_plant(nominal), dtype)
+    barrier = None
+    if config.barrier_weight > 0:
+        barrier = make_barrier(
+            nominal,
+            uncertainty,
+            config.train_options(),
+            weight=config.barrier_weight,
+            onset=config.barrier_onset,
+            edge_damping=float(config.barrier_edge_damping),
+            modal_scale=float(config.barrier_modal_scale),
+            light_modal_scale=float(config.barrier_light_modal_scale),
+        )
+    sliding = None
+    if config.sliding_weight > 0:
+        sliding = SlidingBarrier(
+            jh.loop.SlidingGainDemand(jh.NominalModel.from_plant(nominal)),
+            weight=float(config.sliding_weight),
+            onset=float(config.sliding_onset),
+        )
+    objective = Objective(
+        param,
+        model,
+        config.train_options(),
+        config.loss_config(),
+        outlier_factor=float(config.outlier_factor),
+        barrier=barrier,
+        sliding=sliding,
+        # Split the minibatch over the host devices only where they divide it (the same
+        # decision for the gradients and for replicate(): no half-sharded run).
+        sharded=len(jax.devices()) > 1
+        and all(b % len(jax.devices()) == 0 for b in (config.batch, config.early_batch)),
+    )
+    return Setup(
+        config, nominal, param, objective, pool, val, config.val_options(), uncertainty, dtype
+    )
+
+
+def edge_weighted(pool: jh.Scenarios, nominal, uncertainty, config: TuningConfig):
+    """The pool with ``config.edge_fraction`` of its plants pushed towards the box's faces.
+
+    A plant's box coordinates ``z`` (:func:`jaxhydro.batch.box_from_scenarios`; uniform for
+    the default box's uniform and log-uniform quantities) become ``1/2 + sign(d) |d|^g / 2``,
+    ``d = 2 z - 1``, ``g = config.edge_exponent``: a monotone map of each coordinate that keeps
+    its side of the box, so a plant near a corner moves nearer it. The chosen plants (a
+    seeded random share) keep their noise keys and tasks; the others are unchanged bit for
+    bit. See docs/design.md, Edge-weighted pool.
+    """
+    z = jh.batch.box_from_scenarios(pool, uncertainty, nominal)
+    d = 2.0 * z - 1.0
+    z_edge = 0.5 + 0.5 * np.sign(d) * np.abs(d) ** float(config.edge_exponent)
+    dtype = jnp.result_type(pool.plant.mass)
+    moved = jh.batch.scenarios_from_box(
+        jnp.asarray(z_edge, dtype), nominal, uncertainty, pool.noise_key
+    )
+    rng = np.random.default_rng([config.seed, 0xED6E])
+    chosen = rng.random(pool.size) < config.edge_fraction
+    mask = jnp.asarray(chosen)
+
+    def pick(a, b):
+        m = mask.reshape(mask.shape + (1,) * (jnp.ndim(a) - 1))
+        return jnp.where(m, b, a)
+
+    plant = jax.tree.map(pick, pool.plant, moved.plant)
+    p0 = tuple(
+        pick(a, b) for a, b in zip(pool.initial_pressures, moved.initial_pressures, strict=True)
+    )
+    return jh.Scenarios(plant, p0, pool.noise_key, pool.nominal, pool.task)
+
+
+_CACHE: dict = {}
+
+
+def cached(setup: Setup, name: str, build):
+    """``build()`` once per (name, objective, config, dtype), e.g. a jitted function.
+
+    Keyed on the objective's identity (a strong reference is kept, so the id stays unique), so
+    a ``dataclasses.replace(setup, objective=custom)`` gets its own compiled functions.
+    """
+    key = (name, id(setup.objective), setup.config, str(setup.dtype))
+    hit = _CACHE.get(key)
+    if hit is None:
+        if len(_CACHE) > 32:
+            _CACHE.clear()
+        hit = _CACHE[key] = (setup.objective, build())
+    return hit[1]
+
+
+@dataclasses.dataclass
+class RunResult:
+    """What :func:`tuning.run_adam` and :func:`tuning.run_cmaes` return."""
+
+    theta: jh.Gains  # final log-gains (complete)
+    history: dict  # {"train": [...], "validation": [...]}
+    before: dict  # validation summary of the design-rule gains
+    after: dict  # validation summary of the tuned gains
+    before_result: jh.SweepResult
+    after_result: jh.SweepResult
+    # Traces (compiles) of the Adam update step in this process for this setup, over every
+    # run that reused it (1: compiled once); 0 for CMA-ES.
+    trace_count: int = 0
+    wall_s: float = 0.0  # [s] wall time of the run, validations included

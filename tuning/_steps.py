@@ -1,0 +1,268 @@
+"""The optimiser steps of a tuning run: minibatches, the jitted Adam update, the paired
+acceptance test, the pool monitor's loss, adversarial plants and iterate averaging."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import jaxhydro as jh
+
+from ._config import TuningConfig
+from ._objective import Objective, cast_floats, simulate_one
+from ._setup import Setup
+
+
+def minibatch(
+    pool: jh.Scenarios, key, step, size: int, extra=None, overlap: bool = False
+) -> jh.Scenarios:
+    """Minibatch ``step``: ``size`` pool samples, a function of (key, step) only.
+
+    ``extra`` (adversarial plants, fixed size ``a``): the batch is ``size - a`` pool samples
+    followed by ``extra``, so the budget per step stays ``size``.
+
+    ``overlap``: the pool part is two halves ``H(step), H(step + 1)`` (each ``(size - a) / 2``
+    distinct samples drawn by ``fold_in(key, .)``), so consecutive minibatches share a half:
+    the paired acceptance test compares the loss of the shared half before and after a step.
+    Without it: ``size - a`` distinct samples.
+    """
+    n_extra = 0 if extra is None else extra.size
+    n = size - n_extra
+    if overlap:
+        half = n // 2
+
+        def draw(s):
+            return jax.random.choice(jax.random.fold_in(key, s), pool.size, (half,), replace=False)
+
+        index = jnp.concatenate([draw(step), draw(step + 1)])
+    else:
+        index = jax.random.choice(jax.random.fold_in(key, step), pool.size, (n,), replace=False)
+    batch = pool.take(index)
+    return batch if extra is None else batch.concatenate(extra)
+
+
+def paired_halves(costs, config: TuningConfig, size: int | None = None):
+    """Per-sample costs (failure cost for invalid samples) of the two pool halves of an
+    overlapping minibatch (:func:`minibatch`) of ``size`` plants (``config.batch``):
+    ``(head, tail)``, the shared-with-previous and the shared-with-next half, each
+    ``[(size - a) / 2]``."""
+    size = config.batch if size is None else size
+    half = (size - (config.adversarial_keep if config.adversarial_every else 0)) // 2
+    total = costs.total
+    return total[:half], total[half : 2 * half]
+
+
+def paired_ratio(head, ref, floor: float) -> float:
+    """The largest per-plant cost ratio of the shared half, after / before the step; costs
+    below ``floor`` count as ``floor`` (a plant whose cost grows from nearly nothing to still
+    nothing is no warning)."""
+    head, ref = np.asarray(head, np.float64), np.asarray(ref, np.float64)
+    ratio = np.maximum(head, floor) / np.maximum(ref, floor)
+    return float(np.max(np.where(np.isfinite(ratio), ratio, np.inf)))
+
+
+def make_optimizer(config: TuningConfig):
+    """Adam with linear warm-up and cosine decay, after global-norm gradient clipping."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=config.learning_rate * 0.1,
+        peak_value=config.learning_rate,
+        warmup_steps=min(config.warmup_steps, max(config.steps - 1, 0)),
+        decay_steps=max(config.steps, config.warmup_steps + 1),
+        end_value=config.learning_rate * config.final_lr_fraction,
+    )
+    adam = optax.adam(schedule, b1=config.adam_b1, b2=config.adam_b2)
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), adam), schedule
+
+
+def uses_paired_test(setup: Setup) -> bool:
+    """Whether the Adam run applies the paired acceptance test: reverse mode, and the
+    objective's own loss (a subclass with another loss has no per-sample costs)."""
+    config = setup.config
+    own_loss = type(setup.objective).loss is Objective.loss
+    return config.accept_factor > 0 and config.gradient_mode == "reverse" and own_loss
+
+
+class TraceCounter:
+    """Counts how often a function is traced (a retrace means a recompile)."""
+
+    def __init__(self):
+        self.count = 0
+
+
+def make_update(
+    setup: Setup, optimizer, counter: TraceCounter | None = None, size: int | None = None
+):
+    """The jitted Adam step ``(trainable, fixed, opt_state, pool, step, lr_scale) ->
+    (trainable, opt_state, stats)`` on minibatches of ``size`` plants (``config.batch``).
+
+    The minibatch is selected inside (from the pool, by step index), so the function's
+    argument shapes never change and it compiles once. ``lr_scale`` multiplies the step (the
+    pool monitor halves it after a rejected step).
+    """
+    config, param, objective = setup.config, setup.param, setup.objective
+    # The minibatch key is an argument, not a constant of the program: the compiled step is
+    # then the same for every seed, and a later run loads it from the persistent compilation
+    # cache (jaxhydro.io._cache) instead of compiling it again.
+    key = jax.random.key(config.seed)
+    paired = uses_paired_test(setup)
+    size = config.batch if size is None else size
+
+    def update(trainable, fixed, opt_state, pool, step, lr_scale, extra=None):
+        return _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, key)
+
+    @jax.jit
+    def _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, key):
+        if counter is not None:
+            counter.count += 1  # Python side effect: runs only while tracing
+        batch = minibatch(pool, key, step, size, extra, overlap=paired)
+        if paired:
+            loss, grad, info, costs = objective.value_grad_and_costs(trainable, fixed, batch)
+            head, tail = paired_halves(costs, config, size)
+        else:
+            loss, grad, info = objective.value_and_grad(
+                trainable, fixed, batch, config.gradient_mode
+            )
+            head = tail = jnp.full((), jnp.nan, loss.dtype)  # unused without the test
+        relax = config.barrier_step > 0 and objective.barrier is not None
+        if relax:  # the penalty's gradient stays out of the clipping and Adam's moments
+            g_barrier = jax.grad(lambda t: objective.penalty(eqx.combine(t, fixed)))(trainable)
+            grad = jax.tree.map(jnp.subtract, grad, g_barrier)
+        # optax computes decay ** count with an int32 count: allowed under the standard
+        # promotion rules, refused under "strict" (which the test suite enables).
+        with jax.numpy_dtype_promotion("standard"):
+            updates, opt_state = optimizer.update(grad, opt_state, trainable)
+        updates = jax.tree.map(lambda u: u * lr_scale.astype(u.dtype), updates)
+        if config.max_step > 0:  # trust region in log-gain space
+            updates = jax.tree.map(
+                lambda u: jnp.clip(u, -config.max_step, config.max_step), updates
+            )
+        before = trainable
+        trainable = param.project(optax.apply_updates(trainable, updates))
+        if config.barrier_projection:
+            trainable = objective.project_onto_barrier(trainable, fixed, before)
+        if relax:  # barrier_step of the way back to the onset of every exceeded ratio
+            target = objective.project_onto_barrier(trainable, fixed, None)
+            a = config.barrier_step
+            trainable = param.project(
+                jax.tree.map(lambda x, y: x + jnp.asarray(a, x.dtype) * (y - x), trainable, target)
+            )
+        stats = {
+            "loss": loss,
+            "grad_norm": optax.tree.norm(grad),
+            "info": info,
+            "head": head,
+            "tail": tail,
+        }
+        return trainable, opt_state, stats
+
+    return key_bound(update, _update, key)
+
+
+def key_bound(wrapper, jitted, key):
+    """``wrapper`` (which calls ``jitted`` with ``key`` as its last argument) with the
+    compiled program exposed: ``_cache_size`` (compile-once tests), ``jitted`` and ``key``."""
+    wrapper._cache_size = jitted._cache_size
+    wrapper.jitted, wrapper.key = jitted, key
+    return wrapper
+
+
+def replicate(setup: Setup, tree):
+    """``tree``'s arrays replicated over all host devices when the objective is sharded
+    (:attr:`Objective.sharded`), else ``tree`` unchanged."""
+    if not setup.objective.sharded or len(jax.devices()) < 2:
+        return tree
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from jaxhydro.batch._sweep import _batch_mesh
+
+    replicated = NamedSharding(_batch_mesh(), PartitionSpec())
+    return jax.tree.map(lambda x: jax.device_put(x, replicated) if eqx.is_array(x) else x, tree)
+
+
+def unreplicate(tree):
+    """``tree``'s arrays as plain single-device arrays (the inverse of :func:`replicate`)."""
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)) if eqx.is_array(x) else x, tree)
+
+
+def counted_update(setup, optimizer):
+    """``(counter, update, early_update)``: the update steps of both minibatch sizes (the
+    early one ``None`` without an early phase), tracing counted together."""
+    counter = TraceCounter()
+    config = setup.config
+    early = (
+        make_update(setup, optimizer, counter, config.early_batch) if config.early_batch else None
+    )
+    return counter, make_update(setup, optimizer, counter), early
+
+
+def make_pool_loss(setup: Setup):
+    """Jitted robust loss of the whole training pool (training horizon, forward only)."""
+    objective = setup.objective
+
+    @jax.jit
+    def pool_loss(trainable, fixed, pool):
+        return objective.split_loss(trainable, fixed, pool)
+
+    return pool_loss
+
+
+def monitor_pool(setup: Setup) -> jh.Scenarios:
+    """The plants the pool monitor evaluates: the first ``monitor_samples`` of the pool."""
+    n = setup.config.monitor_samples
+    return setup.pool if n in (0, setup.pool.size) else setup.pool.take(slice(0, n))
+
+
+def adversarial_search(setup: Setup, theta, round_index: int):
+    """Worst plants of the box for ``theta``'s gains, searched from random pool plants.
+
+    Returns ``(scenarios, values, evaluations)``: the ``adversarial_keep`` worst (by the
+    per-sample cost, training horizon) and the trajectories spent.
+    """
+    from jaxhydro.batch._worst_case import box_from_scenarios, worst_case
+
+    config = setup.config
+    key = jax.random.fold_in(jax.random.key(config.seed), 0x414456 + round_index)  # "ADV"
+    index = np.asarray(
+        jax.random.choice(key, setup.pool.size, (config.adversarial_starts,), replace=False)
+    )
+    starts = setup.pool.take(index)
+    result = worst_case(
+        setup.param.gains(theta),
+        setup.nominal,
+        setup.uncertainty,
+        setup.model,
+        options=setup.objective.options,
+        starts=config.adversarial_starts,
+        steps=config.adversarial_steps,
+        objective="cost",
+        loss_config=setup.objective.loss_config,
+        simulate_fn=simulate_one,
+        dtype=setup.dtype,
+        initial=(box_from_scenarios(starts, setup.uncertainty, setup.nominal), starts.noise_key),
+        task=starts.task,  # each start searched under its pool plant's task
+    )
+    keep = result.scenarios.take(slice(0, config.adversarial_keep))
+    keep = cast_floats(keep, setup.dtype)
+    return keep, result.value[: config.adversarial_keep], result.evaluations
+
+
+def average_iterate(avg_sum, avg_weight: float, trainable, decay: float):
+    """One step of the bias-corrected exponential moving average of the iterates:
+    ``(avg_sum, avg_weight)``. ``avg_sum`` starts at zeros and ``avg_weight`` at 0;
+    :func:`averaged_point` weighs the iterate of k steps ago by ``decay ** k`` (normalised),
+    so the first average is the first iterate itself (no pull towards zero)."""
+    avg_weight = decay * avg_weight + (1.0 - decay)
+    avg_sum = jax.tree.map(
+        lambda a, x: jnp.asarray(decay, a.dtype) * a + jnp.asarray(1.0 - decay, x.dtype) * x,
+        avg_sum,
+        trainable,
+    )
+    return avg_sum, avg_weight
+
+
+def averaged_point(avg_sum, avg_weight: float):
+    """The average of the iterates, ``avg_sum / avg_weight`` (:func:`average_iterate`)."""
+    return jax.tree.map(lambda a: a / jnp.asarray(avg_weight, a.dtype), avg_sum)
