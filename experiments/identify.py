@@ -40,14 +40,6 @@ import sys
 from pathlib import Path
 
 EXIT_NOT_CONVERGED = 1  # the fit stopped at --max-steps: outputs written, estimates suspect
-DEFAULT_FREE = (
-    "valve_flow_gain",
-    "bulk_modulus",
-    "coulomb_friction",
-    "viscous_friction",
-    "external_load",
-    "mass",
-)
 
 
 class _UserError(Exception):
@@ -55,6 +47,8 @@ class _UserError(Exception):
 
 
 def _parser() -> argparse.ArgumentParser:
+    from jaxhydro.estimation._problem import DEFAULT_FREE  # the library's default
+
     p = argparse.ArgumentParser(
         prog="python -m experiments.identify",
         description=__doc__.split("\n\n")[0].replace("``", ""),

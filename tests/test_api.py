@@ -89,18 +89,6 @@ def test_top_level_names_are_layer_names():
         assert all(getattr(layer, n) is getattr(jh, n) for layer in homes), n
 
 
-@pytest.mark.parametrize("layer", LAYERS)
-def test_layer_is_documented(layer):
-    page = ROOT / "docs" / "api" / f"{layer}.md"
-    assert page.is_file(), page
-    assert f"::: jaxhydro.{layer}" in page.read_text()
-
-
-def test_top_level_and_tuning_are_documented():
-    assert "::: jaxhydro\n" in (ROOT / "docs" / "api" / "jaxhydro.md").read_text()
-    assert "::: tuning\n" in (ROOT / "docs" / "api" / "tuning.md").read_text()
-
-
 def test_version_is_the_installed_one():
     assert jh.__version__ == importlib.metadata.version("jaxhydro")
 

@@ -60,7 +60,10 @@ def test_cited_repository_files_exist():
 def test_docs_cite_nothing_outside_the_repository():
     for page in _pages():
         text = page.read_text()
-        assert "../shared" not in text and "shared/" not in text, page
+        # A path that climbs out of its folder must land on a file of this repository.
+        for path in re.findall(r"(?:\.\./)+[\w./-]*", text):
+            target = (page.parent / path).resolve()
+            assert target.is_relative_to(ROOT) and target.exists(), (page, path)
         assert not re.search(r"\bcommit [0-9a-f]{7}|git show", text), page
 
 

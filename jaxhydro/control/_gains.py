@@ -88,8 +88,7 @@ def gains_from_dict(values: dict) -> Gains:
             out[k] = float(v)
         except OverflowError:  # an integer beyond the float range
             raise ValueError(f"gains: field {k!r} must be finite, got {v!r}") from None
-    check_gain_values(out)
-    return Gains(**out)
+    return Gains(**out)  # Gains.__check_init__: finite, and > 0 but for L1
 
 
 def load_gains(path) -> Gains:

@@ -222,26 +222,29 @@ def _parse_header(row: list[str], where: str) -> dict[str, tuple[int, float, str
     return found
 
 
-def _read_rows(path: Path) -> tuple[list[list[str]], int]:
-    """The CSV rows of ``path`` from its header on, and the 0-based line of the header."""
+def _read_lines(path: Path) -> tuple[list[str], int]:
+    """The text lines of ``path`` and the 0-based line of its header (after ``#`` comments)."""
     try:
         text = path.read_text()
     except FileNotFoundError:
         raise ValueError(f"{path}: no such log file") from None
     except (UnicodeDecodeError, IsADirectoryError) as err:
         raise ValueError(f"{path}: not a readable CSV text file, row 1: {err}") from None
-    lines = [ln for ln in text.splitlines()]
+    lines = text.splitlines()
     # Leading comment lines (# ...) are allowed (logger metadata).
     first = 0
     while first < len(lines) and (lines[first].lstrip().startswith("#") or not lines[first]):
         first += 1
     if first >= len(lines):
         raise ValueError(f"{path}: empty log: no header row")
+    return lines, first
+
+
+def _csv_rows(path: Path, lines: list[str]) -> list[list[str]]:
     try:
-        rows = list(csv.reader(lines[first:]))
+        return list(csv.reader(lines))
     except csv.Error as err:
         raise ValueError(f"{path}: not valid CSV (row {err}): {err}") from None
-    return rows, first
 
 
 def read_log_units(path: str | Path) -> dict[str, str]:
@@ -252,8 +255,9 @@ def read_log_units(path: str | Path) -> dict[str, str]:
     as :func:`read_log_csv` does for a missing file or a bad header.
     """
     path = Path(path)
-    rows, _ = _read_rows(path)
-    return {c: unit for c, (_, _, unit) in _parse_header(rows[0], f"{path}: ").items()}
+    lines, first = _read_lines(path)
+    (header,) = _csv_rows(path, lines[first : first + 1])  # the header alone
+    return {c: unit for c, (_, _, unit) in _parse_header(header, f"{path}: ").items()}
 
 
 def read_log_csv(path: str | Path) -> Log:
@@ -265,7 +269,8 @@ def read_log_csv(path: str | Path) -> Log:
     """
     path = Path(path)
     where = f"{path}: "
-    rows, first = _read_rows(path)
+    lines, first = _read_lines(path)
+    rows = _csv_rows(path, lines[first:])
     header = _parse_header(rows[0], where)
     values = {c: [] for c in header}
     for i, row in enumerate(rows[1:]):
