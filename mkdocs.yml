@@ -46,6 +46,7 @@ nav:
   - Sweeps and worst case: sweeps.md
   - Tuning: tuning.md
   - Identification: identification.md
+  - Arm: arm.md
   - Notebooks: notebooks.md
   - Performance: performance.md
   - Design notes: design.md
@@ -56,5 +57,6 @@ nav:
       - jaxhydro.loop: api/loop.md
       - jaxhydro.batch: api/batch.md
       - jaxhydro.estimation: api/estimation.md
+      - jaxhydro.arm: api/arm.md
       - jaxhydro.io: api/io.md
       - tuning: api/tuning.md

@@ -62,6 +62,12 @@ METHODS = {
     "etdrk4 x 2": {"solver": "etdrk4", "substeps": 2},
     "etdrk4 x 4": {"solver": "etdrk4", "substeps": 4},
     "etdrk4 x 6": {"solver": "etdrk4", "substeps": 6},
+    # stage pressures projected onto [0, relief] (issue 40)
+    "rk4p x 5": {"solver": "rk4p", "substeps": 5},
+    "rk4p x 6": {"solver": "rk4p", "substeps": 6},
+    "etdrk4p x 2": {"solver": "etdrk4p", "substeps": 2},
+    "etdrk4p x 3": {"solver": "etdrk4p", "substeps": 3},
+    "etdrk4p x 4": {"solver": "etdrk4p", "substeps": 4},
     "tsit5 x 4": {"solver": "tsit5", "substeps": 4},
     "reference tsit5 1e-10": {"integrator": "reference", "substeps": 1},
     "reference tsit5 1e-8": {
@@ -79,10 +85,20 @@ METHODS = {
     },
 }
 REFERENCE = "reference tsit5 1e-10"  # the reference mode with its default tolerances
-CLOSED_LOOP_METHODS = ("rk4 x 2", "rk4 x 4", "rk4 x 6", "rk4 x 8", "etdrk4 x 4", "rk4 x 16")
+CLOSED_LOOP_METHODS = (
+    "rk4 x 2",
+    "rk4 x 4",
+    "rk4 x 6",
+    "rk4 x 8",
+    "etdrk4 x 4",
+    "rk4p x 6",
+    "etdrk4p x 2",
+    "etdrk4p x 4",
+    "rk4 x 16",
+)
 QUICK_METHODS = ("rk4 x 2", "rk4 x 8", "reference tsit5 1e-10")
 QUICK_CASES = ("valve_steps", "extend_to_stop")
-EVALS_PER_STEP = {"rk4": 4, "etdrk4": 4, "tsit5": 6}
+EVALS_PER_STEP = {"rk4": 4, "rk4p": 4, "etdrk4": 4, "etdrk4p": 4, "tsit5": 6}
 
 
 def open_loop_table(jh, axes, methods, quick: bool):

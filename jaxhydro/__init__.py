@@ -4,12 +4,14 @@ The names here are the user-facing API. The layers below hold the rest, each a d
 sub-namespace: :mod:`jaxhydro.plant` (parameters, valve, friction, cylinder, solvers),
 :mod:`jaxhydro.control` (gains, controllers, observer, design rules), :mod:`jaxhydro.loop`
 (closed loop, references, tasks, sensors, metrics), :mod:`jaxhydro.batch` (uncertainty,
-sweeps, losses, worst case), :mod:`jaxhydro.estimation` (identification from logs) and
-:mod:`jaxhydro.io` (files, logs, plots, CPU set-up).
+sweeps, losses, worst case), :mod:`jaxhydro.estimation` (identification from logs),
+:mod:`jaxhydro.io` (files, logs, plots, CPU set-up) and :mod:`jaxhydro.arm` (the coupled
+boom-stick-bucket arm: linkage, rigid-body dynamics, the three axes on one pump).
 """
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import arm as arm
 from . import batch as batch
 from . import control as control
 from . import estimation as estimation
@@ -50,6 +52,7 @@ from .plant._params import PlantParams as PlantParams
 from .plant._params import load_axis as load_axis
 
 __all__ = [
+    "arm",
     "AXES",
     "batch",
     "configure_cpu",

@@ -35,6 +35,11 @@ What only the slow tier checks (run it before a change to these lands):
 - adversarial rounds inside ``run_adam`` and their plant buffer across a checkpoint (the
   search itself, ``jaxhydro.worst_case``, is in the default tier), and iterate averaging;
 - the worst-case CLI's report (its error paths are in the default tier);
+- the arm's gradients: of an open-loop trajectory loss and of the closed loop's tracking
+  error against central differences, reverse mode against forward mode (the single axis's
+  gradient checks are in the default tier);
+- RK4 with projected stages (``solver="rk4p"``, not the default) against the independent
+  reference on every open-loop case (its projection is in the default tier);
 - notebooks 02-05 as documents that run.
 """
 
@@ -42,10 +47,23 @@ import os
 import shutil
 import tempfile
 
-import jax
-import pytest
+# XLA's backend (LLVM) optimisation level 0 for the session and its subprocesses, set before
+# JAX starts: the tests' programs run for milliseconds and compile for seconds, and at level 0
+# the code generation, most of the compile time, takes about a quarter less CPU time. The
+# programs are the same HLO (XLA's own passes still run), only machine code is less optimised;
+# no fast-math either way, so results agree to rounding. ``JAXHYDRO_TEST_XLA_OPTIMIZATION=
+# default`` keeps XLA's default level, as does a level set in the user's own ``XLA_FLAGS``.
+_OPT_SWITCH_ENV = "JAXHYDRO_TEST_XLA_OPTIMIZATION"
+_OPT_FLAG = "--xla_backend_optimization_level"
+if os.environ.get(_OPT_SWITCH_ENV, "0") != "default" and _OPT_FLAG not in os.environ.get(
+    "XLA_FLAGS", ""
+):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_OPT_FLAG}=0".strip()
 
-from jaxhydro.io._cache import switched_off
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from jaxhydro.io._cache import switched_off  # noqa: E402
 
 _SESSION_DIR_ENV = "JAXHYDRO_TEST_SESSION_CACHE_DIR"  # set by the session's first process
 _SWITCH_ENV = "JAXHYDRO_TEST_COMPILATION_CACHE"  # "0": no cache in the tests

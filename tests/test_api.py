@@ -1,9 +1,9 @@
 """The public API: the namespaces' invariants, and a fast check of each public name that is a
 building block, a result type or an extension point.
 
-Every layer (``jaxhydro.plant``, ``.control``, ``.loop``, ``.batch``, ``.estimation``, ``.io``)
-and ``tuning`` lists its public names in a sorted ``__all__`` and is documented on its page
-``docs/api/<layer>.md``; the top level is a short list of shortcuts into the layers. The
+Every layer (``jaxhydro.plant``, ``.control``, ``.loop``, ``.batch``, ``.estimation``, ``.io``,
+``.arm``) and ``tuning`` lists its public names in a sorted ``__all__`` and is documented on its
+page ``docs/api/<layer>.md``; the top level is a short list of shortcuts into the layers. The
 equations (paper eqs. 4-7, 20-21, docs/model.md) are checked against hand computations from
 their docstrings, the design rules against the relations they state, the solvers against each
 other, the result types against what the public functions return. One 0.02 s closed-loop run
@@ -29,7 +29,7 @@ import jaxhydro as jh
 import tuning
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-LAYERS = ("io", "plant", "control", "loop", "batch", "estimation")
+LAYERS = ("io", "plant", "control", "loop", "batch", "estimation", "arm")
 NAMESPACES = {"jaxhydro": jh, **{f"jaxhydro.{n}": getattr(jh, n) for n in LAYERS}, "tuning": tuning}
 # Imported by jaxhydro/__init__.py for __version__, not part of the API.
 _VERSION_HELPERS = {"PackageNotFoundError", "version"}

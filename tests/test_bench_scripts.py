@@ -1,4 +1,4 @@
-"""Smoke tests of the throughput and GPU benchmark scripts (``--quick``): they run end to end
+"""Smoke tests of the throughput, GPU and arm benchmark scripts (``--quick``): they run end to end
 on a CPU and write their tables, each run as ``python -m benchmarks.NAME`` from the repository
 root. Measurements themselves are not tests."""
 
@@ -26,6 +26,17 @@ def test_bench_gpu_quick_runs_on_cpu(tmp_path):
     for r in rows:
         assert r[0] == "cpu" and r[2] == "float32"
         assert float(r[6]) > 0 and float(r[8]) == 1.0  # throughput; every nominal-box run ok
+
+
+@pytest.mark.slow
+def test_bench_arm_quick_times_the_arm_and_one_axis(tmp_path):
+    out = tmp_path / "arm.md"
+    proc = run_benchmark("bench_arm", ["--quick", "--out", str(out)])
+    assert proc.returncode == 0, proc.stderr
+    rows = _rows(out.read_text())
+    assert [r[0] for r in rows] == ["arm", "axis"]
+    assert all(float(r[2]) > 0 and float(r[3]) > 0 for r in rows)
+    assert re.search(r"Arm-step cost / single-axis step cost: \*\*[0-9.]+\*\*", out.read_text())
 
 
 @pytest.mark.slow

@@ -21,22 +21,25 @@ jax.monitoring.register_event_listener(
 import jaxhydro as jh
 info = jh.io.configure_compilation_cache(sys.argv[1], min_compile_time_s=0.0)
 jax.config.update("jax_enable_x64", True)
-plant = jh.load_axis("bucket")
-gains = jh.design_gains(plant)
-opts = jh.SimulationOptions(duration=0.2, metric_start=0.05)
-run = jax.jit(lambda g: jh.simulate(plant, g, options=opts, save_trajectory=False).metrics)
-m = run(gains)
+if sys.argv[2] == "loop":
+    plant = jh.load_axis("bucket")
+    gains = jh.design_gains(plant)
+    opts = jh.SimulationOptions(duration=0.2, metric_start=0.05)
+    run = jax.jit(lambda g: jh.simulate(plant, g, options=opts, save_trajectory=False).metrics)
+    m = run(gains)
+else:  # a small program: where the cache goes, not what it holds, is checked
+    m = jax.jit(lambda x: jax.numpy.cumsum(jax.numpy.sin(x)))(jax.numpy.arange(8.0))
 bits = [np.asarray(x).tobytes().hex() for x in jax.tree.leaves(m)]
 print(json.dumps({"info": info, "bits": bits, "hits": len(hits)}))
 """
 
 
-def _run(cache_dir, env_extra=None):
+def _run(cache_dir, env_extra=None, program="loop"):
     env = dict(os.environ)
     env.pop("JAXHYDRO_COMPILATION_CACHE", None)  # conftest turns it off for the other tests
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env.update(env_extra or {})
-    return run_json(_SCRIPT, devices=1, args=(cache_dir,), env=env)
+    return run_json(_SCRIPT, devices=1, args=(cache_dir, program), env=env)
 
 
 def test_second_run_loads_from_the_cache_with_identical_results(tmp_path):
@@ -55,7 +58,7 @@ def test_second_run_loads_from_the_cache_with_identical_results(tmp_path):
 
 def test_disabled_by_environment_writes_nothing(tmp_path):
     cache = tmp_path / "xla"
-    out = _run(cache, {"JAXHYDRO_COMPILATION_CACHE": "0"})
+    out = _run(cache, {"JAXHYDRO_COMPILATION_CACHE": "0"}, program="small")
     assert out["info"]["enabled"] is False
     assert "JAXHYDRO_COMPILATION_CACHE" in out["info"]["source"]
     assert not cache.exists()
@@ -63,7 +66,7 @@ def test_disabled_by_environment_writes_nothing(tmp_path):
 
 def test_user_jax_cache_dir_is_kept(tmp_path):
     mine = tmp_path / "mine"
-    out = _run(tmp_path / "xla", {"JAX_COMPILATION_CACHE_DIR": str(mine)})
+    out = _run(tmp_path / "xla", {"JAX_COMPILATION_CACHE_DIR": str(mine)}, program="small")
     assert out["info"]["dir"] == str(mine)
     assert out["info"]["source"].startswith("user")
     assert not (tmp_path / "xla").exists()

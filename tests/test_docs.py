@@ -8,7 +8,7 @@ import sys
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 README_LIMIT = 12_000  # bytes
-NAMESPACES = ("plant", "control", "loop", "batch", "estimation", "io")
+NAMESPACES = ("plant", "control", "loop", "batch", "estimation", "io", "arm")
 
 
 def _pages():

@@ -16,6 +16,7 @@ would be compared to 1 kPa).
 from __future__ import annotations
 
 import functools
+import math
 
 import _integrator_cases as bi
 import equinox as eqx
@@ -37,10 +38,8 @@ def _plants():
     return [bi.make_plant(jh, *v) for v in VARIANTS]
 
 
-@functools.cache
-def _case(case: str):
-    """(x0 [n, 4], commands [k], scipy reference states [n, k, 4]) over all VARIANTS."""
-    plants = _plants()
+def _references(plants, case: str):
+    """(x0 [n, 4], commands [k], scipy reference states [n, k, 4]) of ``plants``."""
     cmds = bi.case_commands(case)
     x0s, refs = [], []
     for p in plants:
@@ -49,6 +48,12 @@ def _case(case: str):
         x0s.append(x0)
         refs.append(held_run(q, x0, cmds, bi.PERIOD))
     return np.array(x0s), cmds, np.stack(refs)
+
+
+@functools.cache
+def _case(case: str):
+    """(x0 [n, 4], commands [k], scipy reference states [n, k, 4]) over all VARIANTS."""
+    return _references(_plants(), case)
 
 
 def _run(case: str, index=None, **option_changes):
@@ -152,28 +157,49 @@ def test_pressure_stiffness_is_the_jacobian_diagonal():
     np.testing.assert_allclose(-float(l1), lam, rtol=1e-3)  # + leakage
 
 
-def test_phi_functions():
-    from jaxhydro.plant._period import _phi123
+def _phi_reference(z: float) -> list[float]:
+    """phi_1..3 of z in extended precision: the series for |z| < 1, closed forms beyond."""
+    zl = np.longdouble(z)
+    if abs(z) >= 1:
+        e = np.exp(zl)
+        return [(e - 1) / zl, (e - 1 - zl) / zl**2, (e - 1 - zl - zl**2 / 2) / zl**3]
+    out = []
+    for k in (1, 2, 3):
+        term = 1 / np.longdouble(math.factorial(k))
+        acc = np.longdouble(0)
+        for j in range(40):
+            acc += term
+            term *= zl / (j + k + 1)
+        out.append(acc)
+    return out
 
-    z = np.array([-30.0, -3.0, -1.0000001, -0.9999999, -0.5, -1e-3, -1e-9, 0.0])
-    got = np.array([np.asarray(x) for x in _phi123(jnp.asarray(z))])
-    # reference in extended precision: the series for |z| < 1, closed forms beyond
-    want = np.zeros((3, len(z)))
+
+@pytest.mark.parametrize("dtype, rtol", [(np.float64, 1e-13), (np.float32, 2e-6)])
+def test_etd_weights(dtype, rtol):
+    """The ETDRK4 weights against phi_1..3 in extended precision, on both sides of |z| = 1.
+
+    Relative to the weights, or to 10 eps of the phi functions (<= 1) where a weight is a
+    difference of them that cancels (w_mid = phi_2 - 2 phi_3 ~ 1/z^2 for large |z|)."""
+    from jaxhydro.plant._period import _etd_weights
+
+    z = np.array([-300.0, -30.0, -3.0, -2.0000001, -1.0000001, -0.9999999, -0.5, -1e-3, -1e-9, 0.0])
+    got = np.array([np.asarray(x, float) for x in _etd_weights(jnp.asarray(z, dtype))])
+    want = np.zeros_like(got)
     for i, zi in enumerate(z):
-        zl = np.longdouble(zi)
-        if abs(zi) >= 1:
-            e = np.exp(zl)
-            want[:, i] = [(e - 1) / zl, (e - 1 - zl) / zl**2, (e - 1 - zl - zl**2 / 2) / zl**3]
-            continue
-        for k in (1, 2, 3):
-            term = 1 / np.longdouble(np.prod(np.arange(1, k + 1)))
-            acc = np.longdouble(0)
-            for j in range(40):
-                acc += term
-                term *= zl / (j + k + 1)
-            want[k - 1, i] = float(acc)
-    np.testing.assert_allclose(got, want, rtol=1e-13)
-    g = jax.grad(lambda x: sum(_phi123(x)))(0.0)
+        p1, p2, p3 = _phi_reference(zi)
+        h1 = _phi_reference(zi / 2)[0]
+        want[:, i] = [
+            float(np.exp(np.longdouble(zi) / 2)),
+            float(h1),
+            float(np.exp(np.longdouble(zi))),
+            float(p1 - 3 * p2 + 4 * p3),
+            float(p2 - 2 * p3),
+            float(4 * p3 - p2),
+        ]
+    np.testing.assert_allclose(got, want, rtol=rtol, atol=10 * np.finfo(dtype).eps)
+    g = jax.grad(lambda x: sum(_etd_weights(x)))(0.0)
+    assert np.isfinite(g)
+    g = jax.grad(lambda x: sum(_etd_weights(x)))(-1.0)
     assert np.isfinite(g)
 
 
@@ -209,21 +235,106 @@ def test_end_stop_force_is_continuous_and_never_pulls():
     assert 0 < f <= 2 * q["end_stop_stiffness"] * 1e-7
 
 
-def test_default_is_differentiable_through_an_impact():
-    """grad through the default method across an end-stop impact: finite, matches FD.
+# Fixed-step methods of issue 40 and the factor on TOL they meet on every open-loop case
+# (benchmarks/results/integrators.md): RK4 and ETDRK4 with projected stage pressures. The
+# errors that remain are those of events inside a step (end-stop impact, p = 0 gate,
+# friction reversal), not of the stiff orifice modes.
+@pytest.mark.slow
+@pytest.mark.parametrize("case", bi.CASES)
+def test_projected_rk4_matches_independent_reference(case):
+    """RK4 with projected stages at the default's 6 substeps: within every tolerance (the
+    other candidates' rows are the integrator benchmark's, benchmarks/bench_integrators.py)."""
+    got, failed = _run(case, solver="rk4p", substeps=6)
+    assert not failed.any()
+    e_y, e_p, e_rest = _errors(case, got)
+    assert e_y.max() <= TOL, (case, e_y.max(), VARIANTS[int(np.argmax(e_y))])
+    assert e_p.max() <= TOL, (case, e_p.max(), VARIANTS[int(np.argmax(e_p))])
+    if case.endswith("_stop"):
+        assert e_rest.max() <= REST_TOL, (case, e_rest.max())
 
-    One RK4 step per period (the default's code path: unrolled RK4 steps, pressure projection
-    per step, the bounded end-stop damper) keeps the compile of the reverse pass small.
+
+def test_projected_stages_halve_the_valve_step_error():
+    """Projection matters where a stage overshoots the p = 0 gate (valve steps), and only
+    there: the end-stop drive is the same with and without it."""
+    worst = {}
+    for solver in ("rk4", "rk4p"):
+        got, _ = _run("valve_steps", solver=solver, substeps=6)
+        worst[solver] = _errors("valve_steps", got)[1].max()
+    assert worst["rk4p"] < 0.6 * worst["rk4"], worst
+
+
+def _stiffest(axis: str):
+    """The stiff corner (``bi.CORNERS``: k_v x1.4, beta x1.2, ...) with half the dead
+    volumes: laminar orifice modes up to 1.3e4 1/s (boom; h lambda = 13 at 1 ms, 4.5 at the
+    default's 1/3 ms, beyond RK4's real stability limit of 2.785)."""
+    plant = bi.make_plant(jh, axis, "stiff", 0.0)
+    return eqx.tree_at(
+        lambda p: (p.dead_volume_cap, p.dead_volume_rod),
+        plant,
+        (plant.dead_volume_cap * 0.5, plant.dead_volume_rod * 0.5),
+    )
+
+
+@functools.cache
+def _stiffest_case(case: str):
+    plants = [_stiffest(a) for a in jh.AXES]
+    return (plants, *_references(plants, case))
+
+
+@pytest.mark.parametrize("case", ["extend_to_stop", "retract_to_stop", "zero_pressure_start"])
+def test_exponential_step_is_stable_at_the_stiffest_corner(case):
+    """ETDRK4 with 2 steps per period stays stable and rests correctly where the laminar
+    mode reaches 13/h (RK4 x 2 is unstable there: its real stability limit is 2.785/h).
+
+    A stability check, not the accuracy tolerance: the end-stop impacts of these plants
+    leave pressure errors up to 1e-2 P_S at 2 steps per period (RK4 x 2: 0.24 P_S and a
+    spurious resting state)."""
+    plants, x0s, cmds, ref = _stiffest_case(case)
+    qs = [as_floats(p) for p in plants]
+    stroke = np.array([q["stroke"] for q in qs])
+    ps = np.array([q["supply_pressure"] for q in qs])
+    errs = {}
+    for solver in ("etdrk4p", "rk4"):
+        options = jh.SimulationOptions(
+            control_period=bi.PERIOD,
+            duration=len(cmds) * bi.PERIOD,
+            metric_start=0.0,
+            solver=solver,
+            substeps=2,
+        )
+        run = bi.open_loop_runner(jh, options)
+        got, _ = run(bi.stack_plants(plants), jnp.asarray(x0s), jnp.asarray(cmds))
+        got = np.asarray(got)
+        assert np.all(np.isfinite(got))
+        e_y = np.max(np.abs(got[..., 0] - ref[..., 0]), axis=1) / stroke
+        e_p = np.max(np.abs(got[..., 2:] - ref[..., 2:]), axis=(1, 2)) / ps
+        want = np.maximum(np.abs(ref[:, -1, 2:]), bi.REST_FLOOR)
+        e_rest = np.max(np.abs(got[:, -1, 2:] - ref[:, -1, 2:]) / want, axis=1)
+        errs[solver] = (e_y.max(), e_p.max(), e_rest.max())
+    e_y, e_p, e_rest = errs["etdrk4p"]
+    assert e_y <= TOL and e_p <= 15 * TOL, errs
+    if case.endswith("_stop"):
+        assert e_rest <= REST_TOL, errs
+        assert errs["rk4"][2] > 1.0, errs  # the explicit step at the same h: spurious rest
+
+
+@pytest.mark.parametrize("solver", ["rk4", "etdrk4p"])
+def test_differentiable_through_an_impact(solver):
+    """grad across an end-stop impact: finite, non-zero, matches FD.
+
+    One step per period keeps the compile of the reverse pass small. ``"rk4"``: the default's
+    code path (unrolled RK4 steps, pressure projection per step, the bounded end-stop damper);
+    ``"etdrk4p"``: the exponential weights, the stage projection and the frozen stiffness.
     """
     plant = _plants()[VARIANTS.index(("bucket", "stiff", 0.0))]
     q = as_floats(plant)
     options = jh.SimulationOptions(
-        control_period=bi.PERIOD, duration=0.02, metric_start=0.0, substeps=1
+        control_period=bi.PERIOD, duration=0.02, metric_start=0.0, solver=solver, substeps=1
     )
     p1, p2 = (float(x) for x in jh.plant.null_pressures(plant))
 
     @jax.jit
-    def final_rod_pressure(gain_factor):
+    def final_cap_pressure(gain_factor):
         p = eqx.tree_at(lambda p: p.valve_flow_gain, plant, plant.valve_flow_gain * gain_factor)
 
         def period(state, k):
@@ -234,11 +345,13 @@ def test_default_is_differentiable_through_an_impact():
         # 1 mm from the stop at 0.1 m/s: the impact falls inside the 10 periods
         state = jh.plant.PlantState(*(jnp.asarray(x) for x in (q["stroke"] - 1e-3, 0.1, p1, p2)))
         state = jax.lax.scan(period, state, jnp.arange(10.0))[0]
-        return state.p_rod / 1e5, state.position
+        return state.p_cap / 1e5, state.position
 
-    (_, y_end), g = final_rod_pressure(1.0), jax.grad(lambda f: final_rod_pressure(f)[0])(1.0)
+    # The cap side: fed from the supply, moving (the rod side drains to the 0 Pa gate, where
+    # its derivative is zero).
+    (_, y_end), g = final_cap_pressure(1.0), jax.grad(lambda f: final_cap_pressure(f)[0])(1.0)
     assert float(y_end) > q["stroke"]  # in contact at the end
     eps = 1e-6
-    fd = (final_rod_pressure(1.0 + eps)[0] - final_rod_pressure(1.0 - eps)[0]) / (2 * eps)
-    assert np.isfinite(float(g))
+    fd = (final_cap_pressure(1.0 + eps)[0] - final_cap_pressure(1.0 - eps)[0]) / (2 * eps)
+    assert np.isfinite(float(g)) and abs(float(g)) > 1e-3
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-4)

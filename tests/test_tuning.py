@@ -432,14 +432,23 @@ def test_iterate_averaging_validates_and_returns_the_weighted_geometric_mean(tmp
     assert setup.param.gains_dict(resumed.theta) == pytest.approx(result, rel=1e-12)
 
 
-def test_early_phase_takes_small_minibatches_then_the_full_size(tmp_path):
+@pytest.fixture(scope="module")
+def early_curve_run(tmp_path_factory):
+    """One Adam run with an early phase (early_batch = 2 for early_steps = 2, then batch = 4)
+    and a learning curve on the first 4 of the 8 validation plants (val_curve_samples = 4)."""
+    table = dict(TINY, steps=4, early_batch=2, early_steps=2, val_curve_samples=4)
+    config = tuning.config_from_dict(table)
+    assert config.train_trajectories == 2 * 2 + 2 * 4
+    setup = tuning.make_setup(config)
+    return setup, tuning.run_adam(setup, tmp_path_factory.mktemp("early"), progress=False)
+
+
+def test_early_phase_takes_small_minibatches_then_the_full_size(early_curve_run):
     """early_batch = 2 for early_steps = 2, then batch = 4: the trajectory count grows by 2,
     2, then 4 per step (the budget train_trajectories), each step's minibatch loss is the
     objective's on that many plants of the step's draw, and each size compiles once."""
-    config = tuning.config_from_dict(dict(TINY, steps=4, early_batch=2, early_steps=2))
-    assert config.train_trajectories == 2 * 2 + 2 * 4
-    setup = tuning.make_setup(config)
-    run = tuning.run_adam(setup, tmp_path, progress=False)
+    setup, run = early_curve_run
+    config = setup.config
     train = run.history["train"]
     assert [r["train_trajectories"] for r in train] == [2, 4, 8, 12]
     assert run.after["trajectories"]["train"] == 12
@@ -455,13 +464,13 @@ def test_early_phase_takes_small_minibatches_then_the_full_size(tmp_path):
         assert close == expect_equal, size
 
 
-def test_learning_curve_is_the_first_validation_plants_and_the_ends_the_whole_set(tmp_path):
+def test_learning_curve_is_the_first_validation_plants_and_the_ends_the_whole_set(
+    early_curve_run,
+):
     """val_curve_samples: the curve's records are on the first 4 of 8 validation plants, each
     equal to an independent sweep of those 4 plants alone; the design and result summaries
     cover all 8, and the curve's end points come from the same sweeps."""
-    config = tuning.config_from_dict(dict(TINY, val_curve_samples=4))
-    setup = tuning.make_setup(config)
-    run = tuning.run_adam(setup, tmp_path, progress=False)
+    setup, run = early_curve_run
     curve = run.history["validation"]
     assert [r["step"] for r in curve] == [0, 2, 4]
     assert [r["samples"] for r in curve] == [4, 4, 4]
@@ -780,7 +789,7 @@ def _summary(cvar, mx, failed=0):
 
 
 def test_verdict_names_every_way_the_tuned_gains_are_worse():
-    limits = {"saturation_ok": True, "chattering_ok": False}
+    limits = {"saturation_ok": False, "chattering_ok": True}
     worst = {
         "searched": True,
         "before": {"worst_rms_position_error_m": 2e-3, "invalid_found": 0},
@@ -789,7 +798,20 @@ def test_verdict_names_every_way_the_tuned_gains_are_worse():
     good = tuning.verdict(_summary(4e-3, 8e-3), _summary(1e-3, 2e-3), limits, worst)
     assert good["improved"] and not good["reasons"]
     assert good["improvements"]["rms_position_cvar90"] == pytest.approx(4.0)
-    assert good["warnings"] == ["p95 control total variation above its limit"]
+    assert good["warnings"] == ["mean saturated share above its limit"]
+    # Better everywhere, but the valve command chatters above the limit: not improved.
+    chatter = dict(
+        limits,
+        chattering_ok=False,
+        control_tv_p95_before_V=2029.0,
+        control_tv_p95_after_V=3554.0,
+        control_tv_limit_V=2536.25,
+    )
+    loud = tuning.verdict(_summary(4e-3, 8e-3), _summary(1e-3, 2e-3), chatter, worst)
+    assert not loud["improved"] and len(loud["reasons"]) == 1
+    assert "chattering" in loud["reasons"][0] and "2029 -> 3554 V" in loud["reasons"][0]
+    assert "limit 2536 V" in loud["reasons"][0]
+    assert loud["improvements"]["rms_position_cvar90"] == pytest.approx(4.0)
     worse_wc = {**worst, "after": {"worst_rms_position_error_m": 3e-3, "invalid_found": 2}}
     bad = tuning.verdict(_summary(4e-3, 8e-3), _summary(5e-3, 9e-3, failed=1), limits, worse_wc)
     assert not bad["improved"]
@@ -826,6 +848,32 @@ def test_cli_exits_3_and_says_so_when_the_tuned_gains_are_worse(
     err = capsys.readouterr().err
     assert "WORSE than the design-rule gains" in err and "exit code 3" in err
     assert "NOT improved" in (tmp_path / "worse" / "report.md").read_text()
+
+
+def test_cli_exits_3_when_the_tuned_gains_chatter_above_the_limit(
+    tiny_config, tmp_path, capsys, monkeypatch
+):
+    """The real verdict on limits whose chattering check failed (the p95 total variation of
+    the valve command above chattering_limit_ratio x the design gains'): exit 3, the reason
+    in validation.json, on stderr and in report.md."""
+    import tuning._report as report
+
+    real = report.limits_check
+
+    def chattering(before, after, config):
+        limits = real(before, after, config)
+        limits["control_tv_limit_V"] = 0.5 * limits["control_tv_p95_after_V"]
+        return dict(limits, chattering_ok=False)
+
+    monkeypatch.setattr(report, "limits_check", chattering)
+    assert _main(tiny_config, tmp_path / "loud") == tuning.EXIT_NOT_IMPROVED == 3
+    validation = json.loads((tmp_path / "loud" / "validation.json").read_text())
+    assert validation["improved"] is False
+    assert any("chattering" in r for r in validation["reasons"]), validation["reasons"]
+    err = capsys.readouterr().err
+    assert "chattering" in err and "exit code 3" in err
+    text = (tmp_path / "loud" / "report.md").read_text()
+    assert "NOT improved" in text and "EXCEEDED" in text
 
 
 def test_cli_error_paths_exit_2_with_one_line(tmp_path):

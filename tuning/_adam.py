@@ -1,9 +1,8 @@
-"""The Adam run: gradient descent on the log-gains (:func:`run_adam`)."""
+"""The Adam run: gradient descent on the log-gains (:func:`run_adam`, :class:`AdamStrategy`)."""
 
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
 
 import equinox as eqx
@@ -13,9 +12,9 @@ import numpy as np
 
 import jaxhydro as jh
 
-from ._checkpoint import check_resume, extra_arrays, extra_from_arrays, save_state
-from ._io import load_checkpoint
-from ._progress import RunProgress, elapsed
+from ._acceptance import halved, monitor_decision, recovered, undo_last_step
+from ._checkpoint import extra_arrays, extra_from_arrays
+from ._loop import run_loop
 from ._setup import RunResult, Setup, cached
 from ._steps import (
     adversarial_search,
@@ -30,7 +29,6 @@ from ._steps import (
     unreplicate,
     uses_paired_test,
 )
-from ._validate import evaluate, validate_into
 
 
 def _info_dict(info) -> dict[str, float]:
@@ -55,6 +53,13 @@ def run_adam(
     with another configuration. ``stop_after``: return ``None`` after that many steps of this
     call (a resumable stop). Raises :class:`jaxhydro.batch.TooManyFailuresError` when a
     minibatch fails more plants than ``max_failure_fraction`` and there is no step to undo.
+    The skeleton is :func:`tuning._loop.run_loop`; the method :class:`AdamStrategy`.
+
+    **Paired acceptance test** (``accept_factor > 0``, reverse mode): consecutive minibatches
+    share half their plants; a step that raises a shared plant's cost more than
+    ``accept_factor`` times (:func:`tuning._acceptance.paired_ratio`), or leads to a point
+    that fails too many plants, is undone (parameters and Adam moments) and the learning-rate
+    scale halved; every accepted step multiplies it by ``accept_recovery`` (at most 1).
 
     **Pool monitor** (``monitor_every > 0``, off by default): every ``monitor_every`` steps the
     robust loss of the training pool (or its first ``monitor_samples`` plants; training
@@ -75,232 +80,255 @@ def run_adam(
     ``history["train"][i]["trajectories"]`` counts every simulated training-horizon
     trajectory so far: minibatches, monitor and adversarial searches.
     """
-    config, param = setup.config, setup.param
-    out_dir = Path(out_dir)
-    t_start = time.perf_counter()
-    optimizer, schedule = make_optimizer(config)
-    theta0 = param.init(setup.dtype)
-    trainable, fixed = param.partition(theta0)
-    opt_state = optimizer.init(trainable)
-    best = (trainable, opt_state)
-    prev = (trainable, opt_state)  # the point before the last accepted step (paired test)
-    # Iterate averaging: the running weighted sum of the iterates and its total weight.
-    avg_sum = jax.tree.map(jnp.zeros_like, trainable)
-    avg = {"weight": 0.0}
-    monitor = {"best_loss": None, "best_step": 0, "lr_scale": 1.0, "rejected": []}
-    paired = uses_paired_test(setup)
-    # Paired acceptance test: the shared half's per-plant costs before the current point's step.
-    accept = {"ref": None, "rejected": [], "can_undo": False}
-    counts = {"train": 0, "monitor": 0, "adversarial": 0}
-    adversarial = config.adversarial_every > 0
-    extra = setup.pool.take(slice(0, config.adversarial_keep)) if adversarial else None
-    step = 0
-    history: dict[str, list] = {"train": [], "validation": [], "monitor": [], "adversarial": []}
-    before = None
-    if resume:
-        like = (trainable, opt_state, trainable, opt_state, extra_arrays(extra), *prev, avg_sum)
-        payload, arrays = load_checkpoint(out_dir, like)
-        check_resume(payload, config, out_dir)
-        trainable, opt_state = arrays[0], arrays[1]
-        best = (arrays[2], arrays[3])
-        extra = extra_from_arrays(arrays[4], setup.pool.nominal)
-        prev = (arrays[5], arrays[6])
-        avg_sum = arrays[7]
-        step, history, before = payload["step"], payload["history"], payload["before"]
-        monitor, counts, accept = payload["monitor"], payload["counts"], payload["accept"]
-        avg = payload["average"]
-    # The sharded update returns arrays replicated over the host devices; its inputs start
-    # out that way too, so that the second call sees the same shardings (no recompile).
-    trainable, fixed, opt_state, best, prev, extra, avg_sum = replicate(
-        setup, (trainable, fixed, opt_state, best, prev, extra, avg_sum)
+    strategy = AdamStrategy(setup)
+    return run_loop(
+        setup,
+        strategy,
+        out_dir,
+        resume=resume,
+        progress=progress,
+        stop_after=stop_after,
+        on_checkpoint=on_checkpoint,
     )
-    pool = replicate(setup, setup.pool)
-    # counter.count: how often the update step was traced (compiled) in this process for this
-    # setup, over every run that reused it; 1 means it compiled once.
-    counter, update, early_update = cached(
-        setup, "adam_update", lambda: counted_update(setup, optimizer)
-    )
-    pool_loss = cached(setup, "pool_loss", lambda: make_pool_loss(setup))
-    watched = monitor_pool(setup)
-    bar = RunProgress(config.steps, f"adam {config.axis}", step, progress)
-    before_result = None
 
-    def total():
-        return counts["train"] + counts["monitor"] + counts["adversarial"]
 
-    def save():
-        save_state(
-            out_dir,
-            config,
-            step,
-            history,
-            before,
-            (trainable, opt_state, *best, extra_arrays(extra), *prev, avg_sum),
-            on_checkpoint,
-            extra={"monitor": monitor, "counts": counts, "accept": accept, "average": avg},
+class AdamStrategy:
+    """Adam on the log-gains as a :class:`tuning._loop.Strategy` (see :func:`run_adam`).
+
+    State: the iterate and its optimiser state, the pool monitor's best point, the point
+    before the last accepted step (the paired test's undo), the iterate average's running
+    sum, the adversarial buffer, and the JSON-able bookkeeping (``monitor``, ``accept``,
+    ``counts``, ``avg``) that the checkpoint holds with them.
+    """
+
+    name = "adam"
+    history_keys = ("train", "validation", "monitor", "adversarial")
+
+    def __init__(self, setup: Setup):
+        config = setup.config
+        self.setup, self.config, self.param = setup, config, setup.param
+        self.optimizer, self.schedule = make_optimizer(config)
+        trainable, self.fixed = setup.param.partition(setup.param.init(setup.dtype))
+        self.trainable, self.opt_state = trainable, self.optimizer.init(trainable)
+        self.best = (self.trainable, self.opt_state)
+        self.prev = self.best  # the point before the last accepted step (paired test)
+        # Iterate averaging: the running weighted sum of the iterates and its total weight.
+        self.avg_sum = jax.tree.map(jnp.zeros_like, trainable)
+        self.avg = {"weight": 0.0}
+        self.monitor = {"best_loss": None, "best_step": 0, "lr_scale": 1.0, "rejected": []}
+        self.paired = uses_paired_test(setup)
+        # Paired test: the shared half's per-plant costs before the current point's step.
+        self.accept = {"ref": None, "rejected": [], "can_undo": False}
+        self.counts = {"train": 0, "monitor": 0, "adversarial": 0}
+        self.adversarial = config.adversarial_every > 0
+        keep = slice(0, config.adversarial_keep)
+        self.extra_plants = setup.pool.take(keep) if self.adversarial else None
+        self.step, self.total, self.history = 0, config.steps, None
+
+    # -- checkpoint ----------------------------------------------------------------------
+
+    def arrays(self):
+        """(iterate, state, best iterate, best state, adversarial buffer, previous iterate,
+        previous state, average sum)."""
+        plants = extra_arrays(self.extra_plants)
+        return (self.trainable, self.opt_state, *self.best, plants, *self.prev, self.avg_sum)
+
+    like = arrays  # before a resume, the initial state is the template
+
+    def extra(self) -> dict:
+        return {
+            "monitor": self.monitor,
+            "counts": self.counts,
+            "accept": self.accept,
+            "average": self.avg,
+        }
+
+    def restore(self, payload: dict, arrays) -> None:
+        self.trainable, self.opt_state = arrays[0], arrays[1]
+        self.best = (arrays[2], arrays[3])
+        self.extra_plants = extra_from_arrays(arrays[4], self.setup.pool.nominal)
+        self.prev = (arrays[5], arrays[6])
+        self.avg_sum = arrays[7]
+        self.step = payload["step"]
+        self.monitor, self.counts = payload["monitor"], payload["counts"]
+        self.accept, self.avg = payload["accept"], payload["average"]
+
+    # -- the run -------------------------------------------------------------------------
+
+    def prepare(self, history: dict) -> None:
+        setup = self.setup
+        self.history = history
+        # The sharded update returns arrays replicated over the host devices; its inputs
+        # start out that way too, so that the second call sees the same shardings.
+        state = (self.trainable, self.fixed, self.opt_state, self.best, self.prev)
+        state = replicate(setup, (*state, self.extra_plants, self.avg_sum))
+        self.trainable, self.fixed, self.opt_state, self.best, self.prev = state[:5]
+        self.extra_plants, self.avg_sum = state[5], state[6]
+        self.pool = replicate(setup, setup.pool)
+        # counter.count: how often the update step was traced (compiled) in this process
+        # for this setup, over every run that reused it; 1 means it compiled once.
+        self.counter, self.update, self.early_update = cached(
+            setup, "adam_update", lambda: counted_update(setup, self.optimizer)
         )
+        self.pool_loss = cached(setup, "pool_loss", lambda: make_pool_loss(setup))
+        self.watched = monitor_pool(setup)
 
-    def check_pool():
-        nonlocal trainable, opt_state, best
-        value, info = pool_loss(trainable, fixed, watched)
-        counts["monitor"] += watched.size
+    @property
+    def compiles(self) -> int:
+        return self.counter.count
+
+    def start(self, bar) -> None:
+        if self.config.monitor_every:
+            self.check_pool(bar)
+        if self.adversarial:
+            self.refresh_adversarial()
+
+    def advance(self, bar) -> None:
+        config, step = self.config, self.step
+        step_update = self.early_update if step < config.early_steps else self.update
+        scale = jnp.asarray(self.monitor["lr_scale"], self.setup.dtype)
+        new = step_update(
+            self.trainable,
+            self.fixed,
+            self.opt_state,
+            self.pool,
+            jnp.asarray(step),
+            scale,
+            self.extra_plants,
+        )
+        ratio, action = self.accept_or_undo(new)
+        self.step = step = step + 1
+        self.counts["train"] += config.batch_at(step - 1)
+        if config.average_decay:
+            self.avg_sum, self.avg["weight"] = average_iterate(
+                self.avg_sum, self.avg["weight"], self.trainable, config.average_decay
+            )
+        if config.monitor_every and (step % config.monitor_every == 0 or step == config.steps):
+            self.check_pool(bar)
+        if self.adversarial and step % config.adversarial_every == 0 and step < config.steps:
+            self.refresh_adversarial()
+        record = self.train_record(new[2], ratio, action)
+        self.history["train"].append(record)
+        bar.update(1)
+        bar.set_postfix(loss=f"{record['loss']:.4g}", failed=int(record["info_failed"]))
+
+    def accept_or_undo(self, new):
+        """Take the step ``new = (trainable, opt_state, stats)`` or, by the paired test
+        (:func:`tuning._acceptance.undo_last_step`), undo the previous one and halve the
+        learning-rate scale (this step's gradient, taken at the rejected point, is
+        discarded). Returns ``(paired ratio or None, action)``; raises
+        :class:`jaxhydro.batch.TooManyFailuresError` when the batch fails too many plants and
+        there is no step to undo."""
+        config, accept, stats = self.config, self.accept, new[2]
+        ratio = None
+        if self.step == config.early_steps and config.early_steps:
+            # The first full-size minibatch's halves are not the last early one's.
+            accept["ref"] = None
+        if self.paired and accept["ref"] is not None:
+            # The current point came from the last step; this minibatch's first half is that
+            # step's second half: the same plants, before and after it.
+            ratio = paired_ratio(stats["head"], accept["ref"], config.accept_floor)
+        try:
+            where = f"training step {self.step}"
+            jh.batch.check_failures(stats["info"], self.setup.objective.loss_config, where)
+            too_many = None
+        except jh.batch.TooManyFailuresError as err:
+            too_many = err
+        can_undo = self.paired and accept["can_undo"]
+        if undo_last_step(ratio, config.accept_factor, can_undo, too_many is not None):
+            self.trainable, self.opt_state = self.prev
+            self.monitor["lr_scale"] = halved(self.monitor["lr_scale"])
+            accept.update(ref=None, can_undo=False)
+            accept["rejected"].append(self.step)
+            return ratio, "undid the previous step"
+        if too_many is not None:  # nothing to undo: the run stops
+            raise too_many
+        self.prev = (self.trainable, self.opt_state)
+        self.trainable, self.opt_state = new[0], new[1]
+        if self.paired:
+            accept["ref"] = [float(c) for c in np.asarray(stats["tail"])]
+            accept["can_undo"] = True
+            scale = self.monitor["lr_scale"]
+            self.monitor["lr_scale"] = recovered(scale, config.accept_recovery)
+        return ratio, "accepted"
+
+    def train_record(self, stats, ratio, action) -> dict:
+        """The ``history["train"]`` record of the step just done."""
+        info = _info_dict(stats["info"])
+        step, lr_scale = self.step, self.monitor["lr_scale"]
+        gains = self.param.gains_dict(eqx.combine(self.trainable, self.fixed))
+        return {
+            "step": step,
+            "trajectories": self.trajectories(),
+            "train_trajectories": self.counts["train"],
+            "loss": float(stats["loss"]),
+            "grad_norm": float(stats["grad_norm"]),
+            "learning_rate": float(self.schedule(step - 1)) * lr_scale,
+            "paired_ratio": ratio,
+            "action": action,
+            **{f"info_{k}": v for k, v in info.items() if k != "loss"},
+            **{f"gain_{k}": v for k, v in gains.items()},
+        }
+
+    def check_pool(self, bar) -> None:
+        """The pool monitor (:func:`tuning._acceptance.monitor_decision`): a new best is
+        kept as the result and lets the scale recover (x 2, at most 1); a rejected point
+        goes back to the best one with the scale halved."""
+        config, monitor = self.config, self.monitor
+        value, info = self.pool_loss(self.trainable, self.fixed, self.watched)
+        self.counts["monitor"] += self.watched.size
         value = float(value)
-        record = {"step": step, "pool_loss": value, "failed": float(info.failed)}
-        finite = np.isfinite(value)
-        if monitor["best_loss"] is None or (finite and value <= monitor["best_loss"]):
-            monitor["best_loss"], monitor["best_step"] = value, step
-            best = (trainable, opt_state)
-            # A new best: let the step size recover (doubling, up to the schedule's own).
-            monitor["lr_scale"] = min(1.0, 2.0 * monitor["lr_scale"])
+        record = {"step": self.step, "pool_loss": value, "failed": float(info.failed)}
+        decision = monitor_decision(value, monitor["best_loss"], config.reject_factor)
+        if decision == "best":
+            monitor["best_loss"], monitor["best_step"] = value, self.step
+            self.best = (self.trainable, self.opt_state)
+            monitor["lr_scale"] = recovered(monitor["lr_scale"], 2.0)
             record["action"] = "best"
-        elif not finite or value > config.reject_factor * monitor["best_loss"]:
-            trainable, opt_state = best
-            monitor["lr_scale"] *= 0.5
-            monitor["rejected"].append(step)
+        elif decision == "rejected":
+            self.trainable, self.opt_state = self.best
+            monitor["lr_scale"] = halved(monitor["lr_scale"])
+            monitor["rejected"].append(self.step)
             record["action"] = f"rejected: back to step {monitor['best_step']}"
             bar.write(
-                f"step {step}: pool loss {value:.4g} > {config.reject_factor:g} x best "
+                f"step {self.step}: pool loss {value:.4g} > {config.reject_factor:g} x best "
                 f"{monitor['best_loss']:.4g} (step {monitor['best_step']}); back to the best "
                 f"point, learning rate x {monitor['lr_scale']:g}"
             )
         else:
             record["action"] = "kept"
-        history["monitor"].append(record)
+        self.history["monitor"].append(record)
 
-    def refresh_adversarial():
-        nonlocal extra
-        rnd = len(history["adversarial"])
-        found, values, spent = adversarial_search(setup, eqx.combine(trainable, fixed), rnd)
-        extra = replicate(setup, found)
-        counts["adversarial"] += spent
-        history["adversarial"].append(
-            {"step": step, "costs": [float(v) for v in values], "trajectories": spent}
+    def refresh_adversarial(self) -> None:
+        """A worst-case search from the current point refills the adversarial buffer."""
+        rnd = len(self.history["adversarial"])
+        theta = eqx.combine(self.trainable, self.fixed)
+        found, values, spent = adversarial_search(self.setup, theta, rnd)
+        self.extra_plants = replicate(self.setup, found)
+        self.counts["adversarial"] += spent
+        self.history["adversarial"].append(
+            {"step": self.step, "costs": [float(v) for v in values], "trajectories": spent}
         )
 
-    def evaluated():
+    def trajectories(self) -> int:
+        return self.counts["train"] + self.counts["monitor"] + self.counts["adversarial"]
+
+    def validates(self) -> bool:
+        return self.config.validates_at(self.step)
+
+    def evaluated(self):
         """The point the curve and the result report: the iterate, or its average."""
-        if not config.average_decay or avg["weight"] == 0.0:
-            return trainable
-        return averaged_point(avg_sum, avg["weight"])
+        if not self.config.average_decay or self.avg["weight"] == 0.0:
+            return self.trainable
+        return averaged_point(self.avg_sum, self.avg["weight"])
 
-    try:
-        if before is None:
-            before, before_result = validate_into(setup, theta0, 0, 0, history, bar, full=True)
-            if config.monitor_every:
-                check_pool()
-            if adversarial:
-                refresh_adversarial()
-            save()
-        done_here = 0
-        while step < config.steps:
-            step_update = early_update if step < config.early_steps else update
-            new_trainable, new_opt_state, stats = step_update(
-                trainable,
-                fixed,
-                opt_state,
-                pool,
-                jnp.asarray(step),
-                jnp.asarray(monitor["lr_scale"], setup.dtype),
-                extra,
-            )
-            info = _info_dict(stats["info"])
-            ratio = None
-            if step == config.early_steps and config.early_steps:
-                # The first full-size minibatch's halves are not the last early one's.
-                accept["ref"] = None
-            if paired and accept["ref"] is not None:
-                # The current point came from the last step; this minibatch's first half is
-                # that step's second half: the same plants, before and after it.
-                ratio = paired_ratio(stats["head"], accept["ref"], config.accept_floor)
-            where = f"training step {step}"
-            try:
-                jh.batch.check_failures(stats["info"], setup.objective.loss_config, where)
-                too_many = None
-            except jh.batch.TooManyFailuresError as err:
-                too_many = err
-            worse = ratio is not None and not ratio <= config.accept_factor  # NaN: worse
-            if paired and accept["can_undo"] and (worse or too_many is not None):
-                # Undo the last step (parameters and Adam moments) and halve the step size;
-                # this step's gradient, taken at the rejected point, is discarded. Also when
-                # the point fails too many plants of this batch (a cliff's far side).
-                trainable, opt_state = prev
-                monitor["lr_scale"] *= 0.5
-                accept["ref"] = None
-                accept["can_undo"] = False
-                accept["rejected"].append(step)
-                action = "undid the previous step"
-            else:
-                if too_many is not None:  # nothing to undo: the run stops
-                    raise too_many
-                prev = (trainable, opt_state)
-                trainable, opt_state = new_trainable, new_opt_state
-                if paired:
-                    accept["ref"] = [float(c) for c in np.asarray(stats["tail"])]
-                    accept["can_undo"] = True
-                    monitor["lr_scale"] = min(1.0, monitor["lr_scale"] * config.accept_recovery)
-                action = "accepted"
-            step += 1
-            done_here += 1
-            counts["train"] += config.batch_at(step - 1)
-            if config.average_decay:
-                avg_sum, avg["weight"] = average_iterate(
-                    avg_sum, avg["weight"], trainable, config.average_decay
-                )
-            if config.monitor_every and (step % config.monitor_every == 0 or step == config.steps):
-                check_pool()
-            if adversarial and step % config.adversarial_every == 0 and step < config.steps:
-                refresh_adversarial()
-            record = {
-                "step": step,
-                "trajectories": total(),
-                "train_trajectories": counts["train"],
-                "loss": float(stats["loss"]),
-                "grad_norm": float(stats["grad_norm"]),
-                "learning_rate": float(schedule(step - 1)) * monitor["lr_scale"],
-                "paired_ratio": ratio,
-                "action": action,
-                **{f"info_{k}": v for k, v in info.items() if k != "loss"},
-                **{
-                    f"gain_{k}": v
-                    for k, v in param.gains_dict(eqx.combine(trainable, fixed)).items()
-                },
-            }
-            history["train"].append(record)
-            bar.update(1)
-            bar.set_postfix(loss=f"{record['loss']:.4g}", failed=int(info["failed"]))
-            if config.validates_at(step):
-                validate_into(
-                    setup,
-                    eqx.combine(evaluated(), fixed),
-                    step,
-                    total(),
-                    history,
-                    bar,
-                    elapsed(t_start),
-                )
-            if step % config.checkpoint_every == 0 or step == config.steps:
-                save()
-            if stop_after is not None and done_here >= stop_after and step < config.steps:
-                return None
-        final = best[0] if config.monitor_every else evaluated()
+    def point(self):
+        return eqx.combine(self.evaluated(), self.fixed)
+
+    def finish(self):
+        config = self.config
+        final = self.best[0] if config.monitor_every else self.evaluated()
         # Back to plain (uncommitted) arrays: later checks then run on one device as usual.
-        theta = unreplicate(eqx.combine(final, fixed))
-        after, after_result = validate_into(
-            setup, theta, step, total(), history, bar, elapsed(t_start), full=True
-        )
-        after["selected_step"] = monitor["best_step"] if config.monitor_every else step
-        after["trajectories"] = dict(counts, total=total())
-    finally:
-        bar.close()
-    if before_result is None:  # resumed: the sweep of the design gains is cheap to redo
-        before_result = evaluate(setup, theta0)[1]
-    return RunResult(
-        theta,
-        history,
-        before,
-        after,
-        before_result,
-        after_result,
-        counter.count,
-        time.perf_counter() - t_start,
-    )
+        theta = unreplicate(eqx.combine(final, self.fixed))
+        selected = self.monitor["best_step"] if config.monitor_every else self.step
+        return theta, selected, dict(self.counts, total=self.trajectories())

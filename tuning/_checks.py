@@ -11,7 +11,8 @@ import jaxhydro as jh
 
 from ._setup import Setup, cached
 
-EXIT_NOT_IMPROVED = 3  # CLI exit code: the tuned gains are worse than the design gains
+# CLI exit code: the tuned gains are worse than the design gains, or chatter above the limit
+EXIT_NOT_IMPROVED = 3
 
 
 def uncertainty_box(uncertainty: jh.UncertaintyModel) -> jh.control.SlidingConditionBox:
@@ -112,8 +113,29 @@ def worst_case_check(setup: Setup, theta_before, theta_after) -> dict:
     return out
 
 
+def chattering_reason(limits: dict) -> str:
+    """The verdict's reason for valve activity above its limit (:func:`limits_check`): the
+    p95 total variation of the valve command before and after, and the limit, in V."""
+    text = "p95 total variation of the valve command above its limit (chattering)"
+    if limits.get("control_tv_p95_after_V") is None:
+        return text
+    return (
+        f"{text}: {limits['control_tv_p95_before_V']:.4g} -> "
+        f"{limits['control_tv_p95_after_V']:.4g} V > limit {limits['control_tv_limit_V']:.4g} V"
+    )
+
+
 def verdict(before: dict, after: dict, limits: dict, worst: dict) -> dict:
-    """``{"improved": bool, "reasons": [...], "improvements": {...}}`` (never silently worse)."""
+    """``{"improved": bool, "reasons": [...], "warnings": [...], "improvements": {...}}``
+    (never silently worse).
+
+    ``improved`` is false, with one reason each, when the tuned gains are worse than the
+    design gains on the validation CVaR90 or max of the RMS position error, look like a limit
+    cycle on a validation plant (max > 5 x CVaR90), fail more validation runs, do worse in the
+    worst-case search, or exceed the chattering limit (p95 total variation of the valve
+    command above ``chattering_limit_ratio`` times the design gains'). A mean saturated share
+    above its limit is a warning only.
+    """
     reasons = []
     pb, pa = before["rms_position_error_m"], after["rms_position_error_m"]
     if pb["cvar90"] is None or pa["cvar90"] is None:
@@ -152,6 +174,8 @@ def verdict(before: dict, after: dict, limits: dict, worst: dict) -> dict:
                 f"the worst-case search found more invalid plants: {wb['invalid_found']} -> "
                 f"{wa['invalid_found']}"
             )
+    if not limits["chattering_ok"]:
+        reasons.append(chattering_reason(limits))
     improvements = {}
     for stat in ("cvar90", "p95", "mean", "max"):
         if pb.get(stat) and pa.get(stat):
@@ -164,8 +188,6 @@ def verdict(before: dict, after: dict, limits: dict, worst: dict) -> dict:
     warnings = []
     if not limits["saturation_ok"]:
         warnings.append("mean saturated share above its limit")
-    if not limits["chattering_ok"]:
-        warnings.append("p95 control total variation above its limit")
     return {
         "improved": not reasons,
         "reasons": reasons,

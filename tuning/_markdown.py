@@ -22,15 +22,41 @@ def write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comma
     """Write ``report.md``: the run, validation before vs after, gains, eq. 19 tables, plots,
     the loss and the verdict (``g0``/``g1``: design and tuned gains by name; ``files``: the
     plots' file names from :func:`tuning._figures.write_plots`)."""
+    lines = [
+        *_run_lines(setup, run, method, command),
+        *_validation_lines(setup.config, run, validation["limits"]),
+        *_gain_lines(setup, g0, g1),
+        *_sliding_lines(setup.config, validation),
+        "",
+        "## Plots",
+        "",
+        f"![loss curve]({files['loss_curve']})",
+        "",
+        f"![validation error distribution]({files['validation_distribution']})",
+        "",
+        f"Tracking before vs after ({', '.join(labels)}):",
+        "",
+        f"![trajectories]({files['trajectories']})",
+        "",
+        "## Loss",
+        "",
+        _loss_text(setup),
+        "",
+        *_verdict_lines(validation),
+    ]
+    atomic_write_text(out_dir / "report.md", "\n".join(lines))
+
+
+def _run_lines(setup: Setup, run: RunResult, method: str, command: str) -> list[str]:
+    """The report's title and the run: budget, validation set, monitor, wall time."""
     config = setup.config
-    b, a, lim = run.before, run.after, validation["limits"]
     budget = (
         config.train_trajectories
         if method == "adam"
         else (run.history["train"][-1]["trajectories"] if run.history["train"] else 0)
     )
     batch = config.batch if method == "adam" else config.cmaes_batch
-    lines = [
+    return [
         f"# Robust gain tuning: {config.axis} axis ({method})",
         "",
         f"Command: `{command}`",
@@ -52,6 +78,13 @@ def write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comma
         f"- Wall time of the run: {run.wall_s:.0f} s on {platform.machine()} "
         f"({jax.devices()[0].platform}); update step traced {run.trace_count} time(s).",
         "",
+    ]
+
+
+def _validation_lines(config, run: RunResult, lim: dict) -> list[str]:
+    """The table of validation metrics before vs after and the stated limits."""
+    b, a = run.before, run.after
+    lines = [
         "## Validation before vs after",
         "",
         "| metric | design-rule gains | tuned gains | ratio |",
@@ -71,7 +104,8 @@ def write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comma
     row("RMS force error p95", "rms_force_error_N", "p95", 1.0, "[N]")
     row("saturated share mean", "saturation_fraction", "mean")
     row("control total variation p95", "control_total_variation_V", "p95", 1.0, "[V]")
-    lines += [
+    return [
+        *lines,
         f"| robust loss (validation) | {_fmt(b['loss']['loss'])} | {_fmt(a['loss']['loss'])} | "
         f"{b['loss']['loss'] / a['loss']['loss']:.2f}x |",
         f"| failed samples | {b['failed']['count']} | {a['failed']['count']} | |",
@@ -85,6 +119,12 @@ def write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comma
         f"({config.chattering_limit_ratio:g}x before): "
         f"**{'ok' if lim['chattering_ok'] else 'EXCEEDED'}**.",
         "",
+    ]
+
+
+def _gain_lines(setup: Setup, g0: dict, g1: dict) -> list[str]:
+    """The table of design-rule and tuned gains."""
+    lines = [
         "## Gains",
         "",
         "| gain | design rule | tuned | ratio | trainable |",
@@ -95,7 +135,12 @@ def write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comma
             f"| {k} | {g0[k]:.5g} | {g1[k]:.5g} | {g1[k] / g0[k]:.3f} | "
             f"{'yes' if k in setup.param.trainable else 'no'} |"
         )
-    lines += [
+    return lines
+
+
+def _sliding_lines(config, validation: dict) -> list[str]:
+    """The eq. 19 table: K against the bound along simulated trajectories, by box."""
+    lines = [
         "",
         "## Sliding condition (eq. 19) on simulated trajectories",
         "",
@@ -122,25 +167,7 @@ def write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comma
                 f"{s['satisfied_fraction_min']:.3f} | {s['satisfied_trajectories']} of "
                 f"{s['trajectories']} |"
             )
-    lines += [
-        "",
-        "## Plots",
-        "",
-        f"![loss curve]({files['loss_curve']})",
-        "",
-        f"![validation error distribution]({files['validation_distribution']})",
-        "",
-        f"Tracking before vs after ({', '.join(labels)}):",
-        "",
-        f"![trajectories]({files['trajectories']})",
-        "",
-        "## Loss",
-        "",
-        _loss_text(setup),
-        "",
-        *_verdict_lines(validation),
-    ]
-    atomic_write_text(out_dir / "report.md", "\n".join(lines))
+    return lines
 
 
 def _verdict_lines(validation: dict) -> list[str]:
@@ -149,7 +176,8 @@ def _verdict_lines(validation: dict) -> list[str]:
     if validation["improved"]:
         lines.append(
             "**Improved**: the tuned gains are not worse than the design-rule gains on the "
-            "validation CVaR90, the validation max, the invalid-run count or the worst-case search."
+            "validation CVaR90, the validation max, the invalid-run count or the worst-case "
+            "search, and the valve command's p95 total variation is within its limit."
         )
     else:
         lines.append("**NOT improved** (the CLI exits with code 3):")

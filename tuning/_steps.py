@@ -1,5 +1,6 @@
-"""The optimiser steps of a tuning run: minibatches, the jitted Adam update, the paired
-acceptance test, the pool monitor's loss, adversarial plants and iterate averaging."""
+"""The optimiser steps of a tuning run: minibatches, the jitted Adam update (its optax
+chain: :mod:`tuning._transforms`), the paired test's cost halves, the pool monitor's loss,
+adversarial plants and iterate averaging."""
 
 from __future__ import annotations
 
@@ -11,9 +12,12 @@ import optax
 
 import jaxhydro as jh
 
+from ._acceptance import paired_ratio as paired_ratio
 from ._config import TuningConfig
 from ._objective import Objective, cast_floats, simulate_one
 from ._setup import Setup
+from ._transforms import apply_and_project, set_lr_scale
+from ._transforms import make_optimizer as make_optimizer
 
 
 def minibatch(
@@ -55,28 +59,6 @@ def paired_halves(costs, config: TuningConfig, size: int | None = None):
     return total[:half], total[half : 2 * half]
 
 
-def paired_ratio(head, ref, floor: float) -> float:
-    """The largest per-plant cost ratio of the shared half, after / before the step; costs
-    below ``floor`` count as ``floor`` (a plant whose cost grows from nearly nothing to still
-    nothing is no warning)."""
-    head, ref = np.asarray(head, np.float64), np.asarray(ref, np.float64)
-    ratio = np.maximum(head, floor) / np.maximum(ref, floor)
-    return float(np.max(np.where(np.isfinite(ratio), ratio, np.inf)))
-
-
-def make_optimizer(config: TuningConfig):
-    """Adam with linear warm-up and cosine decay, after global-norm gradient clipping."""
-    schedule = optax.warmup_cosine_decay_schedule(
-        init_value=config.learning_rate * 0.1,
-        peak_value=config.learning_rate,
-        warmup_steps=min(config.warmup_steps, max(config.steps - 1, 0)),
-        decay_steps=max(config.steps, config.warmup_steps + 1),
-        end_value=config.learning_rate * config.final_lr_fraction,
-    )
-    adam = optax.adam(schedule, b1=config.adam_b1, b2=config.adam_b2)
-    return optax.chain(optax.clip_by_global_norm(config.clip_norm), adam), schedule
-
-
 def uses_paired_test(setup: Setup) -> bool:
     """Whether the Adam run applies the paired acceptance test: reverse mode, and the
     objective's own loss (a subclass with another loss has no per-sample costs)."""
@@ -100,7 +82,10 @@ def make_update(
 
     The minibatch is selected inside (from the pool, by step index), so the function's
     argument shapes never change and it compiles once. ``lr_scale`` multiplies the step (the
-    pool monitor halves it after a rejected step).
+    paired test and the pool monitor halve it after a rejected step): it is set into the
+    optimiser state's :func:`tuning._transforms.scale_by_lr_scale` piece, which the returned
+    state holds too (``optimizer`` from :func:`make_optimizer`; one without that piece raises
+    ``ValueError`` at the first call).
     """
     config, param, objective = setup.config, setup.param, setup.objective
     # The minibatch key is an argument, not a constant of the program: the compiled step is
@@ -130,17 +115,15 @@ def make_update(
         if relax:  # the penalty's gradient stays out of the clipping and Adam's moments
             g_barrier = jax.grad(lambda t: objective.penalty(eqx.combine(t, fixed)))(trainable)
             grad = jax.tree.map(jnp.subtract, grad, g_barrier)
+        # The optimiser chain (tuning._transforms.make_optimizer) scales the step by the
+        # lr_scale held in its state: set it to this step's.
+        opt_state = set_lr_scale(opt_state, lr_scale)
         # optax computes decay ** count with an int32 count: allowed under the standard
         # promotion rules, refused under "strict" (which the test suite enables).
         with jax.numpy_dtype_promotion("standard"):
             updates, opt_state = optimizer.update(grad, opt_state, trainable)
-        updates = jax.tree.map(lambda u: u * lr_scale.astype(u.dtype), updates)
-        if config.max_step > 0:  # trust region in log-gain space
-            updates = jax.tree.map(
-                lambda u: jnp.clip(u, -config.max_step, config.max_step), updates
-            )
         before = trainable
-        trainable = param.project(optax.apply_updates(trainable, updates))
+        trainable = apply_and_project(trainable, updates, param.project)
         if config.barrier_projection:
             trainable = objective.project_onto_barrier(trainable, fixed, before)
         if relax:  # barrier_step of the way back to the onset of every exceeded ratio

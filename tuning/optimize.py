@@ -30,8 +30,10 @@ An ``--out`` directory that holds another run's outputs is refused unless ``--re
 Exit codes: 0 tuned gains not worse than the design gains; 2 an error (too many invalid
 simulations, a refused ``--resume``; one line on stderr); 3 the run finished but the tuned
 gains are worse than the design-rule gains on the validation CVaR90, the validation max, the
-invalid-run count or the worst-case search (``validation.json``: ``"improved": false`` and the
-reasons; the outputs are written all the same); argparse errors exit with 2 as well.
+invalid-run count or the worst-case search, or their valve command chatters above the stated
+limit (p95 total variation above ``chattering_limit_ratio`` x the design gains';
+``validation.json``: ``"improved": false`` and the reasons; the outputs are written all the
+same); argparse errors exit with 2 as well.
 """
 
 from __future__ import annotations
@@ -90,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Every other setting: a [tuning] table in --config (the fields of "
         "tuning.TuningConfig; docs/tuning.md). Exit codes: 0 tuned gains not worse than the "
         "design-rule gains, 2 an error, 3 tuned gains worse than the design-rule gains somewhere "
-        "(validation.json says where).",
+        "or chattering above the limit (validation.json says where).",
         formatter_class=_HelpFormatter,
     )
     p.add_argument("--axis", choices=("boom", "stick", "bucket"), default=None, help="axis")
@@ -237,6 +239,13 @@ def main(argv=None) -> int:
         print(f"stopped after {args.stop_after} step(s); checkpoint in {out} (use --resume)")
         return 0
     validation = write_outputs(out, setup, run, method=config.method, command=command)
+    return _summarise(config, run, validation, out, time.perf_counter() - t_main)
+
+
+def _summarise(config: TuningConfig, run, validation: dict, out: Path, wall_s: float) -> int:
+    """Print the run's one-line summary (and, if not improved, why on stderr); return the
+    exit code: 0, or :data:`tuning._checks.EXIT_NOT_IMPROVED` when the verdict is "not
+    improved" (worse somewhere than the design gains, or chattering above the limit)."""
     from ._checks import EXIT_NOT_IMPROVED
 
     lim = validation["limits"]
@@ -247,12 +256,12 @@ def main(argv=None) -> int:
         f"{b * 1e3:.3f} mm -> {a * 1e3:.3f} mm ({lim['cvar90_rms_position_improvement']:.2f}x); "
         f"saturation {'ok' if lim['saturation_ok'] else 'EXCEEDED'}, chattering "
         f"{'ok' if lim['chattering_ok'] else 'EXCEEDED'}; {run.wall_s:.0f} s tuning and "
-        f"validation, "
-        f"{time.perf_counter() - t_main:.0f} s in all; outputs in {out}"
+        f"validation, {wall_s:.0f} s in all; outputs in {out}"
     )
     if not validation["improved"]:
         print(
-            "WARNING: the tuned gains are WORSE than the design-rule gains: "
+            "WARNING: the tuned gains are WORSE than the design-rule gains or above a stated "
+            "limit: "
             + "; ".join(validation["reasons"])
             + f" (validation.json: improved = false; exit code {EXIT_NOT_IMPROVED})",
             file=sys.stderr,

@@ -7,7 +7,7 @@ import math
 import equinox as eqx
 
 from .._util import all_concrete
-from ..plant._solvers import SOLVERS
+from ..plant._solvers import FIXED_STEP_ONLY, SOLVERS
 
 INTEGRATORS = ("steps", "diffeqsolve", "adaptive", "reference")
 FORCE_RATE_METHODS = ("model", "difference")
@@ -46,8 +46,10 @@ class SimulationOptions(eqx.Module):
       (``True``: fastest batched sweeps) or run them in a ``fori_loop`` (``False``: a program
       ``substeps`` times smaller, faster to compile, especially under ``jax.grad``).
       ``None`` (default): unrolled in :func:`~jaxhydro.run_sweep`, a loop everywhere else.
-    - ``solver``: ``"rk4"`` (default), another diffrax explicit RK name, or ``"etdrk4"``
-      (exponential RK4, stable on the orifice modes at any step; ``integrator="steps"``).
+    - ``solver``: ``"rk4"`` (default), another diffrax explicit RK name, ``"etdrk4"``
+      (exponential RK4, stable on the orifice modes at any step), or ``"rk4p"`` /
+      ``"etdrk4p"`` (the same with the stage pressures projected onto [0, relief]); these
+      three need ``integrator="steps"``.
     - ``integrator``: ``"steps"`` (default), ``"diffeqsolve"``, ``"adaptive"`` or
       ``"reference"`` (adaptive, error-controlled, for checking the default).
     - ``friction_compensation``: use the observer's friction estimate in eq. 21.
@@ -121,10 +123,10 @@ class SimulationOptions(eqx.Module):
             bad("solver", f"unknown solver {self.solver!r}; choose from {sorted(SOLVERS)}")
         if self.integrator not in INTEGRATORS:
             bad("integrator", f"unknown {self.integrator!r}; choose from {INTEGRATORS}")
-        if self.integrator == "adaptive" and self.solver in ("rk4", "euler"):
+        if self.integrator == "adaptive" and self.solver in ("rk4", "rk4p", "euler"):
             bad("solver", f"{self.solver!r} has no error estimate for the adaptive integrator")
-        if self.solver == "etdrk4" and self.integrator != "steps":
-            bad("solver", "'etdrk4' is a fixed-step method: use integrator='steps'")
+        if self.solver in FIXED_STEP_ONLY and self.integrator != "steps":
+            bad("solver", f"{self.solver!r} is a fixed-step method: use integrator='steps'")
         if self.reference_solver not in ("tsit5", "dopri8", "kvaerno5"):
             bad("reference_solver", f"unknown {self.reference_solver!r}")
         if self.force_rate not in FORCE_RATE_METHODS:

@@ -69,6 +69,9 @@ def plant_vector_field(
     results keep their rounding. See docs/design.md, Divisions in float32.
     """
     y, v, p1, p2 = state.position, state.velocity, state.p_cap, state.p_rod
+    # The chamber volumes and the leakage first, then the force, then the flows: in this order
+    # of uses reverse mode sums each input's cotangents as it always did (bit-identical
+    # gradients), so the volumes are not left to chamber_pressure_rates.
     v1, v2 = chamber_volumes(y, plant)
     leak = plant.leakage * (p1 - p2)
     force = hydraulic_force(p1, p2, plant)
@@ -80,12 +83,38 @@ def plant_vector_field(
         + end_stop_force(y, v, plant)
     )
     if not fold_divisions(p1):
-        q1, q2 = valve_flows(spool, p1, p2, plant)
         accel = net_force / plant.mass
+    else:
+        accel = net_force * (1.0 / plant.mass)
+    dp1, dp2 = _pressure_rates(v1, v2, leak, v, p1, p2, spool, plant)
+    return PlantState(v, accel, dp1, dp2)
+
+
+def chamber_pressure_rates(position, velocity, p_cap, p_rod, spool, plant: PlantParams):
+    """Rates of the cap- and rod-side pressures ``(p1', p2')`` [Pa/s] (eqs. 2-3) of a piston at
+    ``position`` [m] moving at ``velocity`` [m/s], for effective spool opening ``spool`` [V]:
+
+        p1' = beta / V1 (Q1 - A1 v - C_ip (p1 - p2)),
+        p2' = beta / V2 (-Q2 + A2 v + C_ip (p1 - p2)),
+
+    gated at 0 and the relief pressure (a chamber there is not driven further outward). The
+    valve's supply is ``plant.supply_pressure``. The one implementation of the pressure
+    equations, used by :func:`plant_vector_field` and by the arm (:mod:`jaxhydro.arm`), which
+    sets the supply pressure to its supply node's. Float32 folds the divisions as
+    :func:`plant_vector_field` describes.
+    """
+    v1, v2 = chamber_volumes(position, plant)
+    leak = plant.leakage * (p_cap - p_rod)
+    return _pressure_rates(v1, v2, leak, velocity, p_cap, p_rod, spool, plant)
+
+
+def _pressure_rates(v1, v2, leak, v, p1, p2, spool, plant: PlantParams):
+    # eqs. 2-3 from the chamber volumes and the leakage flow (chamber_pressure_rates)
+    if not fold_divisions(p1):
+        q1, q2 = valve_flows(spool, p1, p2, plant)
         dp1 = plant.bulk_modulus / v1 * (q1 - plant.area_cap * v - leak)
         dp2 = plant.bulk_modulus / v2 * (-q2 + plant.area_rod * v + leak)
     else:
-        accel = net_force * (1.0 / plant.mass)
         # Q1 = n1 / s1, Q2 = n2 / s2, so dp1 = beta / V1 (Q1 - A1 v - C_ip (p1 - p2)) =
         # beta (n1 - (A1 v + leak) s1) / (V1 s1), dp2 likewise: the four quotients from one
         # division by (V1 s1)(V2 s2), within float32's range (3.4e38) by far: below 4e32 m^6
@@ -97,7 +126,19 @@ def plant_vector_field(
         dp1 = (n1 - (plant.area_cap * v + leak) * s1) * (d2 * scale)
         dp2 = (-n2 + (plant.area_rod * v + leak) * s2) * (d1 * scale)
     lower, upper = jnp.zeros_like(p1), plant.relief_pressure
-    return PlantState(v, accel, _gate(dp1, p1, lower, upper), _gate(dp2, p2, lower, upper))
+    return _gate(dp1, p1, lower, upper), _gate(dp2, p2, lower, upper)
+
+
+def cylinder_force(position, velocity, p_cap, p_rod, plant: PlantParams):
+    """Force of the cylinder on its load, extending positive [N]: the hydraulic force
+    ``A1 p1 - A2 p2`` less the friction (viscous, Coulomb, Stribeck) plus the end-stop contact
+    force, at piston ``position`` [m] and ``velocity`` [m/s]. The plant's ``mass`` and
+    ``external_load`` do not enter (the arm supplies both through its mechanics)."""
+    return (
+        hydraulic_force(p_cap, p_rod, plant)
+        - total_friction(velocity, plant)
+        + end_stop_force(position, velocity, plant)
+    )
 
 
 def clip_pressures(state: PlantState, plant: PlantParams) -> PlantState:

@@ -155,14 +155,20 @@ _POSITIVE = tuple(k for k, v in PLANT_FIELD_INFO.items() if v["sign"] == "positi
 _NON_NEGATIVE = tuple(k for k, v in PLANT_FIELD_INFO.items() if v["sign"] == "non_negative")
 
 
+def check_names(given, expected, kind: str, where: str) -> None:
+    """``ValueError`` (``"<where>: missing <kind>(s) ..."`` or ``"... unknown <kind>(s) ..."``)
+    unless the names ``given`` are exactly ``expected``."""
+    missing = [k for k in expected if k not in given]
+    if missing:
+        raise ValueError(f"{where}: missing {kind}(s) {', '.join(missing)}")
+    unknown = [k for k in given if k not in expected]
+    if unknown:
+        raise ValueError(f"{where}: unknown {kind}(s) {', '.join(map(str, unknown))}")
+
+
 def check_plant_values(values: dict[str, Any], where: str = "plant parameters") -> None:
     """Raise ``ValueError`` naming the first missing, unknown, non-finite or unphysical field."""
-    missing = [k for k in PLANT_FIELDS if k not in values]
-    if missing:
-        raise ValueError(f"{where}: missing field(s) {', '.join(missing)}")
-    unknown = [k for k in values if k not in PLANT_FIELDS]
-    if unknown:
-        raise ValueError(f"{where}: unknown field(s) {', '.join(map(str, unknown))}")
+    check_names(values, PLANT_FIELDS, "field", where)
     arr = {}
     for k in PLANT_FIELDS:
         try:

@@ -10,6 +10,9 @@ spool's start position held (zero-order hold). Integrators (``SimulationOptions.
   ``diffeqsolve``'s adaptive-loop machinery (a while loop per period); it is the fast
   default. On CPU also see :func:`jaxhydro.configure_cpu`. ``solver="etdrk4"`` is an
   exponential RK4 that integrates the laminar orifice modes exactly (:func:`_etd_rk4_step`).
+  ``"rk4p"`` and ``"etdrk4p"`` are RK4 and ETDRK4 with the stage pressures projected onto
+  [0, relief] before the field is evaluated at a stage (``project`` in
+  :func:`_explicit_rk_step`, :func:`_etd_rk4_step`).
 - ``"diffeqsolve"`` calls :func:`diffrax.diffeqsolve` once per period with
   ``ConstantStepSize``, and ``"adaptive"`` with a ``PIDController``.
 - ``"reference"``: the reference-accuracy mode (:func:`_reference_period`): adaptive steps
@@ -25,6 +28,16 @@ period. End-stop contact (k = 1e8 N/m on a 150 kg bucket: 0.8e3 rad/s) and the p
 are resolved by accuracy, not stability. The default (``SimulationOptions``: RK4, 6 substeps,
 h = 0.33 ms, h lambda <= 2.23 at the box corner) stays within 0.1 % of stroke and of P_S of
 the reference integrator. See docs/design.md, Integrator substeps.
+
+Events inside a step. Where the stiff modes are integrated exactly (ETDRK4), the fixed-step
+error at h = 1 ms comes from events that fall inside a step: an end-stop impact (contact
+stiffness 1e8 N/m, a kink at first contact), a chamber emptied to the p = 0 gate, a velocity
+reversal through the friction's smoothing band (2 mm/s), and a chamber drained through the
+turbulent orifice into the laminar region within one step (its stiffness grows from ~0 to
+its laminar value there, while ETDRK4 freezes it at the step start). Each leaves a local
+velocity error the lightly damped hydraulic spring mode (omega_h = sqrt(beta A^2 / (V m)),
+h omega_h ~ 0.3 at 1 ms) turns into a pressure oscillation; these errors shrink with h,
+not with the method's order.
 """
 
 from __future__ import annotations
@@ -40,7 +53,7 @@ from jaxtyping import ArrayLike
 from ._cylinder import PlantState, chamber_volumes, clip_pressures, plant_vector_field
 from ._loads import AbstractLoad, NoLoad
 from ._params import PlantParams
-from ._solvers import SOLVERS
+from ._solvers import EXPONENTIAL_SOLVERS, PROJECTED_SOLVERS, SOLVERS
 from ._valve import spool_position
 
 
@@ -90,14 +103,15 @@ def _stage_rate(elapsed: float, state: PlantState, args: PeriodArgs) -> PlantSta
     return _rate(elapsed, state, args)
 
 
-def _explicit_rk_step(tableau, elapsed: float, h: float, y, args):
+def _explicit_rk_step(tableau, elapsed: float, h: float, y, args, project: bool = False):
     """One explicit Runge-Kutta step of the plant, stages unrolled in Python.
 
     ``elapsed``: start of the step after the period start [s] (static). The same arithmetic
     as the diffrax solver's ``step`` (``y_i = y0 + h sum_j a_ij k_j``, ``y1 = y0 + h sum_j
     b_j k_j``), but diffrax runs the stages in a ``while`` loop over a stacked stage array;
     unrolled, a period is a few fused elementwise kernels. See docs/design.md, Unrolled
-    Runge-Kutta stages.
+    Runge-Kutta stages. ``project``: the stage states ``y_i`` have their pressures projected
+    onto [0, relief] before the field is evaluated there (see :func:`_etd_rk4_step`).
     """
     a_lower, b_sol, c = tableau
 
@@ -115,7 +129,10 @@ def _explicit_rk_step(tableau, elapsed: float, h: float, y, args):
 
     ks = [_stage_rate(elapsed, y, args)]
     for a_row, c_i in zip(a_lower, c, strict=True):
-        ks.append(_stage_rate(elapsed + c_i * h, combine(a_row, ks), args))
+        y_i = combine(a_row, ks)
+        if project:
+            y_i = clip_pressures(y_i, args.plant)
+        ks.append(_stage_rate(elapsed + c_i * h, y_i, args))
     return combine(b_sol, ks)
 
 
@@ -146,88 +163,108 @@ def pressure_stiffness(state: PlantState, spool, plant: PlantParams):
     return l1, l2
 
 
-def _phi123(z):
-    """phi_1, phi_2, phi_3 of ``z`` (elementwise; z <= 0 here), accurate for all z.
+def _series(z, k: int, terms: int):
+    # phi_k(z) = sum_j z^j / (j + k)!, the first ``terms`` terms, Horner form
+    acc = jnp.zeros_like(z) + 1.0 / math.factorial(k + terms - 1)
+    for j in range(terms - 2, -1, -1):
+        acc = acc * z + 1.0 / math.factorial(j + k)
+    return acc
 
-    phi_k(z) = sum_j z^j / (j + k)!; the closed-form recurrences phi_{k+1} = (phi_k -
-    1/k!)/z lose digits for small |z|, so |z| < 1 uses the series (18 terms: truncation
-    below 1e-17). The branches see safe arguments so that gradients stay finite.
+
+def _etd_weights(z):
+    """The ETDRK4 weights of ``z = h lambda`` (elementwise, z <= 0), accurate for all z.
+
+    Returns ``(e^(z/2), phi_1(z/2), e^z, w_0, w_mid, w_1)`` with ``phi_k(z) = sum_j z^j /
+    (j + k)!`` and the Cox-Matthews weights of the step's stage rates
+
+        w_0 = phi_1 - 3 phi_2 + 4 phi_3,  w_mid = phi_2 - 2 phi_3,  w_1 = -phi_2 + 4 phi_3
+
+    (of ``z``). One ``expm1`` and one division per element: ``e^(z/2) = 1 + expm1(z/2)``,
+    ``e^z = (e^(z/2))^2``. For ``|z| >= 1``: ``phi_1(z/2) = expm1(z/2) / (z/2)``, ``phi_1(z) =
+    phi_1(z/2) (1 + e^(z/2)) / 2``, ``phi_2 = (phi_1 - 1)/z``, ``phi_3 = (phi_2 - 1/2)/z``. For
+    ``|z| < 1``, where those quotients cancel: ``phi_3`` from its series truncated below the
+    dtype's rounding (float64: 16 terms, truncation below 1e-17; float32: 9 terms), then the
+    recurrence the other way, ``phi_2 = 1/2 + z phi_3``, ``phi_1 = 1 + z phi_2`` (no
+    cancellation), and ``phi_1(z/2) = 2 phi_1(z) / (1 + e^(z/2))``. Both branches see safe
+    arguments, so gradients stay finite.
     """
+    double = jnp.finfo(jnp.result_type(z)).eps < 1e-10
     small = jnp.abs(z) < 1.0
     zs = jnp.where(small, z, 0.0)
-    zl = jnp.where(small, -1.0, z)
-
-    # series, Horner form: phi_k = sum_j z^j / (j+k)!
-    def series(k):
-        acc = jnp.zeros_like(zs) + 1.0 / math.factorial(k + 17)
-        for j in range(16, -1, -1):
-            acc = acc * zs + 1.0 / math.factorial(j + k)
-        return acc
-
-    em1 = jnp.expm1(zl)
-    p1 = em1 / zl
-    p2 = (p1 - 1.0) / zl
-    p3 = (p2 - 0.5) / zl
+    phi3_s = _series(zs, 3, 16 if double else 9)
+    phi2_s = 0.5 + zs * phi3_s
+    phi1_s = 1.0 + zs * phi2_s
+    em1 = jnp.expm1(0.5 * z)
+    e_half = 1.0 + em1
+    inv = 1.0 / jnp.where(small, 1.0 + e_half, z)
+    phi1_half = 2.0 * jnp.where(small, phi1_s, em1) * inv
+    phi1 = jnp.where(small, phi1_s, 0.5 * phi1_half * (1.0 + e_half))
+    phi2 = jnp.where(small, phi2_s, (phi1 - 1.0) * inv)
+    phi3 = jnp.where(small, phi3_s, (phi2 - 0.5) * inv)
     return (
-        jnp.where(small, series(1), p1),
-        jnp.where(small, series(2), p2),
-        jnp.where(small, series(3), p3),
+        e_half,
+        phi1_half,
+        e_half * e_half,
+        phi1 - 3.0 * phi2 + 4.0 * phi3,
+        phi2 - 2.0 * phi3,
+        4.0 * phi3 - phi2,
     )
 
 
-def _etd_rk4_step(elapsed: float, h: float, y: PlantState, args: PeriodArgs) -> PlantState:
+def _etd_rk4_step(
+    elapsed: float, h: float, y: PlantState, args: PeriodArgs, project: bool = False
+) -> PlantState:
     """One exponential RK4 step (Cox-Matthews ETDRK4) with a diagonal stiff pressure part.
 
     The vector field is split exactly as ``f(x) = L x + N(x)`` with ``L = diag(0, 0, l1,
-    l2)`` frozen at the step start (:func:`pressure_stiffness`) and ``N = f - L x``. The
-    laminar orifice modes are integrated exactly (any h lambda), the rest by RK4-like
-    stages: with L = 0 the step is the classical RK4 step. Position and velocity take the
-    classical RK4 combination. Static ``elapsed``/``h`` [s] as in :func:`_explicit_rk_step`.
+    l2)`` frozen at the step start (:func:`pressure_stiffness`) and ``N = f - L x``. With
+    ``E = e^(hL)``, ``E2 = e^(hL/2)``, ``P = phi_1(hL/2)`` and the weights of
+    :func:`_etd_weights`:
+
+        a  = E2 x0 + h/2 P N(x0)
+        b  = E2 x0 + h/2 P N(a)
+        c  = E2 a  + h/2 P (2 N(b) - N(x0))
+        x1 = E x0 + h (w_0 N(x0) + 2 w_mid (N(a) + N(b)) + w_1 N(c))
+
+    The laminar orifice modes are integrated exactly (any h lambda), the rest by RK4-like
+    stages: with L = 0 the step is the classical RK4 step (position and velocity always take
+    it). ``project``: the stage states a, b, c have their pressures projected onto [0,
+    relief] (:func:`~jaxhydro.plant.clip_pressures`) before the field is evaluated there, as
+    the step's result is: a stage that overshoots a pressure gate would otherwise evaluate
+    the hydraulic force and the orifice flows at a negative pressure the gate then holds.
+    Four field evaluations per step. Static ``elapsed``/``h`` [s] as in
+    :func:`_explicit_rk_step`.
     """
-    spool0 = spool_position(args.u, args.spool_start, elapsed, args.plant.spool_time_constant)
-    l1, l2 = pressure_stiffness(y, spool0, args.plant)
+    plant = args.plant
+    k0 = _stage_rate(elapsed, y, args)
+    spool0 = spool_position(args.u, args.spool_start, elapsed, plant.spool_time_constant)
+    l1, l2 = pressure_stiffness(y, spool0, plant)
+    w1, w2 = _etd_weights(h * l1), _etd_weights(h * l2)
 
     def split(x, k):
         # N(x) = f(x) - L x, leaf by leaf (L = 0 on position and velocity)
         return PlantState(k.position, k.velocity, k.p_cap - l1 * x.p_cap, k.p_rod - l2 * x.p_rod)
 
-    half = [0.5 * h * lam for lam in (l1, l2)]
-    full = [h * lam for lam in (l1, l2)]
-    e_half = [jnp.exp(z) for z in half]
-    e_full = [jnp.exp(z) for z in full]
-    phi_half = [_phi123(z)[0] for z in half]
-    phis = [_phi123(z) for z in full]
-
-    def stage(base, n_a, n_b=None):
-        # E2 base + h/2 phi1(hL/2) (n_a [+ 2 n_b - n_a]) on pressures; Euler-like on y, v
-        def comb(na, nb):
-            return na if nb is None else 2.0 * nb - na
-
-        pos = base.position + 0.5 * h * comb(n_a.position, None if n_b is None else n_b.position)
-        vel = base.velocity + 0.5 * h * comb(n_a.velocity, None if n_b is None else n_b.velocity)
-        pc = e_half[0] * base.p_cap + 0.5 * h * phi_half[0] * comb(
-            n_a.p_cap, None if n_b is None else n_b.p_cap
+    def stage(base, n):
+        # E2 base + h/2 phi1(hL/2) n on pressures; base + h/2 n on position and velocity
+        x = PlantState(
+            base.position + 0.5 * h * n.position,
+            base.velocity + 0.5 * h * n.velocity,
+            w1[0] * base.p_cap + 0.5 * h * w1[1] * n.p_cap,
+            w2[0] * base.p_rod + 0.5 * h * w2[1] * n.p_rod,
         )
-        pr = e_half[1] * base.p_rod + 0.5 * h * phi_half[1] * comb(
-            n_a.p_rod, None if n_b is None else n_b.p_rod
-        )
-        return PlantState(pos, vel, pc, pr)
+        return clip_pressures(x, plant) if project else x
 
-    n0 = split(y, _stage_rate(elapsed, y, args))
+    n0 = split(y, k0)
     a = stage(y, n0)
     na = split(a, _stage_rate(elapsed + 0.5 * h, a, args))
     b = stage(y, na)
     nb = split(b, _stage_rate(elapsed + 0.5 * h, b, args))
-    # Cox-Matthews: c = E2 a + h/2 phi1(hL/2) (2 N(b) - N(y))
-    c = stage(a, n0, nb)
+    c = stage(a, jax.tree.map(lambda p, q: 2.0 * p - q, nb, n0))
     nc = split(c, _stage_rate(elapsed + h, c, args))
 
-    def final(y0, e, ph, k0, ka, kb, kc):
-        p1, p2, p3 = ph
-        f1 = p1 - 3.0 * p2 + 4.0 * p3
-        f2 = p2 - 2.0 * p3
-        f3 = -p2 + 4.0 * p3
-        return e * y0 + h * (f1 * k0 + 2.0 * f2 * (ka + kb) + f3 * kc)
+    def final(y0, w, k0, ka, kb, kc):
+        return w[2] * y0 + h * (w[3] * k0 + 2.0 * w[4] * (ka + kb) + w[5] * kc)
 
     def rk4(y0, k0, ka, kb, kc):
         return y0 + h / 6.0 * (k0 + 2.0 * (ka + kb) + kc)
@@ -235,8 +272,8 @@ def _etd_rk4_step(elapsed: float, h: float, y: PlantState, args: PeriodArgs) -> 
     return PlantState(
         rk4(y.position, n0.position, na.position, nb.position, nc.position),
         rk4(y.velocity, n0.velocity, na.velocity, nb.velocity, nc.velocity),
-        final(y.p_cap, e_full[0], phis[0], n0.p_cap, na.p_cap, nb.p_cap, nc.p_cap),
-        final(y.p_rod, e_full[1], phis[1], n0.p_rod, na.p_rod, nb.p_rod, nc.p_rod),
+        final(y.p_cap, w1, n0.p_cap, na.p_cap, nb.p_cap, nc.p_cap),
+        final(y.p_rod, w2, n0.p_rod, na.p_rod, nb.p_rod, nc.p_rod),
     )
 
 
@@ -300,9 +337,11 @@ def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options):
     ``options``: a :class:`~jaxhydro.SimulationOptions` (solver, integrator, substeps).
     """
     h = period / options.substeps
-    if options.integrator == "steps" and options.solver == "etdrk4":
+    project = options.solver in PROJECTED_SOLVERS
+    if options.integrator == "steps" and options.solver in EXPONENTIAL_SOLVERS:
         for i in range(options.substeps):
-            state = clip_pressures(_etd_rk4_step(i * h, h, state, args), args.plant)
+            state = _etd_rk4_step(i * h, h, state, args, project)
+            state = clip_pressures(state, args.plant)
         return state, jnp.asarray(False)
     solver = SOLVERS[options.solver]()
     if options.integrator == "steps":
@@ -310,7 +349,7 @@ def integrate_period(state: PlantState, t0, period, args: PeriodArgs, options):
         if tableau is not None:
 
             def substep(elapsed, state):
-                state = _explicit_rk_step(tableau, elapsed, h, state, args)
+                state = _explicit_rk_step(tableau, elapsed, h, state, args, project)
                 # Project onto [0, relief] after every step, not only per period: a step that
                 # crosses a pressure gate overshoots it, and the overshoot (a negative
                 # pressure the gate then holds) would persist to the period's end. See

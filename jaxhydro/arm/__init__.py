@@ -1,0 +1,143 @@
+"""The arm: a planar boom-stick-bucket linkage, its kinematics (pins, bucket four-bar,
+cylinder lengths and moment arms, joint limits), its rigid-body dynamics, and its hydraulics:
+the three cylinder/valve axes on one pump and supply node, and the closed loop of the paper's
+controller and observer on each axis (docs/arm.md).
+"""
+
+from ._closed_loop import ArmLoopState as ArmLoopState
+from ._closed_loop import ArmSimulationResult as ArmSimulationResult
+from ._closed_loop import ArmTrajectory as ArmTrajectory
+from ._closed_loop import axis_models as axis_models
+from ._closed_loop import design_arm_control as design_arm_control
+from ._closed_loop import initial_pose as initial_pose
+from ._closed_loop import pose_axes as pose_axes
+from ._closed_loop import pose_models as pose_models
+from ._closed_loop import simulate_arm as simulate_arm
+from ._closed_loop import stack_control as stack_control
+from ._closed_loop import stack_models as stack_models
+from ._dynamics import arm_joint_acceleration as arm_joint_acceleration
+from ._dynamics import bias_forces as bias_forces
+from ._dynamics import coriolis_matrix as coriolis_matrix
+from ._dynamics import gravity_loads as gravity_loads
+from ._dynamics import gravity_torques as gravity_torques
+from ._dynamics import joint_acceleration as joint_acceleration
+from ._dynamics import kinetic_energy as kinetic_energy
+from ._dynamics import link_com_positions as link_com_positions
+from ._dynamics import mass_matrix as mass_matrix
+from ._dynamics import potential_energy as potential_energy
+from ._dynamics import reflected_masses as reflected_masses
+from ._hydraulics import RELIEF_SHARPNESS as RELIEF_SHARPNESS
+from ._hydraulics import SUPPLY_UNITS as SUPPLY_UNITS
+from ._hydraulics import ArmPlant as ArmPlant
+from ._hydraulics import ArmState as ArmState
+from ._hydraulics import SupplyParams as SupplyParams
+from ._hydraulics import arm_plant_provenance as arm_plant_provenance
+from ._hydraulics import arm_vector_field as arm_vector_field
+from ._hydraulics import default_supply as default_supply
+from ._hydraulics import holding_state as holding_state
+from ._hydraulics import load_arm_plant as load_arm_plant
+from ._hydraulics import lock_joints as lock_joints
+from ._hydraulics import piston_states as piston_states
+from ._hydraulics import relief_flow as relief_flow
+from ._hydraulics import relief_limit_pressure as relief_limit_pressure
+from ._hydraulics import stack_axes as stack_axes
+from ._hydraulics import supply_flows as supply_flows
+from ._kinematics import arm_points as arm_points
+from ._kinematics import axis_cylinder_length as axis_cylinder_length
+from ._kinematics import check_arm as check_arm
+from ._kinematics import check_pose as check_pose
+from ._kinematics import cylinder_lengths as cylinder_lengths
+from ._kinematics import cylinder_moment_arms as cylinder_moment_arms
+from ._kinematics import four_bar as four_bar
+from ._kinematics import joint_angle_from_length as joint_angle_from_length
+from ._kinematics import joint_angles_from_lengths as joint_angles_from_lengths
+from ._kinematics import joint_limits as joint_limits
+from ._kinematics import joint_positions as joint_positions
+from ._kinematics import link_angles as link_angles
+from ._kinematics import linkage_margin as linkage_margin
+from ._kinematics import piston_positions as piston_positions
+from ._kinematics import rotate as rotate
+from ._kinematics import tip_force_torques as tip_force_torques
+from ._kinematics import tip_jacobian as tip_jacobian
+from ._kinematics import tip_position as tip_position
+from ._kinematics import within_strokes as within_strokes
+from ._params import ARMS as ARMS
+from ._params import AXES as AXES
+from ._params import PARAMETER_UNITS as PARAMETER_UNITS
+from ._params import PIN_NAMES as PIN_NAMES
+from ._params import ArmGeometry as ArmGeometry
+from ._params import ArmParams as ArmParams
+from ._params import arm_from_reference_pose as arm_from_reference_pose
+from ._params import arm_provenance as arm_provenance
+from ._params import load_arm as load_arm
+from ._params import read_arm_file as read_arm_file
+
+__all__ = [
+    "arm_from_reference_pose",
+    "arm_joint_acceleration",
+    "arm_plant_provenance",
+    "arm_points",
+    "arm_provenance",
+    "arm_vector_field",
+    "ArmGeometry",
+    "ArmLoopState",
+    "ArmParams",
+    "ArmPlant",
+    "ARMS",
+    "ArmSimulationResult",
+    "ArmState",
+    "ArmTrajectory",
+    "AXES",
+    "axis_cylinder_length",
+    "axis_models",
+    "bias_forces",
+    "check_arm",
+    "check_pose",
+    "coriolis_matrix",
+    "cylinder_lengths",
+    "cylinder_moment_arms",
+    "default_supply",
+    "design_arm_control",
+    "four_bar",
+    "gravity_loads",
+    "gravity_torques",
+    "holding_state",
+    "initial_pose",
+    "joint_acceleration",
+    "joint_angle_from_length",
+    "joint_angles_from_lengths",
+    "joint_limits",
+    "joint_positions",
+    "kinetic_energy",
+    "link_angles",
+    "link_com_positions",
+    "linkage_margin",
+    "load_arm",
+    "load_arm_plant",
+    "lock_joints",
+    "mass_matrix",
+    "PARAMETER_UNITS",
+    "PIN_NAMES",
+    "piston_positions",
+    "piston_states",
+    "pose_axes",
+    "pose_models",
+    "potential_energy",
+    "read_arm_file",
+    "reflected_masses",
+    "relief_flow",
+    "relief_limit_pressure",
+    "RELIEF_SHARPNESS",
+    "rotate",
+    "simulate_arm",
+    "stack_axes",
+    "stack_control",
+    "stack_models",
+    "supply_flows",
+    "SUPPLY_UNITS",
+    "SupplyParams",
+    "tip_force_torques",
+    "tip_jacobian",
+    "tip_position",
+    "within_strokes",
+]

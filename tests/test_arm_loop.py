@@ -1,0 +1,162 @@
+"""The arm's closed loop (jaxhydro/arm/_closed_loop.py): reduction to the single-axis loop,
+gradients against finite differences, the shared pump, and its errors."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhydro as jh
+from jaxhydro.arm import _closed_loop as arm_loop
+from jaxhydro.loop import PointToPointReference
+
+Q0 = jnp.array([0.1, -0.2, 0.1])  # a pose inside every stroke of the mini arm [rad]
+
+
+def _moves(plant, q, distances, start=0.1, duration=0.3):
+    """Minimum-jerk piston moves of ``distances`` [m] from the pistons at pose ``q``."""
+    y0 = np.asarray(jh.arm.piston_positions(q, plant.arm.geometry))
+    return [
+        PointToPointReference([y0[i], y0[i] + d], [start], [duration])
+        for i, d in enumerate(distances)
+    ]
+
+
+def test_locked_arm_boom_loop_is_the_single_axis_loop():
+    """Stick and bucket locked, no gravity (so that the load does not change along the move),
+    constant supply: the boom's closed loop on the arm, over a 1 mm move, follows the
+    single-axis loop of the plant with that pose's reflected mass, same gains and the same
+    start pressures within 0.1 % of the move. (With gravity the boom's gravity load changes by
+    0.14 % over the move, which the single-axis model holds constant.)"""
+    plant = jh.arm.load_arm_plant("mini", constant_supply=True)
+    plant = eqx.tree_at(lambda p: p.arm.gravity, plant, 0.0)
+    plant = jh.arm.lock_joints(plant, (False, True, True))
+    refs = _moves(plant, Q0, (1e-3, 0.0, 0.0))
+    control, model = arm_loop.design_arm_control(plant, Q0)
+    options = jh.SimulationOptions(duration=0.5, metric_start=0.0)
+    arm = jax.jit(lambda c: arm_loop.simulate_arm(plant, c, model, refs, options=options))(control)
+    assert int(arm.status) == 0
+    axis = arm_loop.pose_axes(plant, Q0)[0]
+    gains = jh.design_gains(axis)
+    for a, b in zip(jax.tree.leaves(gains), jax.tree.leaves(control), strict=True):
+        assert float(a) == float(b[0])  # the boom's gains are the single axis's
+    hold = jh.arm.holding_state(Q0, plant)
+    single = jh.simulate(
+        axis,
+        gains,
+        options=options,
+        reference=refs[0],
+        initial_pressures=(hold.p_cap[0], hold.p_rod[0]),
+    )
+    y_arm = np.asarray(arm.trajectory.position[:, 0])
+    y_axis = np.asarray(single.trajectory.position)
+    move = y_axis.max() - y_axis.min()
+    assert move > 0.9e-3
+    assert np.max(np.abs(y_arm - y_axis)) <= 1e-3 * move
+    # The locked joints stayed where they were.
+    np.testing.assert_allclose(
+        np.asarray(arm.trajectory.q[:, 1:]), np.tile(Q0[1:], (250, 1)), atol=1e-12
+    )
+
+
+def _k_p_loss():
+    """The sum of the three axes' RMS errors [m] of a short arm run as a function of the
+    factors on each axis's k_p."""
+    plant = jh.arm.load_arm_plant("mini")
+    refs = _moves(plant, Q0, (2e-3, -2e-3, 0.0), start=0.02, duration=0.1)
+    control, model = arm_loop.design_arm_control(plant, Q0)
+    options = jh.SimulationOptions(duration=0.15, metric_start=0.0)
+
+    def loss(scale):
+        c = eqx.tree_at(lambda s: s.controller.k_p, control, control.controller.k_p * scale)
+        r = arm_loop.simulate_arm(plant, c, model, refs, options=options, save_trajectory=False)
+        return jnp.sum(r.metrics.rms_position_error_m)
+
+    return loss
+
+
+@pytest.mark.slow
+def test_gradient_through_the_arm_loop_matches_finite_differences():
+    """d loss / d(boom's k_p factor) by forward mode through the arm's loop against a
+    central difference (h = 1e-4: the loss's largest partial; the boom's move dominates)."""
+    loss = _k_p_loss()
+    one = jnp.ones(3)
+    e = jnp.array([1.0, 0.0, 0.0])
+    _, tangent = jax.jit(lambda s: jax.jvp(loss, (s,), (e,)))(one)
+    f = jax.jit(loss)
+    h = 1e-4
+    fd = (float(f(one + h * e)) - float(f(one - h * e))) / (2 * h)
+    assert abs(fd) > 0
+    assert float(tangent) == pytest.approx(fd, rel=1e-4)
+
+
+@pytest.mark.slow
+def test_reverse_mode_through_the_arm_loop_equals_forward_mode():
+    """Reverse mode (through the checkpointed scan and the substep loop, as the tuner uses it)
+    gives forward mode's gradient of every axis's k_p factor."""
+    loss = _k_p_loss()
+    one = jnp.ones(3)
+    rev = jax.jit(jax.grad(loss))(one)
+    fwd = jax.jit(jax.jacfwd(loss))(one)
+    np.testing.assert_allclose(np.asarray(rev), np.asarray(fwd), rtol=1e-8)
+    assert np.all(np.abs(np.asarray(fwd)) > 0)
+
+
+def test_simulate_arm_refuses_bad_configuration():
+    plant = jh.arm.load_arm_plant("mini")
+    control, model = arm_loop.design_arm_control(plant, Q0)
+    refs = _moves(plant, Q0, (0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="need 3 references"):
+        arm_loop.simulate_arm(plant, control, model, refs[:2])
+    with pytest.raises(ValueError, match="options.solver must be 'rk4'"):
+        arm_loop.simulate_arm(
+            plant, control, model, refs, options=jh.SimulationOptions(solver="etdrk4")
+        )
+    with pytest.raises(ValueError, match="need 3 control systems"):
+        arm_loop.stack_control([jh.design_gains(plant.axis(0))] * 2)
+    pid = jh.control.design_control_system(plant.axis(2), "pid")
+    gains = [jh.design_gains(plant.axis(i)) for i in range(2)]
+    with pytest.raises(ValueError, match="same controller and observer types"):
+        arm_loop.stack_control([*gains, pid])
+    stroke = float(plant.arm.geometry.stroke[1])
+    outside = [
+        *refs[:1],
+        PointToPointReference([stroke + 0.01, stroke + 0.01], [0.1], [0.1]),
+        refs[2],
+    ]
+    with pytest.raises(ValueError, match="stick"):
+        arm_loop.simulate_arm(plant, control, model, outside)
+
+
+def test_arm_experiment_refuses_a_short_duration_and_a_taken_directory(tmp_path, capsys):
+    from experiments import arm as experiment
+
+    with pytest.raises(SystemExit) as err:
+        experiment.main(["--duration", "1.0", "--out", str(tmp_path / "a")])
+    assert err.value.code == 2 and "--duration: must be at least 2.4 s" in capsys.readouterr().err
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    (taken / "other.txt").write_text("another run's output")
+    with pytest.raises(SystemExit) as err:
+        experiment.main(["--out", str(taken)])
+    assert err.value.code == 2 and "--overwrite" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_arm_experiment_writes_its_outputs_and_the_shared_pump_sags(tmp_path):
+    import json
+
+    from experiments import arm as experiment
+
+    out = tmp_path / "arm"
+    assert experiment.main(["--out", str(out)]) == 0
+    for name in ("summary.json", "report.md", "strobe.png", "trajectories.png"):
+        assert (out / name).is_file(), name
+    summary = json.loads((out / "summary.json").read_text())
+    shared, unlimited = summary["shared pump"], summary["unlimited pump"]
+    assert shared["supply_pressure_min_Pa"] < unlimited["supply_pressure_min_Pa"]
+    for row in (shared, unlimited):
+        for axis in ("boom", "stick", "bucket"):
+            assert row[axis]["status"] == jh.RESULTS(0).message
+            assert row[axis]["max_position_error_m"] < 1e-3  # within 1 mm on every axis
