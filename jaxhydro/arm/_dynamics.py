@@ -83,8 +83,49 @@ def gravity_torques(q: Float[ArrayLike, "3"], params: ArmParams) -> Float[Array,
 def bias_forces(
     q: Float[ArrayLike, "3"], qd: Float[ArrayLike, "3"], params: ArmParams
 ) -> Float[Array, "3"]:
-    """``C(q, qd) qd + g(q)`` [N m]: the joint torques at zero acceleration."""
-    return coriolis_matrix(q, qd, params) @ jnp.asarray(qd) + gravity_torques(q, params)
+    """``C(q, qd) qd + g(q)`` [N m]: the joint torques at zero acceleration.
+
+    ``C qd = sum_k m_k J_vk^T (J_vk' qd) + I_k J_wk^T (J_wk' qd)``, the centres of mass' and
+    the link angles' accelerations at ``qdd = 0`` (second directional derivatives along
+    ``qd``, a nested ``jax.jvp``) through the Jacobians: the same vector as the Christoffel
+    form of :func:`coriolis_matrix`, without the derivative of the whole mass matrix.
+    """
+    q, qd = jnp.asarray(q), jnp.asarray(qd)
+
+    def along(f):
+        # f(q) and its Jacobian, and f's second derivative along qd (its acceleration at qdd = 0)
+        jac = jax.jacfwd(f)(q)
+        second = jax.jvp(lambda x: jax.jvp(f, (x,), (qd,))[1], (q,), (qd,))[1]
+        return jac, second
+
+    jv, av = along(lambda x: link_com_positions(x, params))  # (link, xy, joint), (link, xy)
+    jw, aw = along(link_angles)  # (link, joint), (link,)
+    coriolis = jnp.einsum("k,kai,ka->i", params.link_mass, jv, av)
+    coriolis = coriolis + jnp.einsum("k,ki,k->i", params.link_inertia, jw, aw)
+    return coriolis + gravity_torques(q, params)
+
+
+def solve3(m: Float[ArrayLike, "3 3"], b: Float[ArrayLike, "3"]) -> Float[Array, "3"]:
+    """``m^-1 b`` for a 3 x 3 matrix by its cofactors (Cramer's rule): elementwise arithmetic,
+    which vectorises over a batch where a batched LU factorisation does not."""
+    a, b = jnp.asarray(m), jnp.asarray(b)
+    c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+    c01 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+    c02 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+    c10 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
+    c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
+    c12 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
+    c20 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
+    c21 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
+    c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    det = a[0, 0] * c00 + a[0, 1] * c01 + a[0, 2] * c02
+    return jnp.stack(
+        [
+            (c00 * b[0] + c10 * b[1] + c20 * b[2]) / det,
+            (c01 * b[0] + c11 * b[1] + c21 * b[2]) / det,
+            (c02 * b[0] + c12 * b[1] + c22 * b[2]) / det,
+        ]
+    )
 
 
 def joint_acceleration(
@@ -94,7 +135,7 @@ def joint_acceleration(
     params: ArmParams,
 ) -> Float[Array, "3"]:
     """``qdd = M(q)^-1 (tau - C qd - g)`` [rad/s^2] for joint torques ``tau`` [N m]."""
-    return jnp.linalg.solve(mass_matrix(q, params), jnp.asarray(tau) - bias_forces(q, qd, params))
+    return solve3(mass_matrix(q, params), jnp.asarray(tau) - bias_forces(q, qd, params))
 
 
 def arm_joint_acceleration(

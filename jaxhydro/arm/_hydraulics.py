@@ -55,6 +55,7 @@ from ._dynamics import (
     gravity_loads,
     joint_acceleration,
     mass_matrix,
+    solve3,
 )
 from ._kinematics import axis_cylinder_length, cylinder_moment_arms, tip_force_torques
 from ._params import ARMS, AXES, ArmParams, load_arm
@@ -346,7 +347,7 @@ def arm_vector_field(
         rhs = jnp.where(free, tau - bias_forces(q, qd, arm), 0.0)
         both = free[:, None] & free[None, :]
         m = jnp.where(both, mass_matrix(q, arm), jnp.eye(3, dtype=q.dtype))
-        qdd = jnp.linalg.solve(m, rhs)
+        qdd = solve3(m, rhs)
     if supply.constant_supply:
         dps = jnp.zeros_like(jnp.asarray(state.p_supply))
     else:
