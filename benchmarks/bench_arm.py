@@ -34,7 +34,6 @@ from jaxhydro.io._cli import HelpFormatter
 def _arm_batch(n: int, seed: int):
     import equinox as eqx
     import jax
-    import jax.numpy as jnp
 
     from jaxhydro import arm
 
@@ -47,7 +46,7 @@ def _arm_batch(n: int, seed: int):
         p = eqx.tree_at(lambda a: a.arm.link_mass, plant, m)
         return eqx.tree_at(lambda a: a.supply.pump_flow, p, q)
 
-    return plant, jax.vmap(one)(mass, pump), jnp
+    return plant, jax.vmap(one)(mass, pump)
 
 
 def main(argv=None) -> int:
@@ -72,10 +71,12 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
     import jaxhydro as jh
     from jaxhydro import arm
 
-    plant, arms, jnp = _arm_batch(args.n, 0)
+    plant, arms = _arm_batch(args.n, 0)
     options = jh.SimulationOptions(duration=args.duration, metric_start=0.0)
     y0 = jh.arm.piston_positions(jnp.zeros(3), plant.arm.geometry)
     refs = [

@@ -28,6 +28,7 @@ from ..loop._metrics import Metrics, accumulate, finalize, init_accumulator
 from ..loop._options import SimulationOptions
 from ..loop._references import AbstractReference
 from ..plant._params import hydraulic_force
+from ..plant._period import _explicit_rk_step, _explicit_tableau
 from ..plant._solvers import RK4
 from ..plant._valve import spool_position
 from ._dynamics import gravity_loads, reflected_masses
@@ -40,7 +41,7 @@ from ._hydraulics import (
 )
 from ._kinematics import joint_angles_from_lengths, linkage_margin, piston_positions, tip_position
 
-_RK4_TABLEAU = RK4.tableau
+_RK4_TABLEAU = _explicit_tableau(RK4())  # (a_lower, b_sol, c) as floats
 
 
 class ArmLoopState(eqx.Module):
@@ -96,14 +97,19 @@ def stack_control(systems: Sequence[Gains | ControlSystem]) -> ControlSystem:
             "stack_control: the three axes must use the same controller and observer types "
             f"(got {[type(s.controller).__name__ for s in systems]})"
         )
-    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *systems)
+    return _stack(systems)
+
+
+def _stack(trees):
+    # the trees' leaves stacked along a new leading axis of length len(trees)
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
 
 
 def stack_models(models: Sequence[NominalModel]) -> NominalModel:
     """Three nominal models (boom, stick, bucket) as one with leaves of leading length 3."""
     if len(models) != 3:
         raise ValueError(f"stack_models: need 3 nominal models, got {len(models)}")
-    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *models)
+    return _stack(models)
 
 
 def pose_axes(
@@ -150,34 +156,25 @@ def initial_pose(plant: ArmPlant, references: Sequence[AbstractReference]) -> Ar
     return joint_angles_from_lengths(y0 + g.retracted_length, g)
 
 
+def _arm_rate(elapsed, state: ArmState, args) -> ArmState:
+    # the arm's field a time ``elapsed`` [s] into the period, the commands held
+    u, spool_start, plant, tip_force = args
+    spools = spool_position(u, spool_start, elapsed, plant.axes.spool_time_constant)
+    return arm_vector_field(state, spools, plant, tip_force)
+
+
 def _rk4_period(state: ArmState, u, spool_start, plant: ArmPlant, tip_force, period, substeps):
-    """RK4 over one period with the commands held, pressures projected after each substep
-    (``substeps`` equal steps in a ``fori_loop``)."""
-    a_lower, b_sol, c = _RK4_TABLEAU.a_lower, _RK4_TABLEAU.b_sol, _RK4_TABLEAU.c
-    tau = plant.axes.spool_time_constant
+    """RK4 over one period with the commands held (the single axis's unrolled stages,
+    :func:`jaxhydro.plant._period._explicit_rk_step`), pressures projected after each
+    substep; ``substeps`` equal steps in a ``fori_loop``."""
     h = period / substeps
-
-    def rate(elapsed, x):
-        return arm_vector_field(x, spool_position(u, spool_start, elapsed, tau), plant, tip_force)
-
-    def combine(y, coefs, ks):
-        return jax.tree.map(
-            lambda y0, *kk: (
-                y0 + h * sum(float(a) * k for a, k in zip(coefs, kk, strict=True) if a != 0)
-            ),
-            y,
-            *ks,
-        )
+    args = (u, spool_start, plant, tip_force)
 
     def substep(i, state):
-        t0 = i * h
-        ks = [rate(t0, state)]
-        for row, ci in zip(a_lower, c, strict=True):
-            ks.append(rate(t0 + float(ci) * h, combine(state, row, ks)))
-        return _clip(combine(state, b_sol, ks), plant)
+        return _clip(_explicit_rk_step(_RK4_TABLEAU, i * h, h, state, args, rate=_arm_rate), plant)
 
-    # A loop over the substeps, not unrolled: the arm's field (mass matrix and Christoffel
-    # symbols by forward-mode derivatives) is large, and one copy compiles much faster.
+    # A loop over the substeps, not unrolled: the arm's field (mass matrix and bias forces by
+    # forward-mode derivatives) is large, and one copy compiles much faster.
     return jax.lax.fori_loop(0, substeps, substep, state)
 
 
@@ -329,9 +326,13 @@ def axis_models(plant: ArmPlant) -> NominalModel:
     ``mass`` and ``external_load``, as the single-axis design sees it), with the supply node's
     pressure with closed valves (:func:`~jaxhydro.arm.relief_limit_pressure`) as the supply
     pressure; stacked (:func:`stack_models`)."""
+    return stack_models([NominalModel.from_plant(a) for a in _supplied_axes(plant)])
+
+
+def _supplied_axes(plant: ArmPlant) -> list:
+    # the three axes' own parameter sets, fed at the supply node's closed-valve pressure
     supply = relief_limit_pressure(plant.supply)
-    axes = [eqx.tree_at(lambda p: p.supply_pressure, plant.axis(i), supply) for i in range(3)]
-    return stack_models([NominalModel.from_plant(a) for a in axes])
+    return [eqx.tree_at(lambda p: p.supply_pressure, plant.axis(i), supply) for i in range(3)]
 
 
 def design_arm_control(
@@ -352,9 +353,7 @@ def design_arm_control(
     from ..control._design import design_gains
 
     if q is None:
-        supply = relief_limit_pressure(plant.supply)
-        axes = [eqx.tree_at(lambda p: p.supply_pressure, plant.axis(i), supply) for i in range(3)]
-        return stack_control([design_gains(a) for a in axes]), axis_models(plant)
+        return stack_control([design_gains(a) for a in _supplied_axes(plant)]), axis_models(plant)
     axes = pose_axes(plant, q, mass_range)
     return stack_control([design_gains(a) for a in axes]), pose_models(plant, q, mass_range)
 

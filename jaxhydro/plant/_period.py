@@ -103,7 +103,9 @@ def _stage_rate(elapsed: float, state: PlantState, args: PeriodArgs) -> PlantSta
     return _rate(elapsed, state, args)
 
 
-def _explicit_rk_step(tableau, elapsed: float, h: float, y, args, project: bool = False):
+def _explicit_rk_step(
+    tableau, elapsed: float, h: float, y, args, project: bool = False, rate=_stage_rate
+):
     """One explicit Runge-Kutta step of the plant, stages unrolled in Python.
 
     ``elapsed``: start of the step after the period start [s] (static). The same arithmetic
@@ -112,6 +114,8 @@ def _explicit_rk_step(tableau, elapsed: float, h: float, y, args, project: bool 
     unrolled, a period is a few fused elementwise kernels. See docs/design.md, Unrolled
     Runge-Kutta stages. ``project``: the stage states ``y_i`` have their pressures projected
     onto [0, relief] before the field is evaluated there (see :func:`_etd_rk4_step`).
+    ``rate(elapsed, y, args)``: the field (default the single axis's; the arm passes its own,
+    :mod:`jaxhydro.arm._closed_loop`, with ``project`` off).
     """
     a_lower, b_sol, c = tableau
 
@@ -127,12 +131,12 @@ def _explicit_rk_step(tableau, elapsed: float, h: float, y, args, project: bool 
             *ks,
         )
 
-    ks = [_stage_rate(elapsed, y, args)]
+    ks = [rate(elapsed, y, args)]
     for a_row, c_i in zip(a_lower, c, strict=True):
         y_i = combine(a_row, ks)
         if project:
             y_i = clip_pressures(y_i, args.plant)
-        ks.append(_stage_rate(elapsed + c_i * h, y_i, args))
+        ks.append(rate(elapsed + c_i * h, y_i, args))
     return combine(b_sol, ks)
 
 
