@@ -59,12 +59,13 @@ def _worker(specs: list[dict]) -> None:
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
-    from tuning._config import TuningConfig
+    from tuning._config import config_from_dict
     from tuning._setup import make_setup
     from tuning._steps import make_optimizer, make_update, replicate
 
     for spec in specs:
-        config = TuningConfig(axis=spec["axis"], **spec.get("config", {}))
+        # A [tuning] table: the groups' fields by name (spec["config"] is flat).
+        config = config_from_dict({"axis": spec["axis"], **spec.get("config", {})})
         setup = make_setup(config)
         optimizer, _ = make_optimizer(config)
         variants = {}

@@ -471,7 +471,7 @@ def main(argv: list[str] | None = None) -> int:
         check_uncertainty_bounds(plant, uncertainty)
     except ValueError as err:
         parser.error(f"--config: {args.config or 'default box'}: {err}")
-    gains = jh.design_gains(plant) if args.gains is None else _load_gains(parser, args.gains)
+    gains = None if args.gains is None else _load_gains(parser, args.gains)
     dtype = jnp.float32 if args.float32 else jnp.float64
     try:
         options = jh.SimulationOptions(duration=args.duration)
@@ -500,6 +500,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(err))
 
     with outdir:
+        if gains is None:  # after the user-error checks: the design rules simulate
+            gains = jh.design_gains(plant)
         # Sample in float64 and cast: float32 and float64 runs see the same plants.
         try:
             scenarios = jh.sample_scenarios(

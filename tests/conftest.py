@@ -30,14 +30,35 @@ too (the whole suite), ``--slow -m slow`` only them. A test joins the tier by
 What only the slow tier checks (run it before a change to these lands):
 - that each benchmark and experiment script runs end to end and writes its table;
 - the tuner's training step on two host devices: the single-device costs and gradients, and
-  one compile of the update step (the forward sweep's sharding is in the default tier,
-  test_sweep.py);
+  one compile of the update step;
 - adversarial rounds inside ``run_adam`` and their plant buffer across a checkpoint (the
   search itself, ``jaxhydro.worst_case``, is in the default tier), and iterate averaging;
 - the worst-case CLI's report (its error paths are in the default tier);
 - the arm's gradients: of an open-loop trajectory loss and of the closed loop's tracking
   error against central differences, reverse mode against forward mode (the single axis's
   gradient checks are in the default tier);
+- the arm with stick and bucket locked against the single-axis model over a closed loop and a
+  1 mm open-loop motion (the reduction of the arm's vector field at random states is in the
+  default tier);
+- the tuner's whole loss (barrier and sliding penalty on, a failed plant masked) against
+  central differences, forward against reverse mode (the closed loop's gain gradients against
+  central differences are in the default tier, test_gradients.py);
+- the tuning CLI interrupted and resumed, and ``--overwrite`` (one CLI run, its outputs and
+  its refusals are in the default tier); the CMA-ES baseline's run, budget and resume; the
+  early phase's minibatch sizes and the learning curve's plants in a run (the schedule
+  itself is in the default tier); the paired acceptance test undoing steps in a run (its
+  decision functions are in the default tier, test_tuning_transforms.py);
+- the training programs' text being the same for every seed; the forward sweep sharded over
+  two host devices against one device;
+- sweeps over uncertain arms: chunked against a loop of ``simulate_arm``, a NaN arm flagged
+  alone, progress (the sampling of uncertain arms and the sweep's refusals are in the default
+  tier);
+- the arm's closed loop under a tip load: a constant one against the constant force, the soil
+  pushing a descending tip back (the tip loads' force laws are in the default tier);
+- the arm's closed loop following a bucket-tip path (the path's inverse kinematics, its
+  exact derivatives and its workspace checks are in the default tier);
+- the impact gradient through ``solver="etdrk4p"`` (not the default; the default's is in the
+  default tier);
 - RK4 with projected stages (``solver="rk4p"``, not the default) against the independent
   reference on every open-loop case (its projection is in the default tier);
 - notebooks 02-05 as documents that run.

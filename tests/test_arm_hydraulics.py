@@ -396,6 +396,7 @@ def _rk4_axis(plant, state, spool, dt, n_steps: int, every: int):
     return _rk4_scan(lambda x: plant_vector_field(x, spool, plant), state, dt, n_steps, every)
 
 
+@pytest.mark.slow
 def test_small_boom_motion_follows_the_single_axis_model():
     """Stick and bucket locked, constant supply: from rest at the holding pressures a 0.3 V
     spool step moves the boom piston about 1 mm in 0.2 s; it follows the single-axis model

@@ -23,6 +23,26 @@ def _moves(plant, q, distances, start=0.1, duration=0.3):
     ]
 
 
+@pytest.mark.slow
+def test_unrolled_substeps_equal_the_substep_loop():
+    """``unroll_substeps=True`` (the benchmark's batched runs) is the loop's arithmetic."""
+    plant = jh.arm.load_arm_plant("mini")
+    refs = _moves(plant, Q0, (2e-3, -2e-3, 1e-3), start=0.02, duration=0.05)
+    control, model = arm_loop.design_arm_control(plant, Q0)
+    runs = []
+    for unroll in (False, True):
+        options = jh.SimulationOptions(
+            duration=0.08, metric_start=0.0, substeps=2, unroll_substeps=unroll
+        )
+        runs.append(arm_loop.simulate_arm(plant, control, model, refs, options=options))
+    a, b = (r.trajectory for r in runs)
+    assert int(runs[0].status) == int(runs[1].status) == 0
+    for name in ("q", "qd", "p_cap", "p_rod", "p_supply", "u"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-9, atol=1e-9)
+    assert np.ptp(np.asarray(a.q[:, 0])) > 0  # the arm moved
+
+
+@pytest.mark.slow
 def test_locked_arm_boom_loop_is_the_single_axis_loop():
     """Stick and bucket locked, no gravity (so that the load does not change along the move),
     constant supply: the boom's closed loop on the arm, over a 1 mm move, follows the

@@ -50,8 +50,7 @@ _UPDATES: dict = {}
 def _one_step(setup, start, fixed, *, projection=False, barrier_step=0.0, lr_scale=1.0):
     key = (id(setup), projection, barrier_step)  # setup: the module's one fixture
     if key not in _UPDATES:
-        config = dataclasses.replace(
-            setup.config,
+        config = setup.config.replace(
             barrier_projection=projection,
             barrier_step=barrier_step,
             learning_rate=0.2,
@@ -202,7 +201,7 @@ def test_barrier_step_moves_that_fraction_back_and_keeps_the_penalty_out_of_adam
     # Adam's first moment after one step is (1 - b1) x the clipped gradient it was given.
     # The plain step's: the full gradient, whose norm its stats report; so the full gradient
     # is its moment / (1 - b1) / min(1, clip / norm).
-    b1, clip = setup.config.adam_b1, setup.config.clip_norm
+    b1, clip = setup.config.optimiser.adam_b1, setup.config.optimiser.clip_norm
     mu0, norm0 = got[0.0][1], got[0.0][2]
     clipped0 = jax.tree.map(lambda x: x / (1 - b1), mu0)
     np.testing.assert_allclose(

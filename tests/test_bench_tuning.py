@@ -63,44 +63,63 @@ def test_bench_tuning_quick_writes_its_table(tmp_path):
 
 def test_a_saved_cmaes_run_is_reused_only_where_it_is_the_same_run(tmp_path):
     """A saved configuration that differs in a field the CMA-ES run reads is not reused, and
-    the reason names the field; one that differs only in Adam's options is the same run."""
+    the reason names the field; one that differs only in Adam's options is the same run. The
+    saved config.json is nested by group (as runs write it) or flat (as runs wrote it before
+    the groups)."""
     from tuning._reuse import reusable_cmaes
 
     config = tmp_path / "quick.toml"
-    config.write_text("[tuning]\ncmaes_popsize = 4\ncmaes_batch = 1\n")
+    config.write_text("[tuning.cmaes]\ncmaes_popsize = 4\ncmaes_batch = 1\n")
     run = tmp_path / "runs" / "bucket-0" / "cmaes"
     run.mkdir(parents=True)
     (run / "validation.json").write_text("{}")
     saved = run / "config.json"
     wanted = load_config(config).replace(axis="bucket", seed=0, method="cmaes").to_dict()
     fields = json.loads(json.dumps(wanted))
+    assert fields["cmaes"]["cmaes_popsize"] == 4 and "cmaes_popsize" not in fields
     saved.write_text(json.dumps(fields))
     assert reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
-    saved.write_text(json.dumps({**fields, "cmaes_popsize": fields["cmaes_popsize"] + 2}))
+    # A run saved flat (before the groups) with the same values: the same run.
+    flat = {k: v for k, v in fields.items() if k not in _GROUPS}
+    for group in _GROUPS:
+        flat.update(fields[group])
+    saved.write_text(json.dumps(flat))
+    assert reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
+    saved.write_text(json.dumps({**flat, "cmaes_popsize": 6}))
+    why = reusable_cmaes("bucket", 0, config, tmp_path / "runs")
+    assert why is not None and "cmaes.cmaes_popsize = 6" in why
+    cmaes = fields["cmaes"]
+    saved.write_text(json.dumps({**fields, "cmaes": {**cmaes, "cmaes_popsize": 6}}))
     why = reusable_cmaes("bucket", 0, config, tmp_path / "runs")
     assert why is not None and "cmaes_popsize" in why
     # An Adam-only option at another value: CMA-ES never reads it, so the same run.
-    saved.write_text(json.dumps({**fields, "adam_b1": 0.8, "barrier_step": 0.5}))
+    optimiser, barrier = dict(fields["optimiser"]), dict(fields["barrier"])
+    changed = {**fields, "optimiser": {**optimiser, "adam_b1": 0.8}}
+    changed["barrier"] = {**barrier, "barrier_step": 0.5}
+    saved.write_text(json.dumps(changed))
     assert reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
-    del fields["adam_b1"], fields["val_steps"]  # Adam-only options added since: same run
-    del fields["barrier_light_modal_scale"]  # added since: reused when asked at its neutral value
+    del fields["optimiser"]["adam_b1"], fields["validation"]["val_steps"]  # Adam-only, added since
+    del fields["barrier"]["barrier_light_modal_scale"]  # added since: reused at its neutral value
     saved.write_text(json.dumps(fields))
     neutral = tmp_path / "neutral.toml"
-    neutral.write_text(config.read_text().rstrip() + "\nbarrier_light_modal_scale = 0.0\n")
+    neutral.write_text(config.read_text() + "[tuning.barrier]\nbarrier_light_modal_scale = 0.0\n")
     assert reusable_cmaes("bucket", 0, neutral, tmp_path / "runs") is None
     # ... but not at another value (the default, 0.25): CMA-ES's loss has the barrier.
-    assert TuningConfig().barrier_light_modal_scale != 0.0
+    assert TuningConfig().barrier.barrier_light_modal_scale != 0.0
     why = reusable_cmaes("bucket", 0, config, tmp_path / "runs")
-    assert why is not None and "barrier_light_modal_scale" in why
+    assert why is not None and "barrier.barrier_light_modal_scale" in why
     light = tmp_path / "light.toml"
-    light.write_text(config.read_text().rstrip() + "\nbarrier_light_modal_scale = 0.25\n")
+    light.write_text(config.read_text() + "[tuning.barrier]\nbarrier_light_modal_scale = 0.25\n")
     why = reusable_cmaes("bucket", 0, light, tmp_path / "runs")
     assert why is not None and "barrier_light_modal_scale" in why
-    del fields["cmaes_batch"]  # one the CMA-ES run reads: not the same run
+    del fields["cmaes"]["cmaes_batch"]  # one the CMA-ES run reads: not the same run
     saved.write_text(json.dumps(fields))
     why = reusable_cmaes("bucket", 0, neutral, tmp_path / "runs")
     assert why is not None and "cmaes_batch" in why
     assert reusable_cmaes("bucket", 1, config, tmp_path / "runs") is not None
+
+
+_GROUPS = ("budget", "optimiser", "barrier", "adversarial", "validation", "cmaes", "report")
 
 
 def _row(axis, seed, **changes):

@@ -126,6 +126,7 @@ def test_tuning_cli_has_the_switch():
     assert "--no-compile-cache" in parser.format_help()
 
 
+@pytest.mark.slow
 def test_training_programs_are_the_same_for_every_seed():
     # A seed-dependent constant in the compiled step (the minibatch key closed over) would
     # give every seed its own cache entry: a later run would compile everything again.

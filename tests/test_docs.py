@@ -115,7 +115,13 @@ def test_tuning_page_documents_every_config_field_and_its_default():
     rows = dict(
         re.findall(r"^\| `(\w+)` \| `([^`]*)` \|", (DOCS / "tuning.md").read_text(), flags=re.M)
     )
+    fields = []
     for field in dataclasses.fields(tuning.TuningConfig):
+        if field.default_factory is not dataclasses.MISSING:  # a group: its own fields
+            fields += dataclasses.fields(field.default_factory)
+        else:
+            fields.append(field)
+    for field in fields:
         default = field.default
         if isinstance(default, tuple):
             default = "(" + ", ".join(str(x) for x in default) + ")"

@@ -318,7 +318,7 @@ def test_exponential_step_is_stable_at_the_stiffest_corner(case):
         assert errs["rk4"][2] > 1.0, errs  # the explicit step at the same h: spurious rest
 
 
-@pytest.mark.parametrize("solver", ["rk4", "etdrk4p"])
+@pytest.mark.parametrize("solver", ["rk4", pytest.param("etdrk4p", marks=pytest.mark.slow)])
 def test_differentiable_through_an_impact(solver):
     """grad across an end-stop impact: finite, non-zero, matches FD.
 

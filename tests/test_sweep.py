@@ -249,6 +249,7 @@ SHARDED_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sharded_equals_single_device():
     out = run_json(SHARDED_SCRIPT, devices=2, timeout=300)
     assert out["devices"] == 2

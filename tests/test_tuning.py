@@ -174,6 +174,7 @@ def _smooth_setup(**changes):
     return tuning.make_setup(config)
 
 
+@pytest.mark.slow
 def test_gradient_matches_finite_differences_through_the_whole_loss():
     # The sliding-demand penalty active on every plant (onset 0.1, see the test below), so
     # that its gradient is checked with the rest of the loss's.
@@ -267,6 +268,34 @@ def _main(config_path, out, *extra):
     return optimize.main([*argv, *extra])
 
 
+def test_cli_writes_its_outputs_and_refuses_a_changed_resume_or_a_taken_directory(
+    tiny_config, tmp_path, capsys
+):
+    """One run of the CLI (the slow tier's test below also interrupts and resumes it)."""
+    full = tmp_path / "full"
+    rc = _main(tiny_config, full)
+    validation = json.loads((full / "validation.json").read_text())
+    assert rc == (0 if validation["improved"] else tuning.EXIT_NOT_IMPROVED)
+    assert validation["worst_case"]["searched"] and "## Verdict" in (full / "report.md").read_text()
+    for name in ("gains.json", "history.json", "history.csv", "loss_curve.png", "checkpoint.jhck"):
+        assert (full / name).exists(), name
+    jh.control.gains_from_dict(json.loads((full / "gains.json").read_text()))
+    for key in ("before", "after"):
+        assert validation[key]["samples"] == TINY["samples_val"]
+        assert set(validation[key]["rms_position_error_m"]) >= {"mean", "p95", "max", "cvar90"}
+    history = json.loads((full / "history.json").read_text())
+    assert [r["step"] for r in history["validation"]] == [0, 2, 4]
+    assert "update step traced 1 time(s)" in (full / "report.md").read_text()
+    capsys.readouterr()
+    assert _main(tiny_config, full, "--resume", "--steps", "6") == 2
+    assert "budget.steps: checkpoint 4, now 6" in capsys.readouterr().err
+    before = (full / "gains.json").read_bytes()
+    assert _main(tiny_config, full) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (full / "gains.json").read_bytes() == before
+
+
+@pytest.mark.slow
 def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path, capsys):
     full, split = tmp_path / "full", tmp_path / "split"
     rc = _main(tiny_config, full)
@@ -319,7 +348,7 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path, capsys):
     # Resuming with another configuration is refused, naming the setting that differs.
     capsys.readouterr()
     assert _main(tiny_config, split, "--resume", "--steps", "6") == 2
-    assert "steps: checkpoint 4, now 6" in capsys.readouterr().err
+    assert "budget.steps: checkpoint 4, now 6" in capsys.readouterr().err
     # A second fresh run into the same --out is refused (nothing overwritten silently) ...
     before = (full / "gains.json").read_bytes()
     assert _main(tiny_config, full) == 2
@@ -330,6 +359,7 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path, capsys):
     assert not (full / "gains.json").exists() and (full / "checkpoint.jhck").exists()
 
 
+@pytest.mark.slow
 def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path):
     full, split = tmp_path / "cma", tmp_path / "cma_split"
     rc = _main(tiny_config, full, "--method", "cmaes")
@@ -365,16 +395,17 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     }
     assert set(adam_only) == ADAM_ONLY_FIELDS
     default = tuning.TuningConfig()
-    assert all(getattr(default, k) != v for k, v in adam_only.items() if k != "val_steps")
+    assert all(default.replace(**{k: v}) != default for k, v in adam_only.items())
     # ... and so do BUDGET_FIELDS where Adam's trajectory budget stays: 2 x 2 + 3 x 4 = 4 x 4.
     budget = {"early_batch": 2, "early_steps": 2, "steps": 5}
     assert set(budget) == BUDGET_FIELDS
-    assert tuning.config_from_dict({**TINY, **budget}).train_trajectories == 16
+    assert tuning.config_from_dict({**TINY, **budget}).budget.train_trajectories == 16
     other = _write_config(tmp_path / "adam_only.toml", {**TINY, **adam_only, **budget})
     assert _main(other, tmp_path / "cma_other", "--method", "cmaes") == rc
     assert json.loads((tmp_path / "cma_other" / "gains.json").read_text()) == gains
 
 
+@pytest.mark.slow
 def test_paired_acceptance_test_undoes_steps_that_fail_the_shared_plants(tmp_path):
     """A learning rate far too large (1 in log-gain units): steps that raise the shared half's
     cost above accept_factor x, or fail too many plants, are undone -- the gains go back to
@@ -438,11 +469,12 @@ def early_curve_run(tmp_path_factory):
     and a learning curve on the first 4 of the 8 validation plants (val_curve_samples = 4)."""
     table = dict(TINY, steps=4, early_batch=2, early_steps=2, val_curve_samples=4)
     config = tuning.config_from_dict(table)
-    assert config.train_trajectories == 2 * 2 + 2 * 4
+    assert config.budget.train_trajectories == 2 * 2 + 2 * 4
     setup = tuning.make_setup(config)
     return setup, tuning.run_adam(setup, tmp_path_factory.mktemp("early"), progress=False)
 
 
+@pytest.mark.slow
 def test_early_phase_takes_small_minibatches_then_the_full_size(early_curve_run):
     """early_batch = 2 for early_steps = 2, then batch = 4: the trajectory count grows by 2,
     2, then 4 per step (the budget train_trajectories), each step's minibatch loss is the
@@ -464,6 +496,7 @@ def test_early_phase_takes_small_minibatches_then_the_full_size(early_curve_run)
         assert close == expect_equal, size
 
 
+@pytest.mark.slow
 def test_learning_curve_is_the_first_validation_plants_and_the_ends_the_whole_set(
     early_curve_run,
 ):
@@ -570,11 +603,11 @@ def test_edge_weighted_pool_moves_a_share_of_plants_towards_the_box_faces():
         jax.random.key_data(edge.pool.noise_key), jax.random.key_data(plain.pool.noise_key)
     )
     for v in (-0.1, 1.5, "x"):
-        with pytest.raises(ValueError, match="tuning.edge_fraction"):
-            tuning.TuningConfig(edge_fraction=v)
+        with pytest.raises(ValueError, match="tuning.budget.edge_fraction"):
+            tuning.BudgetConfig(edge_fraction=v)
     for v in (0, 1.5, True):
-        with pytest.raises(ValueError, match="tuning.edge_exponent"):
-            tuning.TuningConfig(edge_exponent=v)
+        with pytest.raises(ValueError, match="tuning.budget.edge_exponent"):
+            tuning.BudgetConfig(edge_exponent=v)
 
 
 def test_too_many_failures_stop_the_run(tiny_config, tmp_path):
@@ -599,9 +632,9 @@ def test_default_config_file_has_the_modal_barrier_on():
 
     path = _default_config_file()
     assert load_config(path, TuningConfig()) == TuningConfig()
-    assert TuningConfig().barrier_modal_scale > 0
+    assert TuningConfig().barrier.barrier_modal_scale > 0
     setup_barrier = tuning.make_setup(tuning.config_from_dict(TINY)).objective.barrier
-    assert setup_barrier.modal_scale == TuningConfig().barrier_modal_scale
+    assert setup_barrier.modal_scale == TuningConfig().barrier.barrier_modal_scale
 
 
 def test_default_config_file_has_the_light_corner_margin_on():
@@ -612,9 +645,9 @@ def test_default_config_file_has_the_light_corner_margin_on():
     path = _default_config_file()
     assert load_config(path, TuningConfig()) == TuningConfig()
     assert load_config(path) == TuningConfig()
-    assert TuningConfig().barrier_light_modal_scale > 0
+    assert TuningConfig().barrier.barrier_light_modal_scale > 0
     setup_barrier = tuning.make_setup(tuning.config_from_dict(TINY)).objective.barrier
-    assert setup_barrier.light_modal_scale == TuningConfig().barrier_light_modal_scale
+    assert setup_barrier.light_modal_scale == TuningConfig().barrier.barrier_light_modal_scale
 
 
 def test_default_config_file_sets_the_peak_learning_rate():
@@ -624,9 +657,9 @@ def test_default_config_file_sets_the_peak_learning_rate():
 
     path = _default_config_file()
     assert load_config(path) == TuningConfig()
-    assert TuningConfig().learning_rate == 0.08
+    assert TuningConfig().optimiser.learning_rate == 0.08
     _, schedule = tuning.make_optimizer(TuningConfig())
-    peak = max(float(schedule(k)) for k in range(TuningConfig().steps))
+    peak = max(float(schedule(k)) for k in range(TuningConfig().budget.steps))
     assert peak == pytest.approx(0.08, rel=1e-6)
 
 
@@ -642,16 +675,19 @@ def test_every_shipped_config_loads():
     for path in paths:
         load_config(path)
     compare = load_config(root / "compare.toml")
-    assert (compare.early_steps, compare.sliding_weight) == (0, 0.0)
-    assert compare.train_trajectories == load_config(root / "default.toml").train_trajectories
+    assert (compare.budget.early_steps, compare.barrier.sliding_weight) == (0, 0.0)
+    default = load_config(root / "default.toml")
+    assert compare.budget.train_trajectories == default.budget.train_trajectories
     # default.toml spells these out: a changed default fails the tests comparing it with
     # TuningConfig().
     import tomllib
 
-    written = set(tomllib.loads((root / "default.toml").read_text())["tuning"])
-    assert written >= {"steps", "early_batch", "early_steps", "warmup_steps", "val_steps"}
-    assert written >= {"learning_rate", "adam_b1", "adam_b2", "sliding_weight"}
-    assert written >= {"barrier_modal_scale", "barrier_light_modal_scale"}
+    written = tomllib.loads((root / "default.toml").read_text())["tuning"]
+    assert set(written["budget"]) >= {"steps", "early_batch", "early_steps"}
+    assert set(written["optimiser"]) >= {"learning_rate", "warmup_steps", "adam_b1", "adam_b2"}
+    assert set(written["validation"]) >= {"val_steps"}
+    assert set(written["barrier"]) >= {"sliding_weight", "barrier_modal_scale"}
+    assert set(written["barrier"]) >= {"barrier_light_modal_scale"}
 
 
 def test_default_config_file_has_the_momentum_early_phase_and_sliding_penalty():
@@ -660,9 +696,10 @@ def test_default_config_file_has_the_momentum_early_phase_and_sliding_penalty():
     from tuning._config import TuningConfig, load_config
 
     assert load_config(_default_config_file()) == TuningConfig()
-    assert TuningConfig().adam_b1 == 0.7
+    assert TuningConfig().optimiser.adam_b1 == 0.7
     default = TuningConfig()
-    assert (default.early_batch, default.early_steps, default.sliding_weight) == (8, 30, 1.0)
+    assert (default.budget.early_batch, default.budget.early_steps) == (8, 30)
+    assert default.barrier.sliding_weight == 1.0
     sliding = tuning.make_setup(tuning.config_from_dict(TINY)).objective.sliding
     assert sliding is not None and sliding.weight == 1.0 and sliding.onset == 1.0
 
@@ -672,15 +709,15 @@ def test_cli_early_steps_turns_the_early_phase_off_or_names_the_field(capsys):
     config = optimize.config_from_args(
         parser.parse_args(["--steps", "20", "--early-steps", "0"]), parser
     )
-    assert (config.steps, config.early_steps, config.early_batch) == (20, 0, 0)
+    assert (config.budget.steps, config.budget.early_steps, config.budget.early_batch) == (20, 0, 0)
     config = optimize.config_from_args(parser.parse_args(["--early-steps", "10"]), parser)
-    assert (config.early_steps, config.early_batch) == (10, 8)
+    assert (config.budget.early_steps, config.budget.early_batch) == (10, 8)
     # --steps at or below the default early phase: an error that says how to turn it off.
     with pytest.raises(SystemExit) as err:
         optimize.config_from_args(parser.parse_args(["--steps", "20"]), parser)
     assert err.value.code == 2
     message = capsys.readouterr().err
-    assert "tuning.early_steps" in message and "--early-steps 0" in message
+    assert "tuning.budget.early_steps" in message and "--early-steps 0" in message
 
 
 def test_learning_curve_steps_dense_early_then_sparse():
@@ -689,11 +726,11 @@ def test_learning_curve_steps_dense_early_then_sparse():
     8-plant steps reach at steps 10, 20, 30); val_steps = () falls back to val_every; the
     last step is never a curve point."""
     config = tuning.TuningConfig()
-    points = [k for k in range(config.steps + 1) if config.validates_at(k)]
+    points = [k for k in range(config.budget.steps + 1) if config.validates_at(k)]
     assert points == [10, 20, 30, 35, 40, 45, 50, 55, 75, 95, 115]
-    trajectories = [sum(config.batch_at(j) for j in range(k)) for k in points]
+    trajectories = [sum(config.budget.batch_at(j) for j in range(k)) for k in points]
     assert trajectories == [80, 160, 240, 320, 400, 480, 560, 640, 960, 1280, 1600]
-    assert sum(config.batch_at(j) for j in range(config.steps)) == 1920
+    assert sum(config.budget.batch_at(j) for j in range(config.budget.steps)) == 1920
     plain = config.replace(val_steps=())
     assert [k for k in range(136) if plain.validates_at(k)] == list(range(10, 135, 10))
     short = config.replace(steps=40, val_steps=(5, 10, 15))
@@ -703,13 +740,18 @@ def test_learning_curve_steps_dense_early_then_sparse():
 def test_config_errors_name_the_field(tmp_path):
     with pytest.raises(ValueError, match="unknown field"):
         tuning.config_from_dict({"stepz": 3})
-    with pytest.raises(ValueError, match="tuning.batch"):
-        tuning.TuningConfig(batch=0)
+    with pytest.raises(ValueError, match="tuning.budget.batch"):
+        tuning.BudgetConfig(batch=0)
+    with pytest.raises(ValueError, match="tuning.budget.batch"):
+        tuning.TuningConfig().replace(batch=0)
     with pytest.raises(ValueError, match="tuning.loss: unknown field 'alpha'"):
         tuning.config_from_dict({"loss": {"alpha": 0.5}})
     bad = tmp_path / "bad.toml"
     bad.write_text("[tuning]\nsteps = 'many'\n")
-    with pytest.raises(ValueError, match="bad.toml: tuning.steps"):
+    with pytest.raises(ValueError, match="bad.toml: tuning.budget.steps"):
+        tuning.load_config(bad)
+    bad.write_text("[tuning.budget]\nsteps = 'many'\n")
+    with pytest.raises(ValueError, match="bad.toml: tuning.budget.steps: expected int"):
         tuning.load_config(bad)
     # Each of these used to pass validation and fail later with a traceback.
     for table, message in (
@@ -720,22 +762,37 @@ def test_config_errors_name_the_field(tmp_path):
         ({"loss": {"cvar_weight": "x"}}, "tuning.loss.cvar_weight: must be a number"),
         ({"samples_val": 10**12}, "samples_val 1000000000000 .* GiB of memory"),
         ({"val_duration_s": 1e9}, "val_duration_s 1e\\+09 s needs about"),
-        ({"val_steps": [10, 5]}, "tuning.val_steps: must be increasing"),
-        ({"val_steps": [0, 5]}, "tuning.val_steps: must be increasing integers >= 1"),
-        ({"val_steps": 5}, "tuning.val_steps: must be a list"),
-        ({"adam_b1": 1.0}, "tuning.adam_b1: must be a number in \\[0, 1\\)"),
-        ({"adam_b2": -0.1}, "tuning.adam_b2: must be a number in \\[0, 1\\)"),
-        ({"barrier_projection": 1}, "tuning.barrier_projection: expected bool"),
-        ({"barrier_light_modal_scale": -0.25}, "tuning.barrier_light_modal_scale: must be a"),
-        ({"barrier_step": 1.5}, "tuning.barrier_step: must be a number in \\[0, 1\\]"),
-        ({"barrier_step": True}, "tuning.barrier_step: expected float, got True"),
-        ({"average_decay": 1.0}, "tuning.average_decay: must be a number in \\[0, 1\\)"),
-        ({"early_batch": 8, "early_steps": 0}, "tuning.early_steps: early_batch and early_steps"),
-        ({"early_batch": 0}, "tuning.early_steps: early_batch and early_steps are both 0"),
-        ({"early_batch": 8, "early_steps": 135}, "tuning.early_steps: .* less than steps"),
-        ({"early_batch": 4096, "early_steps": 2}, "tuning.early_batch: .* exceeds samples_train"),
-        ({"early_batch": 3, "early_steps": 2}, "tuning.early_batch: the paired acceptance test"),
-        ({"early_batch": -1, "early_steps": 2}, "tuning.early_batch: must be an integer >= 0"),
+        ({"val_steps": [10, 5]}, "tuning.validation.val_steps: must be increasing"),
+        ({"val_steps": [0, 5]}, "tuning.validation.val_steps: must be increasing integers >= 1"),
+        ({"val_steps": 5}, "tuning.validation.val_steps: must be a list"),
+        ({"adam_b1": 1.0}, "tuning.optimiser.adam_b1: must be a number in \\[0, 1\\)"),
+        ({"adam_b2": -0.1}, "tuning.optimiser.adam_b2: must be a number in \\[0, 1\\)"),
+        ({"barrier_projection": 1}, "tuning.barrier.barrier_projection: expected bool"),
+        (
+            {"barrier_light_modal_scale": -0.25},
+            "tuning.barrier.barrier_light_modal_scale: must be a",
+        ),
+        ({"barrier_step": 1.5}, "tuning.barrier.barrier_step: must be a number in \\[0, 1\\]"),
+        ({"barrier_step": True}, "tuning.barrier.barrier_step: expected float, got True"),
+        ({"average_decay": 1.0}, "tuning.optimiser.average_decay: must be a number in \\[0, 1\\)"),
+        (
+            {"early_batch": 8, "early_steps": 0},
+            "tuning.budget.early_steps: early_batch and early_steps",
+        ),
+        ({"early_batch": 0}, "tuning.budget.early_steps: early_batch and early_steps are both 0"),
+        ({"early_batch": 8, "early_steps": 135}, "tuning.budget.early_steps: .* less than steps"),
+        (
+            {"early_batch": 4096, "early_steps": 2},
+            "tuning.budget.early_batch: .* exceeds samples_train",
+        ),
+        (
+            {"early_batch": 3, "early_steps": 2},
+            "tuning.budget.early_batch: the paired acceptance test",
+        ),
+        (
+            {"early_batch": -1, "early_steps": 2},
+            "tuning.budget.early_batch: must be an integer >= 0",
+        ),
         (
             {"uncertainty": {"mass": {"mode": "relative", "lo": 0.0, "hi": 0.0}}},
             "tuning.uncertainty.mass.lo",
@@ -749,6 +806,115 @@ def test_config_errors_name_the_field(tmp_path):
             tuning.config_from_dict(table)
 
 
+GROUPS = ("budget", "optimiser", "barrier", "adversarial", "validation", "cmaes", "report")
+
+
+def test_config_is_grouped_with_unique_field_names():
+    """At most 25 top-level fields; every group's field names are unique across the groups
+    and the top level (a flat name identifies its field)."""
+    fields = dataclasses.fields(tuning.TuningConfig)
+    assert len(fields) <= 25
+    assert {f.name for f in fields} >= set(GROUPS)
+    names = [f.name for f in fields if f.name not in GROUPS]
+    for group in GROUPS:
+        names += [f.name for f in dataclasses.fields(getattr(tuning.TuningConfig(), group))]
+    assert len(names) == len(set(names))
+    assert {"steps", "learning_rate", "barrier_weight", "val_steps", "cmaes_popsize"} <= set(names)
+
+
+def test_config_tables_nested_by_group_or_flat_give_the_same_config(tmp_path):
+    flat = tuning.config_from_dict(
+        {"steps": 40, "learning_rate": 0.05, "val_steps": [5], "cmaes_popsize": 4, "seed": 3}
+    )
+    nested = tuning.config_from_dict(
+        {
+            "seed": 3,
+            "budget": {"steps": 40},
+            "optimiser": {"learning_rate": 0.05},
+            "validation": {"val_steps": [5]},
+            "cmaes": {"cmaes_popsize": 4},
+        }
+    )
+    assert flat == nested and hash(flat) == hash(nested)
+    got = (nested.seed, nested.budget.steps, nested.optimiser.learning_rate)
+    assert got == (3, 40, 0.05)
+    assert (nested.validation.val_steps, nested.cmaes.cmaes_popsize) == ((5,), 4)
+    assert nested.barrier == tuning.BarrierConfig() and nested.budget.batch == 16
+    # replace: a group's field by name (the rest of the group kept), or a whole group.
+    longer = nested.replace(steps=50, batch=8)
+    assert (longer.budget.steps, longer.budget.batch, longer.budget.early_steps) == (50, 8, 30)
+    assert longer.optimiser == nested.optimiser
+    assert nested.replace(budget=tuning.BudgetConfig(steps=50)).budget.batch == 16
+    # to_dict is nested as a file is, and reads back.
+    table = json.loads(json.dumps(nested.to_dict()))
+    assert table["budget"]["steps"] == 40 and "steps" not in table
+    assert table["validation"]["val_steps"] == [5] and table["seed"] == 3
+    del table["uncertainty"]  # None: the axis's default box
+    assert tuning.config_from_dict(table) == nested
+    path = tmp_path / "nested.toml"
+    path.write_text(
+        "[tuning]\nseed = 3\n[tuning.budget]\nsteps = 40\n[tuning.optimiser]\n"
+        "learning_rate = 0.05\n[tuning.validation]\nval_steps = [5]\n"
+        "[tuning.cmaes]\ncmaes_popsize = 4\n"
+    )
+    assert tuning.load_config(path) == nested
+    for table, message in (
+        ({"budget": {"learning_rate": 0.1}}, r"tuning.budget: unknown field\(s\) learning_rate"),
+        ({"budget": 5}, "tuning.budget: must be a table of BudgetConfig fields"),
+        ({"steps": 40, "budget": {"steps": 50}}, "tuning.budget.steps: given twice"),
+        ({"budget": {"steps": 0}}, "tuning.budget.steps: must be an integer >= 1, got 0"),
+        ({"optimiser": {"learning_rate": "x"}}, "tuning.optimiser.learning_rate: expected float"),
+        ({"cmaes": {"cmaes_popsize": 1}}, "tuning.cmaes.cmaes_popsize: must be >= 2"),
+        ({"report": {"chattering_limit_ratio": 0.0}}, "tuning.report.chattering_limit_ratio"),
+        ({"adversarial": {"adversarial_every": 1, "adversarial_keep": 9}}, "adversarial_keep"),
+        ({"monitor_samples": 4096}, "tuning.optimiser.monitor_samples: exceeds samples_train"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            tuning.config_from_dict(table)
+    with pytest.raises(ValueError, match="tuning: unknown field 'stepz'"):
+        tuning.TuningConfig().replace(stepz=3)
+    with pytest.raises(ValueError, match="tuning.budget: must be a BudgetConfig"):
+        tuning.TuningConfig(budget={"steps": 3})
+
+
+def test_resume_check_names_the_dotted_field_and_reads_a_flat_checkpoint(tmp_path):
+    """A checkpoint holds the nested config; one written before the groups (flat) with the
+    same values is the same run; a difference is named by its dotted field."""
+    from tuning._checkpoint import check_resume
+    from tuning._io import ResumeError
+
+    config = tuning.config_from_dict(TINY)
+    saved = json.loads(json.dumps(config.to_dict()))
+    flat = {k: v for k, v in saved.items() if k not in GROUPS}
+    for group in GROUPS:
+        flat.update(saved[group])
+    assert flat["steps"] == 4 and "budget" not in flat
+    check_resume({"config": saved}, config, tmp_path)
+    check_resume({"config": flat}, config, tmp_path)
+    with pytest.raises(ResumeError, match="budget.steps: checkpoint 4, now 6"):
+        check_resume({"config": saved}, config.replace(steps=6), tmp_path)
+    with pytest.raises(ResumeError, match="optimiser.learning_rate: checkpoint 0.08, now 0.1"):
+        check_resume({"config": flat}, config.replace(learning_rate=0.1), tmp_path)
+
+
+def test_tuning_code_has_no_function_over_80_lines_and_no_file_over_500():
+    import ast
+    from pathlib import Path
+
+    root = Path(tuning.__file__).parent
+    long = []
+    for path in sorted(root.rglob("*.py")):
+        text = path.read_text()
+        if len(text.splitlines()) > 500:
+            long.append(f"{path.name}: {len(text.splitlines())} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                size = node.end_lineno - node.lineno + 1
+                if size > 80:
+                    long.append(f"{path.name}:{node.lineno} {node.name}: {size} lines")
+    assert not long, long
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     st.dictionaries(
@@ -756,6 +922,7 @@ def test_config_errors_name_the_field(tmp_path):
             ["steps", "batch", "learning_rate", "dtype", "trainable", "bounds", "loss", "seed"]
             + ["samples_val", "train_duration_s", "method", "axis", "outlier_factor", "bogus"]
             + ["val_steps", "adam_b1", "adam_b2", "barrier_light_modal_scale", "barrier_step"]
+            + ["budget", "optimiser"]
         ),
         st.one_of(
             st.integers(-5, 10**13),
@@ -764,7 +931,9 @@ def test_config_errors_name_the_field(tmp_path):
             st.booleans(),
             st.lists(st.one_of(st.text(max_size=3), st.floats(-1, 20)), max_size=3),
             st.dictionaries(
-                st.sampled_from(["K", "k_p", "cvar_weight", "Q"]),
+                st.sampled_from(
+                    ["K", "k_p", "cvar_weight", "Q", "steps", "batch", "learning_rate"]
+                ),
                 st.one_of(st.floats(-1, 20), st.text(max_size=2), st.lists(st.floats(0, 20))),
                 max_size=2,
             ),
@@ -936,3 +1105,127 @@ def test_adversarial_training_and_the_worst_case_check_carry_the_tasks(tmp_path)
     check = worst_case_check(setup, setup.param.init(jnp.float64), run.theta)
     assert check["tasks"] == "held-out validation tasks"
     assert np.isfinite(check["after"]["worst_rms_position_error_m"])
+
+
+# -- background work (tuning._background): compiles ahead, worst-case searches ------------
+
+
+def test_background_jobs_run_in_order_on_one_worker_or_on_demand():
+    """One worker thread runs the jobs in submission order and hands back each value or
+    exception; ``threads=0`` runs a job on the calling thread when its value is asked for
+    (once), and never one that is not asked for; ``close`` drops the jobs not started."""
+    import threading
+
+    from tuning._background import Background
+
+    calls = []
+
+    def job(x):
+        calls.append((x, threading.current_thread().name))
+        return 2 * x
+
+    def fail():
+        raise RuntimeError("boom")
+
+    worker = Background(1)
+    worker.submit("a", job, 1)
+    worker.submit("b", job, 2)
+    worker.submit("f", fail)
+    assert worker.result("b") == 4 and worker.result("a") == 2
+    with pytest.raises(RuntimeError, match="boom"):
+        worker.result("f")
+    assert [x for x, _ in calls] == [1, 2]
+    assert all(name.startswith("tuning-background") for _, name in calls)
+    with pytest.raises(ValueError, match="'a'"):
+        worker.submit("a", job, 3)
+    started, gate = threading.Event(), threading.Event()
+
+    def blocked():
+        started.set()
+        return gate.wait(10.0)
+
+    worker.submit("blocked", blocked)
+    worker.submit("dropped", job, 9)
+    assert started.wait(10.0)
+    threading.Timer(0.3, gate.set).start()
+    worker.close()  # "dropped" is cancelled while "blocked" still runs
+    assert [x for x, _ in calls] == [1, 2] and worker.done == ["a", "b", "blocked"]
+
+    calls.clear()
+    inline = Background(0)
+    inline.submit("a", job, 5)
+    inline.submit("never", job, 6)
+    assert calls == [] and "a" in inline and "c" not in inline
+    assert inline.result("a") == 10 and inline.result("a") == 10
+    assert calls == [(5, threading.current_thread().name)]
+    inline.close()
+    assert calls == [(5, threading.current_thread().name)] and inline.done == ["a"]
+    with pytest.raises(ValueError, match="threads"):
+        Background(2)
+
+
+def test_compile_ahead_leaves_the_program_for_the_later_call():
+    """A program compiled ahead on another thread is the one a later call runs: the
+    function is traced and compiled once (XLA's compile events), and the value is what
+    the same program gives when it is compiled by the call itself."""
+    import threading
+
+    from tuning._background import compile_ahead
+
+    traces, compiles = [], []
+
+    def listen(event, duration, **kwargs):
+        if event.endswith("backend_compile_duration") and kwargs.get("fun_name") == "jit(f)":
+            compiles.append(duration)
+
+    def f(x, k):
+        traces.append(1)
+        return jnp.sin(x) * k
+
+    ahead = jax.jit(f)
+    x = jnp.linspace(0.0, 1.0, 5)
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        worker = threading.Thread(target=compile_ahead, args=(ahead, x, jnp.asarray(2.0)))
+        worker.start()
+        worker.join()
+        assert len(traces) == 1 and len(compiles) == 1
+        y = ahead(x + 1.0, jnp.asarray(3.0))
+        assert len(traces) == 1 and len(compiles) == 1 and ahead._cache_size() == 1
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    np.testing.assert_array_equal(np.asarray(y), np.asarray(jax.jit(f)(x + 1.0, jnp.asarray(3.0))))
+
+
+def test_background_run_gives_the_inline_runs_outputs_and_compiles_each_update_once(tmp_path):
+    """A run with the background worker (the CLI's) writes the same gains, validation and
+    worst-case check, bit for bit, as the same run with everything on the main thread; the
+    worker compiled both update steps (traced once each), the report's trajectory program
+    (compiled once) and ran both worst-case searches."""
+    from tuning._checks import _report_trajectory_program
+    from tuning._report import write_outputs
+
+    table = dict(TINY, steps=4, early_batch=2, early_steps=2, seed=20251225)
+    setup = tuning.make_setup(tuning.config_from_dict(table))
+    threaded = tuning.run_adam(setup, tmp_path / "threaded", progress=False, background=True)
+    assert threaded.trace_count == 2  # compiled ahead: no second trace at the first call
+    out = {}
+    for name, run in (("threaded", threaded), ("inline", None)):
+        if run is None:
+            run = tuning.run_adam(setup, tmp_path / name, progress=False)
+            assert run.trace_count == 2  # the same programs, reused
+        jobs = run.background
+        out[name] = write_outputs(tmp_path / name, setup, run, method="adam", command="test")
+        out[name]["gains"] = json.loads((tmp_path / name / "gains.json").read_text())
+        out[name].pop("wall_s")
+        if name == "threaded":
+            assert jobs.done[:2] == ["compile_early_update", "compile_update"]
+            assert {"worst_case_before", "worst_case_after"} <= set(jobs.done)
+            assert "compile_report_trajectories" in jobs.done
+        else:  # on demand: what the report asked for (the updates were compiled already)
+            assert jobs.done == ["compile_report_trajectories", "worst_case_before"] + [
+                "worst_case_after"
+            ]
+    assert _report_trajectory_program(setup)._cache_size() == 1
+    assert out["threaded"] == out["inline"]
+    assert out["threaded"]["worst_case"]["searched"]

@@ -10,6 +10,7 @@ import pytest
 
 from tuning._acceptance import halved, monitor_decision, paired_ratio, recovered, undo_last_step
 from tuning._config import TuningConfig
+from tuning._config_groups import BudgetConfig, OptimiserConfig
 from tuning._transforms import (
     LrScaleState,
     apply_and_project,
@@ -61,7 +62,7 @@ def _config(**changes):
     """Learning rate 0.2 without warm-up (lr(0) = 0.2), 10 steps, no early phase, clipping
     out of the way."""
     table = dict(learning_rate=0.2, warmup_steps=0, steps=10, clip_norm=1e3)
-    return TuningConfig(**dict(table, early_steps=0, early_batch=0, **changes))
+    return TuningConfig().replace(**dict(table, early_steps=0, early_batch=0, **changes))
 
 
 def test_first_adam_step_is_scaled_then_clipped_by_the_trust_region():
@@ -101,14 +102,16 @@ def _old_formulation(config, grads_seq, scales, params):
     clipping and Adam as an optax chain, then ``u * s``, then ``jnp.clip``."""
     schedule = make_schedule(config)
     chain = optax.chain(
-        optax.clip_by_global_norm(config.clip_norm),
-        optax.adam(schedule, b1=config.adam_b1, b2=config.adam_b2),
+        optax.clip_by_global_norm(config.optimiser.clip_norm),
+        optax.adam(schedule, b1=config.optimiser.adam_b1, b2=config.optimiser.adam_b2),
     )
     state, out = chain.init(params), []
     for g, s in zip(grads_seq, scales, strict=True):
         u, state = _update(chain, g, state, params)
         u = jax.tree.map(lambda x, s=s: x * jnp.asarray(s, x.dtype), u)
-        u = jax.tree.map(lambda x: jnp.clip(x, -config.max_step, config.max_step), u)
+        u = jax.tree.map(
+            lambda x: jnp.clip(x, -config.optimiser.max_step, config.optimiser.max_step), u
+        )
         params = optax.apply_updates(params, u)
         out.append(params)
     return out
@@ -145,7 +148,10 @@ def test_apply_and_project_steps_then_projects_onto_the_box():
 
 
 def test_schedule_warms_up_linearly_then_decays_by_a_cosine():
-    config = TuningConfig(learning_rate=0.08, warmup_steps=10, steps=135, final_lr_fraction=0.1)
+    config = TuningConfig(
+        optimiser=OptimiserConfig(learning_rate=0.08, warmup_steps=10, final_lr_fraction=0.1),
+        budget=BudgetConfig(steps=135),
+    )
     s = make_schedule(config)
     lr, end = 0.08, 0.008
     assert float(s(0)) == pytest.approx(0.1 * lr, rel=1e-12)

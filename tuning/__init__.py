@@ -15,6 +15,13 @@ from ._cmaes import run_cmaes as run_cmaes
 from ._config import TuningConfig as TuningConfig
 from ._config import config_from_dict as config_from_dict
 from ._config import load_config as load_config
+from ._config_groups import AdversarialConfig as AdversarialConfig
+from ._config_groups import BarrierConfig as BarrierConfig
+from ._config_groups import BudgetConfig as BudgetConfig
+from ._config_groups import CmaesConfig as CmaesConfig
+from ._config_groups import OptimiserConfig as OptimiserConfig
+from ._config_groups import ReportConfig as ReportConfig
+from ._config_groups import ValidationConfig as ValidationConfig
 from ._gains import DEFAULT_BOUNDS as DEFAULT_BOUNDS
 from ._gains import DEFAULT_TRAINABLE as DEFAULT_TRAINABLE
 from ._gains import GainParametrisation as GainParametrisation
@@ -30,7 +37,11 @@ from ._steps import make_update as make_update
 from ._validate import evaluate as evaluate
 
 __all__ = [
+    "AdversarialConfig",
+    "BarrierConfig",
+    "BudgetConfig",
     "clip_outliers",
+    "CmaesConfig",
     "config_from_dict",
     "DEFAULT_BOUNDS",
     "DEFAULT_TRAINABLE",
@@ -45,6 +56,8 @@ __all__ = [
     "make_setup",
     "make_update",
     "Objective",
+    "OptimiserConfig",
+    "ReportConfig",
     "run_adam",
     "run_cmaes",
     "RunResult",
@@ -52,6 +65,7 @@ __all__ = [
     "simulate_batch",
     "StabilityBarrier",
     "TuningConfig",
+    "ValidationConfig",
     "verdict",
     "worst_case_check",
 ]

@@ -13,6 +13,7 @@ import numpy as np
 import jaxhydro as jh
 
 from ._acceptance import halved, monitor_decision, recovered, undo_last_step
+from ._background import compile_ahead
 from ._checkpoint import extra_arrays, extra_from_arrays
 from ._loop import run_loop
 from ._setup import RunResult, Setup, cached
@@ -43,6 +44,7 @@ def run_adam(
     progress: bool = True,
     stop_after: int | None = None,
     on_checkpoint=None,
+    background: bool = False,
 ) -> RunResult | None:
     """Gradient descent (Adam) on the log-gains. Returns ``None`` if stopped early.
 
@@ -54,6 +56,8 @@ def run_adam(
     call (a resumable stop). Raises :class:`jaxhydro.batch.TooManyFailuresError` when a
     minibatch fails more plants than ``max_failure_fraction`` and there is no step to undo.
     The skeleton is :func:`tuning._loop.run_loop`; the method :class:`AdamStrategy`.
+    ``background``: compile ahead and run the worst-case check's searches on a worker thread
+    during the run (:func:`tuning._loop.run_loop`; the CLI does; the same results).
 
     **Paired acceptance test** (``accept_factor > 0``, reverse mode): consecutive minibatches
     share half their plants; a step that raises a shared plant's cost more than
@@ -89,6 +93,7 @@ def run_adam(
         progress=progress,
         stop_after=stop_after,
         on_checkpoint=on_checkpoint,
+        background=background,
     )
 
 
@@ -120,10 +125,11 @@ class AdamStrategy:
         # Paired test: the shared half's per-plant costs before the current point's step.
         self.accept = {"ref": None, "rejected": [], "can_undo": False}
         self.counts = {"train": 0, "monitor": 0, "adversarial": 0}
-        self.adversarial = config.adversarial_every > 0
-        keep = slice(0, config.adversarial_keep)
+        self.adversarial = config.adversarial.adversarial_every > 0
+        keep = slice(0, config.adversarial.adversarial_keep)
         self.extra_plants = setup.pool.take(keep) if self.adversarial else None
-        self.step, self.total, self.history = 0, config.steps, None
+        self.step, self.total, self.history = 0, config.budget.steps, None
+        self.background = None  # the run's background jobs (precompile)
 
     # -- checkpoint ----------------------------------------------------------------------
 
@@ -173,19 +179,49 @@ class AdamStrategy:
         self.pool_loss = cached(setup, "pool_loss", lambda: make_pool_loss(setup))
         self.watched = monitor_pool(setup)
 
+    def precompile(self, background) -> None:
+        """Compile the update steps still to come (the early phase's, then the full
+        minibatch's) on ``background`` for the arguments :meth:`advance` passes: the same
+        shapes, dtypes and shardings, so that the first call runs the compiled program."""
+        self.background = background
+        args = (
+            self.trainable,
+            self.fixed,
+            self.opt_state,
+            self.pool,
+            jnp.asarray(self.step),
+            jnp.asarray(self.monitor["lr_scale"], self.setup.dtype),
+            self.extra_plants,
+        )
+        early = self.early_update is not None and self.step < self.config.budget.early_steps
+        for name, update in (
+            ("compile_early_update", self.early_update if early else None),
+            ("compile_update", self.update),
+        ):
+            if update is not None and update.jitted._cache_size() == 0:
+                background.submit(name, compile_ahead, update.jitted, *args, update.key)
+
+    def _compiled(self, early: bool) -> None:
+        """Wait for the update step's compile ahead (:meth:`precompile`), if one was started."""
+        name = "compile_early_update" if early else "compile_update"
+        if self.background is not None and name in self.background:
+            self.background.result(name)
+
     @property
     def compiles(self) -> int:
         return self.counter.count
 
     def start(self, bar) -> None:
-        if self.config.monitor_every:
+        if self.config.optimiser.monitor_every:
             self.check_pool(bar)
         if self.adversarial:
             self.refresh_adversarial()
 
     def advance(self, bar) -> None:
         config, step = self.config, self.step
-        step_update = self.early_update if step < config.early_steps else self.update
+        early = step < config.budget.early_steps
+        self._compiled(early)
+        step_update = self.early_update if early else self.update
         scale = jnp.asarray(self.monitor["lr_scale"], self.setup.dtype)
         new = step_update(
             self.trainable,
@@ -198,14 +234,20 @@ class AdamStrategy:
         )
         ratio, action = self.accept_or_undo(new)
         self.step = step = step + 1
-        self.counts["train"] += config.batch_at(step - 1)
-        if config.average_decay:
+        self.counts["train"] += config.budget.batch_at(step - 1)
+        if config.optimiser.average_decay:
             self.avg_sum, self.avg["weight"] = average_iterate(
-                self.avg_sum, self.avg["weight"], self.trainable, config.average_decay
+                self.avg_sum, self.avg["weight"], self.trainable, config.optimiser.average_decay
             )
-        if config.monitor_every and (step % config.monitor_every == 0 or step == config.steps):
+        if config.optimiser.monitor_every and (
+            step % config.optimiser.monitor_every == 0 or step == config.budget.steps
+        ):
             self.check_pool(bar)
-        if self.adversarial and step % config.adversarial_every == 0 and step < config.steps:
+        if (
+            self.adversarial
+            and step % config.adversarial.adversarial_every == 0
+            and step < config.budget.steps
+        ):
             self.refresh_adversarial()
         record = self.train_record(new[2], ratio, action)
         self.history["train"].append(record)
@@ -221,13 +263,13 @@ class AdamStrategy:
         there is no step to undo."""
         config, accept, stats = self.config, self.accept, new[2]
         ratio = None
-        if self.step == config.early_steps and config.early_steps:
+        if self.step == config.budget.early_steps and config.budget.early_steps:
             # The first full-size minibatch's halves are not the last early one's.
             accept["ref"] = None
         if self.paired and accept["ref"] is not None:
             # The current point came from the last step; this minibatch's first half is that
             # step's second half: the same plants, before and after it.
-            ratio = paired_ratio(stats["head"], accept["ref"], config.accept_floor)
+            ratio = paired_ratio(stats["head"], accept["ref"], config.optimiser.accept_floor)
         try:
             where = f"training step {self.step}"
             jh.batch.check_failures(stats["info"], self.setup.objective.loss_config, where)
@@ -235,7 +277,7 @@ class AdamStrategy:
         except jh.batch.TooManyFailuresError as err:
             too_many = err
         can_undo = self.paired and accept["can_undo"]
-        if undo_last_step(ratio, config.accept_factor, can_undo, too_many is not None):
+        if undo_last_step(ratio, config.optimiser.accept_factor, can_undo, too_many is not None):
             self.trainable, self.opt_state = self.prev
             self.monitor["lr_scale"] = halved(self.monitor["lr_scale"])
             accept.update(ref=None, can_undo=False)
@@ -249,7 +291,7 @@ class AdamStrategy:
             accept["ref"] = [float(c) for c in np.asarray(stats["tail"])]
             accept["can_undo"] = True
             scale = self.monitor["lr_scale"]
-            self.monitor["lr_scale"] = recovered(scale, config.accept_recovery)
+            self.monitor["lr_scale"] = recovered(scale, config.optimiser.accept_recovery)
         return ratio, "accepted"
 
     def train_record(self, stats, ratio, action) -> dict:
@@ -279,7 +321,7 @@ class AdamStrategy:
         self.counts["monitor"] += self.watched.size
         value = float(value)
         record = {"step": self.step, "pool_loss": value, "failed": float(info.failed)}
-        decision = monitor_decision(value, monitor["best_loss"], config.reject_factor)
+        decision = monitor_decision(value, monitor["best_loss"], config.optimiser.reject_factor)
         if decision == "best":
             monitor["best_loss"], monitor["best_step"] = value, self.step
             self.best = (self.trainable, self.opt_state)
@@ -291,9 +333,10 @@ class AdamStrategy:
             monitor["rejected"].append(self.step)
             record["action"] = f"rejected: back to step {monitor['best_step']}"
             bar.write(
-                f"step {self.step}: pool loss {value:.4g} > {config.reject_factor:g} x best "
-                f"{monitor['best_loss']:.4g} (step {monitor['best_step']}); back to the best "
-                f"point, learning rate x {monitor['lr_scale']:g}"
+                f"step {self.step}: pool loss {value:.4g} > "
+                f"{config.optimiser.reject_factor:g} x best {monitor['best_loss']:.4g} "
+                f"(step {monitor['best_step']}); back to the best point, learning rate x "
+                f"{monitor['lr_scale']:g}"
             )
         else:
             record["action"] = "kept"
@@ -318,7 +361,7 @@ class AdamStrategy:
 
     def evaluated(self):
         """The point the curve and the result report: the iterate, or its average."""
-        if not self.config.average_decay or self.avg["weight"] == 0.0:
+        if not self.config.optimiser.average_decay or self.avg["weight"] == 0.0:
             return self.trainable
         return averaged_point(self.avg_sum, self.avg["weight"])
 
@@ -327,8 +370,8 @@ class AdamStrategy:
 
     def finish(self):
         config = self.config
-        final = self.best[0] if config.monitor_every else self.evaluated()
+        final = self.best[0] if config.optimiser.monitor_every else self.evaluated()
         # Back to plain (uncommitted) arrays: later checks then run on one device as usual.
         theta = unreplicate(eqx.combine(final, self.fixed))
-        selected = self.monitor["best_step"] if config.monitor_every else self.step
+        selected = self.monitor["best_step"] if config.optimiser.monitor_every else self.step
         return theta, selected, dict(self.counts, total=self.trajectories())

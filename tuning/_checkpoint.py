@@ -18,20 +18,23 @@ import jax.numpy as jnp
 
 import jaxhydro as jh
 
-from ._config import TuningConfig
+from ._config import TuningConfig, dotted, flat_fields
 from ._io import ResumeError, save_checkpoint
 
 
 def check_resume(payload: dict, config: TuningConfig, out_dir: Path):
-    """Raise :class:`tuning._io.ResumeError` (naming up to four differing fields) unless the
-    checkpoint ``payload`` was written with ``config``."""
+    """Raise :class:`tuning._io.ResumeError` (naming up to four differing fields by their full
+    names, ``budget.steps``) unless the checkpoint ``payload`` was written with ``config``
+    (compared field by field: a checkpoint that holds the config flat, as before the groups,
+    with the same values is the same run)."""
     saved = payload.get("config")
-    current = json.loads(json.dumps(config_key(config)))  # as the checkpoint holds it
+    saved = flat_fields(saved) if isinstance(saved, dict) else {}
+    current = flat_fields(json.loads(json.dumps(config_key(config))))  # as the checkpoint has it
     if saved != current:
-        saved = saved if isinstance(saved, dict) else {}
-        differ = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+        keys = set(saved) | set(current)
+        differ = sorted((dotted(k), k) for k in keys if saved.get(k) != current.get(k))
         detail = "; ".join(
-            f"{k}: checkpoint {saved.get(k)!r}, now {current.get(k)!r}" for k in differ[:4]
+            f"{name}: checkpoint {saved.get(k)!r}, now {current.get(k)!r}" for name, k in differ[:4]
         )
         raise ResumeError(
             f"--resume: the checkpoint in {out_dir} was written with another configuration "

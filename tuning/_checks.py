@@ -46,8 +46,8 @@ def limits_check(before: dict, after: dict, config) -> dict:
     sat_a = after["saturation_fraction"]["mean"]
     tv_b = before["control_total_variation_V"]["p95"]
     tv_a = after["control_total_variation_V"]["p95"]
-    sat_limit = sat_b + config.saturation_limit_increase
-    tv_limit = tv_b * config.chattering_limit_ratio
+    sat_limit = sat_b + config.report.saturation_limit_increase
+    tv_limit = tv_b * config.report.chattering_limit_ratio
     return {
         "cvar90_rms_position_improvement": cvar_b / cvar_a if cvar_a else None,
         "saturation_mean_before": sat_b,
@@ -63,54 +63,72 @@ def limits_check(before: dict, after: dict, config) -> dict:
     }
 
 
-def worst_case_check(setup: Setup, theta_before, theta_after) -> dict:
+def worst_case_check(setup: Setup, theta_before, theta_after, searches=None) -> dict:
     """Worst-case search (:func:`jaxhydro.worst_case`) for the design and the tuned gains.
 
     The same random starts of the uncertainty box for both, ``check_worst_case_steps``
     ascent steps of the RMS position error over the training horizon (every per-sample run
     through :func:`tuning._objective.simulate_one`). With a task distribution, start ``i``
-    runs the task of validation scenario ``i`` (held-out tasks).
+    runs the task of validation scenario ``i`` (held-out tasks). ``searches``: a
+    :class:`tuning._background.Background` that holds the jobs ``"worst_case_before"`` /
+    ``"worst_case_after"`` (:func:`worst_case_search` of these gains, submitted earlier);
+    a search not among them is run here.
     """
+    config = setup.config
+    if not config.validation.check_worst_case_starts:
+        return {"searched": False}
+    out = {
+        "searched": True,
+        "starts": config.validation.check_worst_case_starts,
+        "steps": config.validation.check_worst_case_steps,
+        "horizon_s": config.budget.train_duration_s,
+    }
+    if setup.val.task is not None:
+        out["tasks"] = "held-out validation tasks"
+    for label, theta in (("before", theta_before), ("after", theta_after)):
+        name = f"worst_case_{label}"
+        if searches is not None and name in searches:
+            out[label] = searches.result(name)
+        else:
+            out[label] = worst_case_search(setup, theta)
+    return out
+
+
+def worst_case_search(setup: Setup, theta) -> dict:
+    """One search of :func:`worst_case_check` (``theta``'s gains): ``{"worst_rms_position_
+    error_m", "invalid_found", "evaluations", "worst_plant"}``; ``{}`` when the check is off
+    (``check_worst_case_starts = 0``)."""
     from jaxhydro.batch._worst_case import worst_case
 
     from ._objective import simulate_one
 
     config = setup.config
-    if not config.check_worst_case_starts:
-        return {"searched": False}
-    out = {
-        "searched": True,
-        "starts": config.check_worst_case_starts,
-        "steps": config.check_worst_case_steps,
-        "horizon_s": config.train_duration_s,
-    }
+    starts = config.validation.check_worst_case_starts
+    if not starts:
+        return {}
     task = None
     if setup.val.task is not None:
-        n = min(config.check_worst_case_starts, setup.val.size)
-        which = np.arange(config.check_worst_case_starts) % n
+        which = np.arange(starts) % min(starts, setup.val.size)
         task = setup.val.take(which).task
-        out["tasks"] = "held-out validation tasks"
-    for label, theta in (("before", theta_before), ("after", theta_after)):
-        res = worst_case(
-            setup.param.gains(theta),
-            setup.nominal,
-            setup.uncertainty,
-            setup.model,
-            options=setup.objective.options,
-            key=jax.random.key(config.seed + 77),
-            starts=config.check_worst_case_starts,
-            steps=config.check_worst_case_steps,
-            simulate_fn=simulate_one,
-            dtype=setup.dtype,
-            task=task,
-        )
-        out[label] = {
-            "worst_rms_position_error_m": res.worst,
-            "invalid_found": res.invalid_found,
-            "evaluations": res.evaluations,
-            "worst_plant": res.parameters(0),
-        }
-    return out
+    res = worst_case(
+        setup.param.gains(theta),
+        setup.nominal,
+        setup.uncertainty,
+        setup.model,
+        options=setup.objective.options,
+        key=jax.random.key(config.seed + 77),
+        starts=starts,
+        steps=config.validation.check_worst_case_steps,
+        simulate_fn=simulate_one,
+        dtype=setup.dtype,
+        task=task,
+    )
+    return {
+        "worst_rms_position_error_m": res.worst,
+        "invalid_found": res.invalid_found,
+        "evaluations": res.evaluations,
+        "worst_plant": res.parameters(0),
+    }
 
 
 def chattering_reason(limits: dict) -> str:
@@ -237,8 +255,12 @@ def report_scenarios(setup: Setup, result_before, result_after):
     """Nominal plant, worst validation plant before and after, then eq. 19 sample plants."""
     rms_b = np.where(result_before.ok, result_before.metrics.rms_position_error_m, -np.inf)
     rms_a = np.where(result_after.ok, result_after.metrics.rms_position_error_m, -np.inf)
-    worst_b, worst_a = int(np.argmax(rms_b)), int(np.argmax(rms_a))
-    n_sl = min(setup.config.report_sliding_samples, setup.val.size)
+    return _report_scenarios_at(setup, int(np.argmax(rms_b)), int(np.argmax(rms_a)))
+
+
+def _report_scenarios_at(setup: Setup, worst_b: int, worst_a: int):
+    """:func:`report_scenarios` with the worst validation plants' indices given."""
+    n_sl = min(setup.config.report.report_sliding_samples, setup.val.size)
     index = np.array([worst_b, worst_a, *range(n_sl)])
     nominal = jh.batch.nominal_scenario(setup.nominal, 1)
     nominal = jax.tree.map(
@@ -259,10 +281,9 @@ def report_scenarios(setup: Setup, result_before, result_after):
     return scen, labels, index
 
 
-def simulate_report_trajectories(setup: Setup, theta_before, theta_after, res_b, res_a):
-    """Trajectories of the report's plants (:func:`report_scenarios`) with both gain sets:
-    ``(scenarios, labels, index, trajectories_before, trajectories_after)``."""
-    scen, labels, index = report_scenarios(setup, res_b, res_a)
+def _report_trajectory_program(setup: Setup):
+    """The jitted ``(scenarios, gains) -> simulate_scenarios(..., save_trajectory=True)`` of
+    the report (one per setup, :func:`tuning._setup.cached`)."""
 
     def build():
         return jax.jit(
@@ -271,7 +292,31 @@ def simulate_report_trajectories(setup: Setup, theta_before, theta_after, res_b,
             )
         )
 
-    fn = cached(setup, "report_trajectories", build)
+    return cached(setup, "report_trajectories", build)
+
+
+def compile_report_trajectories(setup: Setup, theta) -> None:
+    """Compile the report's trajectory program (:func:`simulate_report_trajectories`) ahead,
+    for scenarios of the report's shapes (which plants they are does not change them) and
+    ``theta``'s gains."""
+    from ._background import compile_ahead
+
+    scen = _report_scenarios_at(setup, 0, 0)[0]
+    compile_ahead(_report_trajectory_program(setup), scen, setup.param.gains(theta))
+
+
+def simulate_report_trajectories(
+    setup: Setup, theta_before, theta_after, res_b, res_a, background=None
+):
+    """Trajectories of the report's plants (:func:`report_scenarios`) with both gain sets:
+    ``(scenarios, labels, index, trajectories_before, trajectories_after)``. ``background``:
+    a :class:`tuning._background.Background` whose job ``"compile_report_trajectories"``
+    (:func:`compile_report_trajectories`), if it has one, is waited for first (the program
+    is then not compiled twice)."""
+    if background is not None and "compile_report_trajectories" in background:
+        background.result("compile_report_trajectories")
+    scen, labels, index = report_scenarios(setup, res_b, res_a)
+    fn = _report_trajectory_program(setup)
     traj_b = fn(scen, setup.param.gains(theta_before))
     traj_a = fn(scen, setup.param.gains(theta_after))
     return scen, labels, index, traj_b, traj_a

@@ -21,8 +21,8 @@ from ._steps import key_bound, make_pool_loss, minibatch, monitor_pool
 
 def cmaes_generations(config: TuningConfig) -> int:
     """Generations that spend the Adam budget (``steps x batch`` trajectories)."""
-    per_generation = config.cmaes_popsize * config.cmaes_batch
-    return max(1, config.train_trajectories // per_generation)
+    per_generation = config.cmaes.cmaes_popsize * config.cmaes.cmaes_batch
+    return max(1, config.budget.train_trajectories // per_generation)
 
 
 def make_population_loss(setup: Setup):
@@ -35,7 +35,7 @@ def make_population_loss(setup: Setup):
 
     @jax.jit  # the key an argument: one program for every seed (see make_update)
     def _population_loss(vectors, pool, generation, key):
-        batch = minibatch(pool, key, generation, config.cmaes_batch)
+        batch = minibatch(pool, key, generation, config.cmaes.cmaes_batch)
 
         def one(v):
             loss, info = objective.loss(param.theta_from_vector(v, setup.dtype), batch)
@@ -54,6 +54,7 @@ def run_cmaes(
     progress: bool = True,
     stop_after: int | None = None,
     on_checkpoint=None,
+    background: bool = False,
 ) -> RunResult | None:
     """CMA-ES (pycma) on the same loss, log-gains in the same box, the same budget.
 
@@ -70,6 +71,7 @@ def run_cmaes(
         progress=progress,
         stop_after=stop_after,
         on_checkpoint=on_checkpoint,
+        background=background,
     )
 
 
@@ -94,16 +96,16 @@ class CmaesStrategy:
         config, param = setup.config, setup.param
         self.setup, self.config, self.param = setup, config, param
         self.total = cmaes_generations(config)
-        self.per_generation = config.cmaes_popsize * config.cmaes_batch
+        self.per_generation = config.cmaes.cmaes_popsize * config.cmaes.cmaes_batch
         lo, hi = param.vector_bounds()
         caller_state = np.random.get_state()
         np.random.seed(config.seed + 1)
         self.es = cma.CMAEvolutionStrategy(
             np.zeros(len(param.trainable)),
-            config.cmaes_sigma0,
+            config.cmaes.cmaes_sigma0,
             {
                 "bounds": [lo.tolist(), hi.tolist()],
-                "popsize": config.cmaes_popsize,
+                "popsize": config.cmaes.cmaes_popsize,
                 "seed": config.seed + 1,  # pycma treats seed 0 as "random"
                 "verbose": -9,
                 "maxiter": self.total,
@@ -167,13 +169,13 @@ class CmaesStrategy:
         self.watched = monitor_pool(setup)
 
     def start(self, bar) -> None:
-        if self.config.monitor_every:
+        if self.config.optimiser.monitor_every:
             self.check_pool(np.zeros(len(self.param.trainable)))
 
     def check_pool(self, vector) -> None:
         """The same pool monitor as Adam's, at the same budget points: keep the mean with
         the best pool loss (early stopping on training data); without it, the last mean."""
-        if not self.config.monitor_every:
+        if not self.config.optimiser.monitor_every:
             self.monitor.update(best_step=self.step, best=np.asarray(vector).tolist())
             return
         param, dtype = self.param, self.setup.dtype
@@ -201,7 +203,7 @@ class CmaesStrategy:
         # The distribution mean mapped into the box (pycma's es.mean is the unbounded
         # genotype and may lie outside the bounds; xfavorite is its bounded phenotype).
         self.mean = np.asarray(self.es.result.xfavorite)
-        monitor_budget = max(config.monitor_every, 1) * config.batch
+        monitor_budget = max(config.optimiser.monitor_every, 1) * config.budget.batch
         if self._crossed(monitor_budget) or self.step == self.total:
             self.check_pool(self.mean)
         gains = self.param.gains_dict(self.param.theta_from_vector(self.mean))
@@ -224,12 +226,12 @@ class CmaesStrategy:
         has left the valid region)."""
         config = self.config
         best_i = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
-        fraction = failed[best_i] / config.cmaes_batch
+        fraction = failed[best_i] / config.cmaes.cmaes_batch
         limit = self.setup.objective.loss_config.max_failure_fraction
         if fraction > limit:
             raise jh.batch.TooManyFailuresError(
                 f"CMA-ES generation {self.step}: the best candidate's {int(failed[best_i])} "
-                f"of {config.cmaes_batch} simulations failed, more than max_failure_fraction "
+                f"of {config.cmaes.cmaes_batch} simulations failed, more than max_failure_fraction "
                 f"= {limit:g}"
             )
 
@@ -241,7 +243,7 @@ class CmaesStrategy:
 
     def validates(self) -> bool:
         # When the budget crosses a multiple of the Adam run's validation interval.
-        crossed = self._crossed(self.config.val_every * self.config.batch)
+        crossed = self._crossed(self.config.validation.val_every * self.config.budget.batch)
         return crossed and self.step < self.total
 
     def point(self):

@@ -1,20 +1,27 @@
 """Configuration of a tuning run: defaults, TOML file (``--config``), CLI overrides.
 
-A config file is TOML with a ``[tuning]`` table of the fields of :class:`TuningConfig`, plus
-optional sub-tables ``[tuning.loss]`` (fields of :class:`jaxhydro.LossConfig`),
-``[tuning.bounds]`` (``K = [0.1, 10.0]``: ratios to the design gain) and
-``[tuning.uncertainty]`` (an uncertainty table as in ``jaxhydro/data/uncertainty_default.toml``;
-default: the axis's default box)::
+A config file is TOML with a ``[tuning]`` table of the top-level fields of
+:class:`TuningConfig` and a sub-table per group (``[tuning.budget]``, ``[tuning.optimiser]``,
+``[tuning.barrier]``, ``[tuning.adversarial]``, ``[tuning.validation]``, ``[tuning.cmaes]``,
+``[tuning.report]``: the fields of :mod:`tuning._config_groups`), plus optional sub-tables
+``[tuning.loss]`` (fields of :class:`jaxhydro.LossConfig`), ``[tuning.bounds]``
+(``K = [0.1, 10.0]``: ratios to the design gain) and ``[tuning.uncertainty]`` (an uncertainty
+table as in ``jaxhydro/data/uncertainty_default.toml``; default: the axis's default box)::
 
     [tuning]
-    steps = 200
-    learning_rate = 0.05
     trainable = ["K", "phi", "k_p", "k_v", "L1", "L2", "M", "gamma"]
+
+    [tuning.budget]
+    steps = 200
+
+    [tuning.optimiser]
+    learning_rate = 0.05
 
     [tuning.loss]
     cvar_weight = 2.0
 
-Unknown keys raise ``ValueError`` naming them.
+A grouped field may also stand in ``[tuning]`` itself by its name (``steps = 200``: the names
+are unique across the groups). Unknown keys raise ``ValueError`` naming them.
 """
 
 from __future__ import annotations
@@ -28,16 +35,31 @@ import jaxhydro as jh
 from jaxhydro.io._files import read_toml
 
 from ._config_checks import check_config
+from ._config_groups import (
+    FIELD_GROUP,
+    GROUPS,
+    AdversarialConfig,
+    BarrierConfig,
+    BudgetConfig,
+    CmaesConfig,
+    OptimiserConfig,
+    ReportConfig,
+    ValidationConfig,
+)
 from ._gains import DEFAULT_TRAINABLE
 
 
 @dataclasses.dataclass(frozen=True)
 class TuningConfig:
-    """Everything that determines a tuning run's result (same config + seed = same result).
+    """Everything that determines a tuning run's result (same config + seed = same result):
+    the run's axis, task, method, precision and gains, and one group of settings per concern
+    (:mod:`tuning._config_groups`).
 
     The defaults are sized so that ``python -m tuning.optimize --axis bucket`` finishes in a
     few minutes on a 2-core CPU. Field checks raise ``ValueError("tuning.<field>: ...")``
-    (:func:`tuning._config_checks.check_config`).
+    (top level and across groups: :func:`tuning._config_checks.check_config`) or
+    ``ValueError("tuning.<group>.<field>: ...")`` (the group's own check, on construction).
+    :meth:`replace` also takes a group's fields by name (``config.replace(steps=6)``).
     """
 
     axis: str = "bucket"  # a shipped axis, or the path of an axis TOML (--axis-file)
@@ -47,147 +69,36 @@ class TuningConfig:
     # Validation tasks are held out too (drawn from the validation seed).
     task: str = "paper"
     method: str = "adam"  # "adam" (gradient descent) or "cmaes" (gradient-free baseline)
-    # Optimiser steps (early phase included) and plants per step: 30 x 8 + 105 x 16 = 1920
-    # simulated trajectories (CMA-ES gets as many). See docs/design.md, Step budget.
-    steps: int = 135
-    batch: int = 16  # training plants per step (minibatch)
-    # Early phase (Adam): the first early_steps steps take minibatches of early_batch plants
-    # (0: off). See docs/design.md, Early phase.
-    early_batch: int = 8
-    early_steps: int = 30
-    samples_train: int = 2048  # training pool the minibatches are drawn from
-    samples_val: int = 4096  # held-out validation plants (another seed)
-    # Edge-weighted training pool (0: off): this share of the pool's plants (chosen at random)
-    # has its box coordinates z in [0, 1] of every uncertain quantity pushed towards the box's
-    # faces, z' = 1/2 + sign(d) |d|^edge_exponent / 2 with d = 2 z - 1 (exponent 1:
-    # unchanged); the validation plants stay as the box's own distribution
-    # (tuning._setup.edge_weighted). See docs/design.md, Edge-weighted pool.
-    edge_fraction: float = 0.0
-    edge_exponent: float = 0.25
-    seed: int = 0  # training pool and minibatches; validation uses seed + val_seed_offset
-    val_seed_offset: int = 1_000_003
+    # Training pool and minibatches; validation uses seed + budget.val_seed_offset (>= 0).
+    seed: int = 0
     dtype: str = "float64"  # "float64" or "float32"; see docs/design.md, Gradient precision.
-    # Training horizon [s]: the whole 20 s task. See docs/design.md, Training horizon.
-    train_duration_s: float = 20.0
-    # RK4 substeps per control period of the training simulations (the library's default,
-    # as in validation). See docs/design.md, Training substeps.
-    train_substeps: int = 6
-    train_metric_start_s: float = 1.0  # [s] metrics are scored from this time on
-    val_duration_s: float = 20.0  # [s] validation runs the full task
-    val_metric_start_s: float = 1.0  # [s]
-    # Learning curve: every val_every steps the gains are validated on the first
-    # val_curve_samples plants of the validation set (0 or more than samples_val: all of
-    # them); the design gains (step 0) and the result are validated on the whole set, and
-    # their curve points are taken from the same sweep. The curve is what `tuning.compare`
-    # reads (trajectories to reach a loss); the headline numbers come from the whole set.
-    # See docs/design.md, Learning-curve sample.
-    val_every: int = 10
-    # The Adam run's curve points (steps; 0 and the last step are always validated): dense
-    # early, where the loss falls fastest, sparse later; () = every val_every steps. CMA-ES
-    # validates every val_every x batch trajectories. With the default early phase: 80, 160,
-    # 240 trajectories at steps 10, 20, 30, then every 80 to 640 and every 320.
-    val_steps: tuple[int, ...] = (10, 20, 30, 35, 40, 45, 50, 55, 75, 95, 115)
-    val_curve_samples: int = 512
-    checkpoint_every: int = 10
-    # Pool monitor (run_adam): robust loss of the whole training pool every monitor_every
-    # steps; a step that raises it above reject_factor x the best is undone (lr halved), and
-    # the result is the point with the best pool loss.
-    monitor_every: int = 0  # 0: no pool monitor
-    monitor_samples: int = 0  # plants of the pool the monitor evaluates (0: the whole pool)
-    reject_factor: float = 2.0
-    # Optimiser (Adam on the log-gains).
-    # Peak learning rate, in log-gain units per step (0.08: 8 % relative change). See
-    # docs/design.md, Learning rate.
-    learning_rate: float = 0.08
-    warmup_steps: int = 10  # linear warm-up steps (80 trajectories with the early phase)
-    final_lr_fraction: float = 0.1  # cosine decay to this fraction of the peak
-    clip_norm: float = 1.0  # global-norm gradient clipping before Adam
-    # Iterate averaging (Polyak-Ruppert, exponential): the gains validated and returned are
-    # the bias-corrected exponential moving average of Adam's iterates (log-gains) with this
-    # decay per step, in [0, 1); 0: the last iterate. See docs/design.md, Iterate averaging.
-    average_decay: float = 0.0
-    # Adam's first-moment (momentum) decay, in [0, 1). See docs/design.md, Adam momentum.
-    adam_b1: float = 0.7
-    # Adam's second-moment decay, in [0, 1). See docs/design.md, Adam second moment.
-    adam_b2: float = 0.999
-    # Per-plant gradient outliers: each plant's gradient is scaled to at most this many times
-    # the batch's median per-plant gradient norm (0: off); see tuning._gradients.clip_outliers.
-    outlier_factor: float = 5.0
-    # Trust region: the largest change of any log-gain in one step (0: no cap).
-    max_step: float = 0.0
-    # Paired acceptance test (0: off; reverse mode): consecutive minibatches share half their
-    # plants, so each shared plant's cost is known before and after each step at no extra
-    # simulation (same plant, same noise: only the gains differ). A step that raised any shared
-    # plant's cost above accept_factor x its value before (costs below accept_floor count as
-    # accept_floor) is undone (parameters and Adam moments), the step size is halved and
-    # recovers by accept_recovery per accepted step. See docs/design.md, Paired acceptance test.
-    accept_factor: float = 2.0
-    accept_recovery: float = 1.1
-    accept_floor: float = 0.1  # costs below this count as this in the per-plant ratio
-    # Stability barrier on the design rules' margins (0: off); see StabilityBarrier.
-    barrier_weight: float = 10.0
-    barrier_onset: float = 0.7
-    # Adam only: after each step, move the gains to the closest point where no barrier ratio
-    # exceeds the onset (Objective.project_onto_barrier) instead of letting the penalty push
-    # them back (False: off). See docs/design.md, Barrier projection.
-    barrier_projection: bool = False
-    # Adam only (0: off): the penalty's gradient is kept out of the gradient clipping and
-    # Adam's moments; instead each step, after Adam's, moves the gains this fraction (0, 1] of
-    # the way to the closest point where no barrier ratio exceeds the onset
-    # (Objective.project_onto_barrier, reference None). The gains settle past the onset where
-    # Adam's push and this pull balance (about learning_rate x (1 - barrier_step) /
-    # barrier_step in log-gains); 1 is barrier_projection. See docs/design.md, Barrier step.
-    barrier_step: float = 0.0
-    # Position-loop damping edge of the barrier at the box's heaviest plant (0: no damping
-    # margin); see StabilityBarrier.
-    barrier_edge_damping: float = 0.25
-    # Modal-damping margin of the barrier: the linearised loop's smallest damping ratio at the
-    # box's heavy, fast-valve, soft-oil corner, onset at 0.3 x this, full weight at 0 (0: off);
-    # see StabilityBarrier.
-    barrier_modal_scale: float = 0.1
-    # Second modal-damping margin, at the box's light, slow-valve, soft-oil corner: onset at
-    # 0.3 x this (0: off); see StabilityBarrier.
-    barrier_light_modal_scale: float = 0.25
-    # Sliding-demand penalty (0: off): each training sample's cost gains
-    # sliding_weight * relu(D/K - sliding_onset)^2, D the eq. 19 gain its own trajectory asks
-    # for (jaxhydro.loop.SlidingGainDemand); see SlidingBarrier.
-    sliding_weight: float = 1.0
-    sliding_onset: float = 1.0
-    # Adversarial training: every adversarial_every steps (0: never), a worst-case search
-    # (jaxhydro.worst_case) from adversarial_starts random plants of the pool, for
-    # adversarial_steps ascent steps, adds its adversarial_keep worst plants to the pool.
-    adversarial_every: int = 0
-    adversarial_starts: int = 8
-    adversarial_steps: int = 10
-    adversarial_keep: int = 4
-    # Tuned gains worse than the design gains (validation CVaR90, validation max, worst-case
-    # search) make the CLI exit with code 3; the worst-case check searches from this many
-    # starts (0: no worst-case check).
-    check_worst_case_starts: int = 8
-    check_worst_case_steps: int = 10
     gradient_mode: str = "reverse"  # "reverse" (checkpointed scan) or "forward" (jvp per gain)
     trainable: tuple[str, ...] = DEFAULT_TRAINABLE
     bounds: tuple[tuple[str, float, float], ...] = ()  # (gain, lower, upper) ratio overrides
     loss: tuple[tuple[str, float], ...] = ()  # LossConfig field overrides
     uncertainty: tuple = ()  # frozen copy of an uncertainty table; () = the axis default
-    # CMA-ES baseline (pycma).
-    cmaes_sigma0: float = 0.5  # initial step size in log-gain units
-    cmaes_popsize: int = 8
-    cmaes_batch: int = 16  # plants per candidate evaluation
-    # Report.
-    report_sliding_samples: int = 16  # validation plants whose trajectories check eq. 19
-    saturation_limit_increase: float = 0.01  # allowed rise of the mean saturated share
-    chattering_limit_ratio: float = 1.25  # allowed ratio of p95 control total variation
+    # The groups (each checks its own fields).
+    budget: BudgetConfig = dataclasses.field(default_factory=BudgetConfig)
+    optimiser: OptimiserConfig = dataclasses.field(default_factory=OptimiserConfig)
+    barrier: BarrierConfig = dataclasses.field(default_factory=BarrierConfig)
+    adversarial: AdversarialConfig = dataclasses.field(default_factory=AdversarialConfig)
+    validation: ValidationConfig = dataclasses.field(default_factory=ValidationConfig)
+    cmaes: CmaesConfig = dataclasses.field(default_factory=CmaesConfig)
+    report: ReportConfig = dataclasses.field(default_factory=ReportConfig)
 
     def __post_init__(self):
         # Lists (as a user writes them) become tuples: the config is hashable (make_setup's
         # cache) and compares equal however it was built.
-        for name in ("trainable", "bounds", "loss", "val_steps"):
+        for name in ("trainable", "bounds", "loss"):
             value = getattr(self, name)
             if isinstance(value, list):
                 value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
                 object.__setattr__(self, name, value)
-
+        for name, cls in GROUPS.items():
+            if not isinstance(getattr(self, name), cls):
+                raise ValueError(
+                    f"tuning.{name}: must be a {cls.__name__}, got {getattr(self, name)!r}"
+                )
         check_config(self)
 
     def memory_bytes(self) -> int:
@@ -196,23 +107,15 @@ class TuningConfig:
         pass), or a CMA-ES generation's forward runs, and the validation sweep."""
         from jaxhydro.io._cli import sweep_memory_bytes
 
+        budget, cmaes = self.budget, self.cmaes
         itemsize = 4 if self.dtype == "float32" else 8
         period = jh.SimulationOptions().control_period
-        train_steps = int(math.ceil(self.train_duration_s / period))
-        val_steps = int(math.ceil(self.val_duration_s / period))
-        adam_plants = max(self.batch, self.early_batch)
-        plants = adam_plants if self.method == "adam" else self.cmaes_popsize * self.cmaes_batch
+        train_steps = int(math.ceil(budget.train_duration_s / period))
+        val_steps = int(math.ceil(self.validation.val_duration_s / period))
+        adam_plants = max(budget.batch, budget.early_batch)
+        plants = adam_plants if self.method == "adam" else cmaes.cmaes_popsize * cmaes.cmaes_batch
         gradient = plants * train_steps * 64 * itemsize if self.method == "adam" else 0
-        return gradient + sweep_memory_bytes(self.samples_val, val_steps, itemsize)
-
-    def batch_at(self, step: int) -> int:
-        """Plants in the minibatch of Adam step ``step`` (0-based)."""
-        return self.early_batch if step < self.early_steps else self.batch
-
-    @property
-    def train_trajectories(self) -> int:
-        """Adam's minibatch trajectories over the whole run (CMA-ES gets as many)."""
-        return self.early_steps * self.early_batch + (self.steps - self.early_steps) * self.batch
+        return gradient + sweep_memory_bytes(budget.samples_val, val_steps, itemsize)
 
     # -- derived objects ------------------------------------------------------------------
 
@@ -260,35 +163,95 @@ class TuningConfig:
     def validates_at(self, step: int) -> bool:
         """Whether the Adam run takes a learning-curve point after ``step`` steps (besides
         step 0 and the last step, which are always validated on the whole set)."""
-        if not 1 <= step < self.steps:
+        if not 1 <= step < self.budget.steps:
             return False
-        return step in self.val_steps if self.val_steps else step % self.val_every == 0
+        v = self.validation
+        return step in v.val_steps if v.val_steps else step % v.val_every == 0
 
     def train_options(self) -> jh.SimulationOptions:
         # Substeps in a loop, not unrolled (same arithmetic; SimulationOptions.unroll_substeps).
         # See docs/design.md, Training substeps.
         return jh.SimulationOptions(
-            duration=float(self.train_duration_s),
-            metric_start=float(self.train_metric_start_s),
-            substeps=int(self.train_substeps),
+            duration=float(self.budget.train_duration_s),
+            metric_start=float(self.budget.train_metric_start_s),
+            substeps=int(self.budget.train_substeps),
             unroll_substeps=False,
         )
 
     def val_options(self) -> jh.SimulationOptions:
+        v = self.validation
         return jh.SimulationOptions(
-            duration=float(self.val_duration_s), metric_start=float(self.val_metric_start_s)
+            duration=float(v.val_duration_s), metric_start=float(v.val_metric_start_s)
         )
 
     def to_dict(self) -> dict[str, Any]:
-        out = dataclasses.asdict(self)
+        """The config as plain JSON-able values, nested as a config file is: the top-level
+        fields, then a table per group (:func:`config_from_dict` reads it back)."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = dataclasses.asdict(value) if f.name in GROUPS else value
         out["trainable"] = list(self.trainable)
         out["bounds"] = {name: [lo, hi] for name, lo, hi in self.bounds}
         out["loss"] = dict(self.loss)
         out["uncertainty"] = _thaw(self.uncertainty) if self.uncertainty else None
+        out["validation"]["val_steps"] = list(self.validation.val_steps)
         return out
 
     def replace(self, **changes) -> TuningConfig:
-        return dataclasses.replace(self, **changes)
+        """A copy with ``changes``: top-level fields, whole groups (``budget=BudgetConfig(...)``)
+        or a group's fields by their names (``steps=6``; those of one group are applied
+        together, on top of that group as given here or as it is). Raises ``ValueError`` for
+        an unknown name, or from the checks of the result."""
+        top: dict[str, Any] = {}
+        grouped: dict[str, dict[str, Any]] = {}
+        for key, value in changes.items():
+            if key in _TOP_FIELDS:
+                top[key] = value
+            elif key in FIELD_GROUP:
+                grouped.setdefault(FIELD_GROUP[key], {})[key] = value
+            else:
+                raise ValueError(f"tuning: unknown field {key!r}; choose from {_choices()}")
+        for group, fields in grouped.items():
+            top[group] = dataclasses.replace(top.get(group, getattr(self, group)), **fields)
+        return dataclasses.replace(self, **top)
+
+
+_TOP_FIELDS = {f.name for f in dataclasses.fields(TuningConfig)}
+
+
+def _choices() -> str:
+    """The names a ``[tuning]`` table (or :meth:`TuningConfig.replace`) takes."""
+    return ", ".join(sorted(_TOP_FIELDS | set(FIELD_GROUP)))
+
+
+def dotted(name: str) -> str:
+    """A field's full name: ``budget.steps`` for ``steps``, ``axis`` for ``axis``."""
+    return f"{FIELD_GROUP[name]}.{name}" if name in FIELD_GROUP else name
+
+
+def flat_fields(table: dict[str, Any]) -> dict[str, Any]:
+    """A config's plain form (:meth:`TuningConfig.to_dict`, or a flat one as runs saved before
+    the groups) keyed by field name: the groups' tables merged into the top level."""
+    out = {}
+    for key, value in table.items():
+        if key in GROUPS and isinstance(value, dict):
+            out.update(value)
+        else:
+            out[key] = value
+    return out
+
+
+def field_defaults() -> dict[str, Any]:
+    """Every field's default by name (a group's fields by theirs), read from the class
+    definitions: no config is built (building one checks it, which starts JAX's backend)."""
+    out = {}
+    for f in dataclasses.fields(TuningConfig):
+        if f.name in GROUPS:
+            out.update({g.name: g.default for g in dataclasses.fields(GROUPS[f.name])})
+        else:
+            out[f.name] = f.default
+    return out
 
 
 def _is_number(v) -> bool:
@@ -311,63 +274,87 @@ def _thaw(value):
     return value
 
 
-_FIELDS = {f.name for f in dataclasses.fields(TuningConfig)}
+def _gather(table: dict[str, Any]) -> dict[str, Any]:
+    """The ``[tuning]`` table's values by field name: top-level keys, a group's table's keys
+    and a group's fields given at the top level by name. Raises ``ValueError`` for an unknown
+    key, a group that is not a table, or a field given twice."""
+    unknown = [k for k in table if k not in _TOP_FIELDS and k not in FIELD_GROUP]
+    if unknown:
+        raise ValueError(f"tuning: unknown field(s) {', '.join(unknown)}; choose from {_choices()}")
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        if key not in GROUPS:
+            values[key] = value
+            continue
+        if not isinstance(value, dict):
+            raise ValueError(f"tuning.{key}: must be a table of {GROUPS[key].__name__} fields")
+        names = [f.name for f in dataclasses.fields(GROUPS[key])]
+        unknown = [k for k in value if k not in names]
+        if unknown:
+            raise ValueError(
+                f"tuning.{key}: unknown field(s) {', '.join(unknown)}; "
+                f"choose from {', '.join(names)}"
+            )
+        for name, v in value.items():
+            if name in table:
+                raise ValueError(f"tuning.{key}.{name}: given twice ([tuning] {name} too)")
+            values[name] = v
+    return values
+
+
+def _converted(key: str, value, base: TuningConfig):
+    """A ``[tuning]`` value as the field ``key`` holds it; ``ValueError`` naming the field
+    for a value of the wrong kind."""
+    name = f"tuning.{dotted(key)}"
+    if key == "val_steps":
+        if not isinstance(value, list):
+            raise ValueError(f"{name}: must be a list of steps")
+        return tuple(value)
+    if key == "trainable":
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ValueError(f"{name}: must be a list of gain names")
+        return tuple(value)
+    if key == "bounds":
+        if not isinstance(value, dict):
+            raise ValueError(f"{name}: must be a table of gain = [lower, upper]")
+        items = []
+        for gain, pair in value.items():
+            if not (isinstance(pair, list) and len(pair) == 2 and all(_is_number(v) for v in pair)):
+                raise ValueError(
+                    f"{name}.{gain}: must be [lower, upper], two numbers (ratios to "
+                    f"the design gain), got {pair!r}"
+                )
+            items.append((gain, float(pair[0]), float(pair[1])))
+        return tuple(sorted(items))
+    if key == "loss":
+        if not isinstance(value, dict):
+            raise ValueError(f"{name}: must be a table of LossConfig fields")
+        for field, v in value.items():
+            if not _is_number(v):
+                raise ValueError(f"{name}.{field}: must be a number, got {v!r}")
+        return tuple(sorted(value.items()))
+    if key == "uncertainty":
+        if not isinstance(value, dict):
+            raise ValueError(f"{name}: must be a table of quantities")
+        return _freeze(value)
+    holder = getattr(base, FIELD_GROUP[key]) if key in FIELD_GROUP else base
+    expected = type(getattr(holder, key))
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, expected) or isinstance(value, bool) != (expected is bool):
+        raise ValueError(f"{name}: expected {expected.__name__}, got {value!r}")
+    return value
 
 
 def config_from_dict(table: dict[str, Any], base: TuningConfig | None = None) -> TuningConfig:
-    """Apply a ``[tuning]`` table (module docstring) on top of ``base`` (default: defaults)."""
+    """Apply a ``[tuning]`` table (module docstring: top-level keys, a table per group, or a
+    group's fields by name) on top of ``base`` (default: defaults). Raises ``ValueError``
+    naming the field (``tuning.<field>`` or ``tuning.<group>.<field>``)."""
     base = TuningConfig() if base is None else base
     if not isinstance(table, dict):
         raise ValueError("tuning: expected a table")
-    unknown = [k for k in table if k not in _FIELDS]
-    if unknown:
-        raise ValueError(
-            f"tuning: unknown field(s) {', '.join(unknown)}; "
-            f"choose from {', '.join(sorted(_FIELDS))}"
-        )
-    changes: dict[str, Any] = {}
-    for key, value in table.items():
-        if key == "val_steps":
-            if not isinstance(value, list):
-                raise ValueError("tuning.val_steps: must be a list of steps")
-            changes[key] = tuple(value)
-        elif key == "trainable":
-            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-                raise ValueError("tuning.trainable: must be a list of gain names")
-            changes[key] = tuple(value)
-        elif key == "bounds":
-            if not isinstance(value, dict):
-                raise ValueError("tuning.bounds: must be a table of gain = [lower, upper]")
-            items = []
-            for name, pair in value.items():
-                if not (
-                    isinstance(pair, list) and len(pair) == 2 and all(_is_number(v) for v in pair)
-                ):
-                    raise ValueError(
-                        f"tuning.bounds.{name}: must be [lower, upper], two numbers (ratios to "
-                        f"the design gain), got {pair!r}"
-                    )
-                items.append((name, float(pair[0]), float(pair[1])))
-            changes[key] = tuple(sorted(items))
-        elif key == "loss":
-            if not isinstance(value, dict):
-                raise ValueError("tuning.loss: must be a table of LossConfig fields")
-            for name, v in value.items():
-                if not _is_number(v):
-                    raise ValueError(f"tuning.loss.{name}: must be a number, got {v!r}")
-            changes[key] = tuple(sorted(value.items()))
-        elif key == "uncertainty":
-            if not isinstance(value, dict):
-                raise ValueError("tuning.uncertainty: must be a table of quantities")
-            changes[key] = _freeze(value)
-        else:
-            expected = type(getattr(base, key))
-            if expected is float and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            if not isinstance(value, expected) or isinstance(value, bool) != (expected is bool):
-                raise ValueError(f"tuning.{key}: expected {expected.__name__}, got {value!r}")
-            changes[key] = value
-    return dataclasses.replace(base, **changes)
+    values = _gather(table)
+    return base.replace(**{key: _converted(key, v, base) for key, v in values.items()})
 
 
 def load_config(path: str | Path, base: TuningConfig | None = None) -> TuningConfig:

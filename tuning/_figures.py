@@ -32,8 +32,8 @@ def write_plots(out_dir: Path, setup: Setup, run: RunResult, labels, traj_b, tra
         [r["trajectories"] for r in val],
         [r["loss"] for r in val],
         "o-",
-        label=f"validation ({setup.config.val_duration_s:g} s, "
-        f"first {val[-1].get('samples', setup.config.samples_val) if val else 0} plants)",
+        label=f"validation ({setup.config.validation.val_duration_s:g} s, "
+        f"first {val[-1].get('samples', setup.config.budget.samples_val) if val else 0} plants)",
     )
     ax.set_xlabel("simulated trajectories")
     ax.set_ylabel("robust loss (mean + lambda CVaR)")
@@ -63,7 +63,7 @@ def write_plots(out_dir: Path, setup: Setup, run: RunResult, labels, traj_b, tra
         a.grid(True, which="both", alpha=0.3)
     fig.suptitle(
         f"{setup.config.axis}: validation ({run.after['samples']} plants, "
-        f"{setup.config.val_duration_s:g} s)"
+        f"{setup.config.validation.val_duration_s:g} s)"
     )
     files["validation_distribution"] = _save_fig(fig, out_dir / "validation_distribution.png")
     plt.close(fig)

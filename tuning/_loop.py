@@ -9,7 +9,9 @@ import time
 from pathlib import Path
 from typing import Any, Protocol
 
+from ._background import Background
 from ._checkpoint import check_resume, save_state
+from ._checks import compile_report_trajectories, worst_case_search
 from ._io import load_checkpoint
 from ._progress import RunProgress, elapsed
 from ._setup import RunResult, Setup
@@ -61,6 +63,10 @@ class Strategy(Protocol):
     def extra(self) -> dict:
         """The checkpoint's JSON payload beyond config, step, history and ``before``."""
 
+    def precompile(self, background: Background) -> None:
+        """Optional: submit the compiles of the programs the steps will call to
+        ``background`` (and wait for each before its first call)."""
+
     def finish(self) -> tuple[Any, int, dict]:
         """``(theta, selected_step, trajectories)``: the result, the step it was taken at and
         the trajectory counts by kind (``train``, ``monitor``, ``adversarial``, ``total``)."""
@@ -75,6 +81,7 @@ def run_loop(
     progress: bool = True,
     stop_after: int | None = None,
     on_checkpoint=None,
+    background: bool = False,
 ) -> RunResult | None:
     """Run ``strategy`` to its end and validate the result; ``None`` if stopped early.
 
@@ -82,6 +89,10 @@ def run_loop(
     ``on_checkpoint(step)`` after each); ``resume`` continues from it (raises
     :class:`tuning._io.ResumeError` if it was written with another configuration);
     ``stop_after``: return ``None`` after that many steps of this call (a resumable stop).
+
+    ``background``: a worker thread runs :func:`start_jobs` and the worst-case search of the
+    result (during its validation); the report collects the searches from
+    ``RunResult.background``. ``False`` (default): each job runs here when it is needed.
     """
     config = setup.config
     out_dir = Path(out_dir)
@@ -95,21 +106,14 @@ def run_loop(
         history, before = payload["history"], payload["before"]
         strategy.restore(payload, arrays)
     strategy.prepare(history)
+    jobs = start_jobs(setup, strategy, theta0, background)
     bar = RunProgress(strategy.total, f"{strategy.name} {config.axis}", strategy.step, progress)
 
     def save():
-        save_state(
-            out_dir,
-            config,
-            strategy.step,
-            history,
-            before,
-            strategy.arrays(),
-            on_checkpoint,
-            extra=strategy.extra(),
-        )
+        state = (strategy.step, history, before, strategy.arrays(), on_checkpoint)
+        save_state(out_dir, config, *state, extra=strategy.extra())
 
-    before_result = None
+    before_result, finished = None, False
     try:
         if before is None:
             before, before_result = validate_into(setup, theta0, 0, 0, history, bar, full=True)
@@ -122,22 +126,45 @@ def run_loop(
             if strategy.validates():
                 point, spent = strategy.point(), strategy.trajectories()
                 validate_into(setup, point, strategy.step, spent, history, bar, elapsed(t_start))
-            if strategy.step % config.checkpoint_every == 0 or strategy.step == strategy.total:
+            if (
+                strategy.step % config.validation.checkpoint_every == 0
+                or strategy.step == strategy.total
+            ):
                 save()
             if stop_after is not None and done_here >= stop_after:
                 if strategy.step < strategy.total:
                     return None
         theta, selected, counts = strategy.finish()
+        if "worst_case_before" in jobs:  # the result's search while it is validated
+            jobs.submit("worst_case_after", worst_case_search, setup, theta)
         after, after_result = validate_into(
             setup, theta, strategy.step, counts["total"], history, bar, elapsed(t_start), full=True
         )
-        after["selected_step"] = selected
-        after["trajectories"] = counts
+        after.update(selected_step=selected, trajectories=counts)
+        finished = True
     finally:
         bar.close()
+        if not finished:  # stopped early or failed: leave no work running
+            jobs.close()
     if before_result is None:  # resumed: the sweep of the design gains is cheap to redo
         before_result = evaluate(setup, theta0)[1]
     wall_s = time.perf_counter() - t_start
-    return RunResult(
-        theta, history, before, after, before_result, after_result, strategy.compiles, wall_s
-    )
+    results = (before, after, before_result, after_result)
+    return RunResult(theta, history, *results, strategy.compiles, wall_s, background=jobs)
+
+
+def start_jobs(setup: Setup, strategy: Strategy, theta0, background: bool) -> Background:
+    """The run's background jobs (:func:`run_loop`; :class:`tuning._background.Background`,
+    one worker thread if ``background``, else on demand), in the order they are needed: the
+    strategy's compiles ahead (:meth:`Strategy.precompile`), the worst-case check's search
+    for the design gains ``theta0`` (``"worst_case_before"``, :func:`tuning._checks.
+    worst_case_search`, when the check is on) and the report's trajectory program
+    (:func:`tuning._checks.compile_report_trajectories`)."""
+    jobs = Background(1 if background else 0)
+    precompile = getattr(strategy, "precompile", None)
+    if precompile is not None:
+        precompile(jobs)
+    if setup.config.validation.check_worst_case_starts > 0:
+        jobs.submit("worst_case_before", worst_case_search, setup, theta0)
+    jobs.submit("compile_report_trajectories", compile_report_trajectories, setup, theta0)
+    return jobs

@@ -50,29 +50,30 @@ def write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comma
 def _run_lines(setup: Setup, run: RunResult, method: str, command: str) -> list[str]:
     """The report's title and the run: budget, validation set, monitor, wall time."""
     config = setup.config
+    b, v = config.budget, config.validation
     budget = (
-        config.train_trajectories
+        b.train_trajectories
         if method == "adam"
         else (run.history["train"][-1]["trajectories"] if run.history["train"] else 0)
     )
-    batch = config.batch if method == "adam" else config.cmaes_batch
+    batch = b.batch if method == "adam" else config.cmaes.cmaes_batch
     return [
         f"# Robust gain tuning: {config.axis} axis ({method})",
         "",
         f"Command: `{command}`",
         "",
-        f"- {method}: {config.steps if method == 'adam' else len(run.history['train'])} "
+        f"- {method}: {b.steps if method == 'adam' else len(run.history['train'])} "
         f"{'steps' if method == 'adam' else 'generations'}, {budget} simulated training "
-        f"trajectories of {config.train_duration_s:g} s (batch {batch}, "
-        f"pool of {config.samples_train} plants, seed {config.seed}), {config.dtype}.",
-        f"- Validation: {config.samples_val} held-out plants (seed "
-        f"{config.seed + config.val_seed_offset}), the full {config.val_duration_s:g} s task, "
+        f"trajectories of {b.train_duration_s:g} s (batch {batch}, "
+        f"pool of {b.samples_train} plants, seed {config.seed}), {config.dtype}.",
+        f"- Validation: {b.samples_val} held-out plants (seed "
+        f"{config.seed + b.val_seed_offset}), the full {v.val_duration_s:g} s task, "
         "the same samples before and after; the learning curve on the first "
-        f"{config.val_curve_samples or config.samples_val} of them "
+        f"{v.val_curve_samples or b.samples_val} of them "
         + (
-            f"after steps {', '.join(str(k) for k in config.val_steps if k < config.steps)}."
-            if config.val_steps and method == "adam"
-            else f"every {config.val_every} steps."
+            f"after steps {', '.join(str(k) for k in v.val_steps if k < b.steps)}."
+            if v.val_steps and method == "adam"
+            else f"every {v.val_every} steps."
         ),
         _monitor_line(run, config),
         f"- Wall time of the run: {run.wall_s:.0f} s on {platform.machine()} "
@@ -113,10 +114,10 @@ def _validation_lines(config, run: RunResult, lim: dict) -> list[str]:
         "CVaR90 of the RMS position error improves "
         f"**{_fmt(lim['cvar90_rms_position_improvement'], 1, 3)}x**.",
         f"Limits: mean saturated share {_fmt(lim['saturation_mean_after'])} <= "
-        f"{_fmt(lim['saturation_limit'])} (before + {config.saturation_limit_increase:g}): "
+        f"{_fmt(lim['saturation_limit'])} (before + {config.report.saturation_limit_increase:g}): "
         f"**{'ok' if lim['saturation_ok'] else 'EXCEEDED'}**; p95 control total variation "
         f"{_fmt(lim['control_tv_p95_after_V'])} V <= {_fmt(lim['control_tv_limit_V'])} V "
-        f"({config.chattering_limit_ratio:g}x before): "
+        f"({config.report.chattering_limit_ratio:g}x before): "
         f"**{'ok' if lim['chattering_ok'] else 'EXCEEDED'}**.",
         "",
     ]
@@ -144,9 +145,9 @@ def _sliding_lines(config, validation: dict) -> list[str]:
         "",
         "## Sliding condition (eq. 19) on simulated trajectories",
         "",
-        f"K against the eq. 19 bound evaluated along simulated {config.val_duration_s:g} s "
-        "trajectories (the nominal "
-        f"plant and {config.report_sliding_samples} validation plants), for the box the design "
+        "K against the eq. 19 bound evaluated along simulated "
+        f"{config.validation.val_duration_s:g} s trajectories (the nominal plant and "
+        f"{config.report.report_sliding_samples} validation plants), for the box the design "
         "rules use and for the box spanned by the uncertainty set (true C_gain = valve factor x "
         "bulk modulus).",
         "",
@@ -243,9 +244,9 @@ def _monitor_line(run: RunResult, config) -> str:
     paired = ""
     if any(r.get("paired_ratio") is not None for r in run.history["train"]):
         paired = (
-            f"- Paired acceptance test (consecutive minibatches share half their plants; a step "
-            f"that raised one of their costs above {config.accept_factor:g}x, or failed too many "
-            f"plants, is undone and the step size halved): {len(undone)} of "
+            "- Paired acceptance test (consecutive minibatches share half their plants; a step "
+            f"that raised one of their costs above {config.optimiser.accept_factor:g}x, or failed "
+            f"too many plants, is undone and the step size halved): {len(undone)} of "
             f"{len(run.history['train'])} steps undone"
             + (f" (at steps {', '.join(map(str, undone))})" if undone else "")
             + ".\n"
@@ -259,16 +260,17 @@ def _pool_monitor_line(run: RunResult, config) -> str:
         return "- Pool monitor: off (the result is the last point)."
     rejected = [m["step"] for m in checks if str(m.get("action", "")).startswith("rejected")]
     selected = run.after.get("selected_step")
+    n = config.budget.samples_train
     text = (
-        f"- Pool monitor: the robust loss of all {config.samples_train} training plants "
-        f"({config.train_duration_s:g} s, forward only) at {len(checks)} points "
-        f"({len(checks) * config.samples_train} extra trajectories); the result is the point "
+        f"- Pool monitor: the robust loss of all {n} training plants "
+        f"({config.budget.train_duration_s:g} s, forward only) at {len(checks)} points "
+        f"({len(checks) * n} extra trajectories); the result is the point "
         f"with the best pool loss (step {selected})."
     )
     if rejected:
         text += (
-            f" Steps undone (pool loss above {config.reject_factor:g}x the best, learning "
-            f"rate halved): {', '.join(map(str, rejected))}."
+            f" Steps undone (pool loss above {config.optimiser.reject_factor:g}x the best, "
+            f"learning rate halved): {', '.join(map(str, rejected))}."
         )
     return text
 

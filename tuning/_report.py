@@ -28,8 +28,12 @@ def write_outputs(
 ) -> dict:
     """Write every output file of a finished run, committed as one set
     (:func:`tuning._io.staged_outputs`); returns the validation.json content."""
-    with staged_outputs(out_dir) as stage:
-        return _write_outputs(stage, setup, run, method=method, command=command)
+    try:
+        with staged_outputs(out_dir) as stage:
+            return _write_outputs(stage, setup, run, method=method, command=command)
+    finally:
+        if run.background is not None:
+            run.background.close()
 
 
 def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, command: str):
@@ -43,7 +47,7 @@ def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, 
 
     limits = limits_check(run.before, run.after, config)
     scen, labels, index, traj_b, traj_a = simulate_report_trajectories(
-        setup, theta0, run.theta, run.before_result, run.after_result
+        setup, theta0, run.theta, run.before_result, run.after_result, run.background
     )
     boxes = {
         "design box": jh.control.SlidingConditionBox(),
@@ -58,7 +62,7 @@ def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, 
         for name, box in boxes.items()
     }
     t_worst = time.perf_counter()
-    worst = worst_case_check(setup, theta0, run.theta)
+    worst = worst_case_check(setup, theta0, run.theta, run.background)
     t_worst = time.perf_counter() - t_worst
     judged = verdict(run.before, run.after, limits, worst)
     cycles = limit_cycle_plants(setup, run.after_result, run.after)
@@ -71,9 +75,9 @@ def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, 
         "trajectories": run.after.get("trajectories"),
         "axis": config.axis,
         "method": method,
-        "samples": config.samples_val,
-        "seed": config.seed + config.val_seed_offset,
-        "duration_s": config.val_duration_s,
+        "samples": config.budget.samples_val,
+        "seed": config.seed + config.budget.val_seed_offset,
+        "duration_s": config.validation.val_duration_s,
         "dtype": config.dtype,
         "before": run.before,
         "after": run.after,
@@ -81,8 +85,10 @@ def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, 
         "sliding_condition": sliding,
         "limit_cycle_plants": cycles,
         # Where the time went [s]: the optimiser (training, monitor, adversarial searches),
-        # the validation sweeps, the worst-case check, and the report's checks in all
-        # (trajectories, eq. 19, the worst-case check; the plots after it are not counted).
+        # the validation sweeps, the worst-case check (what the report waits for: its
+        # searches run in the background during the run, tuning._background), and the
+        # report's checks in all (trajectories, eq. 19, the worst-case check; the plots
+        # after it are not counted).
         "wall_s": {
             "optimiser": run.wall_s - run.history.get("validation_wall_s", 0.0),
             "validation": run.history.get("validation_wall_s", 0.0),

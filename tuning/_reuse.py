@@ -6,8 +6,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ._config import TuningConfig, config_from_dict, load_config
+from ._config import TuningConfig, config_from_dict, dotted, flat_fields, load_config
 
+# Fields by name (unique across the groups; tuning._config.dotted gives the full name).
 # Tuner options that only the Adam run reads (tuning/_steps.py: make_optimizer; tuning/_adam.py:
 # run_adam): a CMA-ES run saved before one of them existed ran exactly as it would now.
 ADAM_ONLY_FIELDS = frozenset(
@@ -26,7 +27,7 @@ ADAM_ONLY_FIELDS = frozenset(
 )
 
 # Options that the CMA-ES run reads only through Adam's trajectory budget
-# (TuningConfig.train_trajectories, the budget CMA-ES gets): they may differ where the budget
+# (BudgetConfig.train_trajectories, the budget CMA-ES gets): they may differ where the budget
 # is the same.
 BUDGET_FIELDS = frozenset({"early_batch", "early_steps", "steps"})
 
@@ -47,8 +48,10 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
     if not (run / "validation.json").exists() or not (run / "config.json").exists():
         return f"{run}: no finished CMA-ES run"
     base = load_config(config) if config is not None else TuningConfig()
-    want = json.loads(json.dumps(base.replace(axis=axis, seed=seed, method="cmaes").to_dict()))
-    have = json.loads((run / "config.json").read_text())
+    wanted = base.replace(axis=axis, seed=seed, method="cmaes").to_dict()
+    want = flat_fields(json.loads(json.dumps(wanted)))
+    # The saved config.json: nested by group, or flat (a run saved before the groups).
+    have = flat_fields(json.loads((run / "config.json").read_text()))
     for key in sorted(set(want) | set(have)):
         if key not in want:
             return f"{run}: field {key!r} is no longer a tuner option"
@@ -57,15 +60,15 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
         if key not in have:
             if key in NEUTRAL_DEFAULTS and want[key] == NEUTRAL_DEFAULTS[key]:
                 continue
-            return f"{run}: its configuration lacks {key!r}, which the CMA-ES run reads"
+            return f"{run}: its configuration lacks {dotted(key)!r}, which the CMA-ES run reads"
         if have[key] != want[key]:
-            return f"{run}: {key} = {have[key]!r}, this command runs {want[key]!r}"
+            return f"{run}: {dotted(key)} = {have[key]!r}, this command runs {want[key]!r}"
     # The saved run's own budget (a field it lacks: the default, i.e. no early phase).
     have_budget = config_from_dict({k: v for k, v in have.items() if v is not None})
-    have_budget = have_budget.train_trajectories
-    if have_budget != base.train_trajectories:
+    have_budget = have_budget.budget.train_trajectories
+    if have_budget != base.budget.train_trajectories:
         return (
             f"{run}: a budget of {have_budget} trajectories, this command's is "
-            f"{base.train_trajectories}"
+            f"{base.budget.train_trajectories}"
         )
     return None

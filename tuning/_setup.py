@@ -60,7 +60,7 @@ def make_setup(config: TuningConfig) -> Setup:
     param = GainParametrisation(jh.design_gains(nominal), config.trainable, config.gain_bounds())
     # Sample in float64 (when enabled) and cast, so float32 runs see the same plants.
     tasks = config.task_distribution()
-    horizon = max(config.train_duration_s, config.val_duration_s)
+    horizon = max(config.budget.train_duration_s, config.validation.val_duration_s)
 
     def draw(seed, n):
         key = jax.random.key(seed)
@@ -69,43 +69,45 @@ def make_setup(config: TuningConfig) -> Setup:
             task = jh.sample_tasks(jax.random.fold_in(key, 0x7A5C), nominal, n, tasks, horizon)
         return jh.sample_scenarios(key, nominal, n, uncertainty, task=task)
 
-    pool = draw(config.seed, config.samples_train)
-    if config.edge_fraction > 0:
+    pool = draw(config.seed, config.budget.samples_train)
+    if config.budget.edge_fraction > 0:
         pool = edge_weighted(pool, nominal, uncertainty, config)
-    val = draw(config.seed + config.val_seed_offset, config.samples_val)
+    val = draw(config.seed + config.budget.val_seed_offset, config.budget.samples_val)
     pool, val = cast_floats(pool, dtype), cast_floats(val, dtype)
     model = cast_floats(jh.NominalModel.from_plant(nominal), dtype)
     barrier = None
-    if config.barrier_weight > 0:
+    if config.barrier.barrier_weight > 0:
         barrier = make_barrier(
             nominal,
             uncertainty,
             config.train_options(),
-            weight=config.barrier_weight,
-            onset=config.barrier_onset,
-            edge_damping=float(config.barrier_edge_damping),
-            modal_scale=float(config.barrier_modal_scale),
-            light_modal_scale=float(config.barrier_light_modal_scale),
+            weight=config.barrier.barrier_weight,
+            onset=config.barrier.barrier_onset,
+            edge_damping=float(config.barrier.barrier_edge_damping),
+            modal_scale=float(config.barrier.barrier_modal_scale),
+            light_modal_scale=float(config.barrier.barrier_light_modal_scale),
         )
     sliding = None
-    if config.sliding_weight > 0:
+    if config.barrier.sliding_weight > 0:
         sliding = SlidingBarrier(
             jh.loop.SlidingGainDemand(jh.NominalModel.from_plant(nominal)),
-            weight=float(config.sliding_weight),
-            onset=float(config.sliding_onset),
+            weight=float(config.barrier.sliding_weight),
+            onset=float(config.barrier.sliding_onset),
         )
     objective = Objective(
         param,
         model,
         config.train_options(),
         config.loss_config(),
-        outlier_factor=float(config.outlier_factor),
+        outlier_factor=float(config.optimiser.outlier_factor),
         barrier=barrier,
         sliding=sliding,
         # Split the minibatch over the host devices only where they divide it (the same
         # decision for the gradients and for replicate(): no half-sharded run).
         sharded=len(jax.devices()) > 1
-        and all(b % len(jax.devices()) == 0 for b in (config.batch, config.early_batch)),
+        and all(
+            b % len(jax.devices()) == 0 for b in (config.budget.batch, config.budget.early_batch)
+        ),
     )
     return Setup(
         config, nominal, param, objective, pool, val, config.val_options(), uncertainty, dtype
@@ -113,24 +115,25 @@ def make_setup(config: TuningConfig) -> Setup:
 
 
 def edge_weighted(pool: jh.Scenarios, nominal, uncertainty, config: TuningConfig):
-    """The pool with ``config.edge_fraction`` of its plants pushed towards the box's faces.
+    """The pool with ``config.budget.edge_fraction`` of its plants pushed towards the box's
+    faces.
 
     A plant's box coordinates ``z`` (:func:`jaxhydro.batch.box_from_scenarios`; uniform for
     the default box's uniform and log-uniform quantities) become ``1/2 + sign(d) |d|^g / 2``,
-    ``d = 2 z - 1``, ``g = config.edge_exponent``: a monotone map of each coordinate that keeps
-    its side of the box, so a plant near a corner moves nearer it. The chosen plants (a
-    seeded random share) keep their noise keys and tasks; the others are unchanged bit for
-    bit. See docs/design.md, Edge-weighted pool.
+    ``d = 2 z - 1``, ``g = config.budget.edge_exponent``: a monotone map of each coordinate
+    that keeps its side of the box, so a plant near a corner moves nearer it. The chosen
+    plants (a seeded random share) keep their noise keys and tasks; the others are unchanged
+    bit for bit. See docs/design.md, Edge-weighted pool.
     """
     z = jh.batch.box_from_scenarios(pool, uncertainty, nominal)
     d = 2.0 * z - 1.0
-    z_edge = 0.5 + 0.5 * np.sign(d) * np.abs(d) ** float(config.edge_exponent)
+    z_edge = 0.5 + 0.5 * np.sign(d) * np.abs(d) ** float(config.budget.edge_exponent)
     dtype = jnp.result_type(pool.plant.mass)
     moved = jh.batch.scenarios_from_box(
         jnp.asarray(z_edge, dtype), nominal, uncertainty, pool.noise_key
     )
     rng = np.random.default_rng([config.seed, 0xED6E])
-    chosen = rng.random(pool.size) < config.edge_fraction
+    chosen = rng.random(pool.size) < config.budget.edge_fraction
     mask = jnp.asarray(chosen)
 
     def pick(a, b):
@@ -176,3 +179,6 @@ class RunResult:
     # run that reused it (1: compiled once); 0 for CMA-ES.
     trace_count: int = 0
     wall_s: float = 0.0  # [s] wall time of the run, validations included
+    # The run's background jobs (tuning._background.Background): the worst-case searches of
+    # the checks, started during the run (the report collects them); None: none.
+    background: Any = None

@@ -50,11 +50,12 @@ def minibatch(
 
 def paired_halves(costs, config: TuningConfig, size: int | None = None):
     """Per-sample costs (failure cost for invalid samples) of the two pool halves of an
-    overlapping minibatch (:func:`minibatch`) of ``size`` plants (``config.batch``):
+    overlapping minibatch (:func:`minibatch`) of ``size`` plants (``config.budget.batch``):
     ``(head, tail)``, the shared-with-previous and the shared-with-next half, each
     ``[(size - a) / 2]``."""
-    size = config.batch if size is None else size
-    half = (size - (config.adversarial_keep if config.adversarial_every else 0)) // 2
+    size = config.budget.batch if size is None else size
+    adversarial = config.adversarial
+    half = (size - (adversarial.adversarial_keep if adversarial.adversarial_every else 0)) // 2
     total = costs.total
     return total[:half], total[half : 2 * half]
 
@@ -64,7 +65,7 @@ def uses_paired_test(setup: Setup) -> bool:
     objective's own loss (a subclass with another loss has no per-sample costs)."""
     config = setup.config
     own_loss = type(setup.objective).loss is Objective.loss
-    return config.accept_factor > 0 and config.gradient_mode == "reverse" and own_loss
+    return config.optimiser.accept_factor > 0 and config.gradient_mode == "reverse" and own_loss
 
 
 class TraceCounter:
@@ -78,7 +79,7 @@ def make_update(
     setup: Setup, optimizer, counter: TraceCounter | None = None, size: int | None = None
 ):
     """The jitted Adam step ``(trainable, fixed, opt_state, pool, step, lr_scale) ->
-    (trainable, opt_state, stats)`` on minibatches of ``size`` plants (``config.batch``).
+    (trainable, opt_state, stats)`` on minibatches of ``size`` plants (``config.budget.batch``).
 
     The minibatch is selected inside (from the pool, by step index), so the function's
     argument shapes never change and it compiles once. ``lr_scale`` multiplies the step (the
@@ -93,7 +94,7 @@ def make_update(
     # cache (jaxhydro.io._cache) instead of compiling it again.
     key = jax.random.key(config.seed)
     paired = uses_paired_test(setup)
-    size = config.batch if size is None else size
+    size = config.budget.batch if size is None else size
 
     def update(trainable, fixed, opt_state, pool, step, lr_scale, extra=None):
         return _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, key)
@@ -111,7 +112,7 @@ def make_update(
                 trainable, fixed, batch, config.gradient_mode
             )
             head = tail = jnp.full((), jnp.nan, loss.dtype)  # unused without the test
-        relax = config.barrier_step > 0 and objective.barrier is not None
+        relax = config.barrier.barrier_step > 0 and objective.barrier is not None
         if relax:  # the penalty's gradient stays out of the clipping and Adam's moments
             g_barrier = jax.grad(lambda t: objective.penalty(eqx.combine(t, fixed)))(trainable)
             grad = jax.tree.map(jnp.subtract, grad, g_barrier)
@@ -124,11 +125,11 @@ def make_update(
             updates, opt_state = optimizer.update(grad, opt_state, trainable)
         before = trainable
         trainable = apply_and_project(trainable, updates, param.project)
-        if config.barrier_projection:
+        if config.barrier.barrier_projection:
             trainable = objective.project_onto_barrier(trainable, fixed, before)
         if relax:  # barrier_step of the way back to the onset of every exceeded ratio
             target = objective.project_onto_barrier(trainable, fixed, None)
-            a = config.barrier_step
+            a = config.barrier.barrier_step
             trainable = param.project(
                 jax.tree.map(lambda x, y: x + jnp.asarray(a, x.dtype) * (y - x), trainable, target)
             )
@@ -176,7 +177,9 @@ def counted_update(setup, optimizer):
     counter = TraceCounter()
     config = setup.config
     early = (
-        make_update(setup, optimizer, counter, config.early_batch) if config.early_batch else None
+        make_update(setup, optimizer, counter, config.budget.early_batch)
+        if config.budget.early_batch
+        else None
     )
     return counter, make_update(setup, optimizer, counter), early
 
@@ -194,7 +197,7 @@ def make_pool_loss(setup: Setup):
 
 def monitor_pool(setup: Setup) -> jh.Scenarios:
     """The plants the pool monitor evaluates: the first ``monitor_samples`` of the pool."""
-    n = setup.config.monitor_samples
+    n = setup.config.optimiser.monitor_samples
     return setup.pool if n in (0, setup.pool.size) else setup.pool.take(slice(0, n))
 
 
@@ -209,7 +212,9 @@ def adversarial_search(setup: Setup, theta, round_index: int):
     config = setup.config
     key = jax.random.fold_in(jax.random.key(config.seed), 0x414456 + round_index)  # "ADV"
     index = np.asarray(
-        jax.random.choice(key, setup.pool.size, (config.adversarial_starts,), replace=False)
+        jax.random.choice(
+            key, setup.pool.size, (config.adversarial.adversarial_starts,), replace=False
+        )
     )
     starts = setup.pool.take(index)
     result = worst_case(
@@ -218,8 +223,8 @@ def adversarial_search(setup: Setup, theta, round_index: int):
         setup.uncertainty,
         setup.model,
         options=setup.objective.options,
-        starts=config.adversarial_starts,
-        steps=config.adversarial_steps,
+        starts=config.adversarial.adversarial_starts,
+        steps=config.adversarial.adversarial_steps,
         objective="cost",
         loss_config=setup.objective.loss_config,
         simulate_fn=simulate_one,
@@ -227,9 +232,9 @@ def adversarial_search(setup: Setup, theta, round_index: int):
         initial=(box_from_scenarios(starts, setup.uncertainty, setup.nominal), starts.noise_key),
         task=starts.task,  # each start searched under its pool plant's task
     )
-    keep = result.scenarios.take(slice(0, config.adversarial_keep))
+    keep = result.scenarios.take(slice(0, config.adversarial.adversarial_keep))
     keep = cast_floats(keep, setup.dtype)
-    return keep, result.value[: config.adversarial_keep], result.evaluations
+    return keep, result.value[: config.adversarial.adversarial_keep], result.evaluations
 
 
 def average_iterate(avg_sum, avg_weight: float, trainable, decay: float):

@@ -82,11 +82,11 @@ def make_schedule(config: TuningConfig) -> optax.Schedule:
     """Linear warm-up from ``learning_rate / 10`` over ``warmup_steps`` steps (at most
     ``steps - 1``), then cosine decay to ``learning_rate * final_lr_fraction`` at ``steps``."""
     return optax.warmup_cosine_decay_schedule(
-        init_value=config.learning_rate * 0.1,
-        peak_value=config.learning_rate,
-        warmup_steps=min(config.warmup_steps, max(config.steps - 1, 0)),
-        decay_steps=max(config.steps, config.warmup_steps + 1),
-        end_value=config.learning_rate * config.final_lr_fraction,
+        init_value=config.optimiser.learning_rate * 0.1,
+        peak_value=config.optimiser.learning_rate,
+        warmup_steps=min(config.optimiser.warmup_steps, max(config.budget.steps - 1, 0)),
+        decay_steps=max(config.budget.steps, config.optimiser.warmup_steps + 1),
+        end_value=config.optimiser.learning_rate * config.optimiser.final_lr_fraction,
     )
 
 
@@ -95,10 +95,10 @@ def make_optimizer(config: TuningConfig):
     Adam with the schedule, the learning-rate scale, the trust region if ``max_step > 0``)."""
     schedule = make_schedule(config)
     pieces = [
-        optax.clip_by_global_norm(config.clip_norm),
-        optax.adam(schedule, b1=config.adam_b1, b2=config.adam_b2),
+        optax.clip_by_global_norm(config.optimiser.clip_norm),
+        optax.adam(schedule, b1=config.optimiser.adam_b1, b2=config.optimiser.adam_b2),
         scale_by_lr_scale(),
     ]
-    if config.max_step > 0:  # trust region in log-gain space
-        pieces.append(optax.clip(config.max_step))
+    if config.optimiser.max_step > 0:  # trust region in log-gain space
+        pieces.append(optax.clip(config.optimiser.max_step))
     return optax.chain(*pieces), schedule

@@ -47,7 +47,7 @@ def summarize_result(setup: Setup, result: jh.SweepResult, options=None) -> dict
 
 def curve_size(setup: Setup) -> int:
     """Validation plants of the learning curve: the first ``val_curve_samples`` (0: all)."""
-    n = setup.config.val_curve_samples
+    n = setup.config.validation.val_curve_samples
     return setup.val.size if n == 0 else min(n, setup.val.size)
 
 

@@ -27,8 +27,31 @@ import argparse
 import json
 from pathlib import Path
 
+from ._config import flat_fields
 from ._io import atomic_write_text
 from ._validate import trajectories_to_reach, validation_record
+
+# The settings both runs must share (field names: config.json's groups merged).
+SHARED_FIELDS = (
+    "axis",
+    "seed",
+    "samples_train",
+    "samples_val",
+    "val_curve_samples",
+    "train_duration_s",
+    "loss",
+    "dtype",
+)
+# The table's rows: label, key of a validation record, format, scale.
+ROWS = (
+    ("validation loss", "loss", "{:.4g}", 1.0),
+    ("RMS position error CVaR90 [mm]", "rms_position_cvar90_m", "{:.4g}", 1e3),
+    ("RMS position error p95 [mm]", "rms_position_p95_m", "{:.4g}", 1e3),
+    ("RMS position error mean [mm]", "rms_position_mean_m", "{:.4g}", 1e3),
+    ("saturated share mean", "saturation_mean", "{:.3g}", 1.0),
+    ("control TV p95 [V]", "control_tv_p95_V", "{:.4g}", 1.0),
+    ("failed samples", "failed", "{}", 1),
+)
 
 
 def _previous_point(run: dict, reached: int) -> str:
@@ -39,12 +62,15 @@ def _previous_point(run: dict, reached: int) -> str:
 
 
 def _load(folder: Path) -> dict:
+    """A run folder's history, validation and config (its fields by name, groups merged: a
+    run saved before the groups, with a flat config.json, reads the same)."""
     out = {}
     for name in ("history", "validation", "config"):
         path = folder / f"{name}.json"
         if not path.exists():
             raise ValueError(f"{path}: missing (run python -m tuning.optimize first)")
         out[name] = json.loads(path.read_text())
+    out["config"] = flat_fields(out["config"])
     return out
 
 
@@ -58,22 +84,22 @@ def _final_record(run: dict, which: str = "after") -> dict:
 
 
 def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
+    """The comparison of the Adam run in ``adam_dir`` with the CMA-ES run in ``cmaes_dir``:
+    ``(markdown, result)`` (module docstring). Raises ``ValueError`` for a missing file or
+    runs that differ in a setting of :data:`SHARED_FIELDS`."""
     adam, cma = _load(adam_dir), _load(cmaes_dir)
-    keys = (
-        "axis",
-        "seed",
-        "samples_train",
-        "samples_val",
-        "val_curve_samples",
-        "train_duration_s",
-        "loss",
-        "dtype",
-    )
-    for k in keys:
+    for k in SHARED_FIELDS:
         if adam["config"].get(k) != cma["config"].get(k):
             raise ValueError(
                 f"the runs differ in {k!r}: {adam['config'].get(k)} vs {cma['config'].get(k)}"
             )
+    result = _result(adam, cma)
+    finals = (_final_record(adam, "before"), _final_record(adam), _final_record(cma))
+    return "\n".join(_lines(adam, cma, result, finals)), result
+
+
+def _result(adam: dict, cma: dict) -> dict:
+    """The comparison's numbers (``comparison.json``)."""
     # Trajectories to reach CMA-ES's final point: on the learning curves (the same plants).
     cma_curve = cma["history"]["validation"][-1]
     cma_budget = cma_curve["trajectories"]
@@ -82,11 +108,8 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         adam["history"], cma_curve["rms_position_cvar90_m"], "rms_position_cvar90_m"
     )
     # The final results: the whole validation set.
-    adam_final = _final_record(adam)
-    cma_final = _final_record(cma)
-    design = _final_record(adam, "before")
-    curve_n = cma_curve.get("samples", adam["config"]["samples_val"])
-    result = {
+    adam_final, cma_final = _final_record(adam), _final_record(cma)
+    return {
         "axis": adam["config"]["axis"],
         "cmaes_final_validation_loss": cma_final["loss"],
         "cmaes_trajectories": cma_budget,
@@ -98,21 +121,19 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         "trajectory_ratio_cvar90": (cma_budget / reached_cvar) if reached_cvar else None,
         "adam_final_cvar90_m": adam_final["rms_position_cvar90_m"],
         "cmaes_final_cvar90_m": cma_final["rms_position_cvar90_m"],
-        "curve_samples": curve_n,
+        "curve_samples": cma_curve.get("samples", adam["config"]["samples_val"]),
         "cmaes_curve_final_loss": cma_curve["loss"],
         "cmaes_curve_final_cvar90_m": cma_curve["rms_position_cvar90_m"],
         "adam_wall_s": adam["history"]["validation"][-1].get("wall_s"),
         "cmaes_wall_s": cma_curve.get("wall_s"),
     }
-    rows = [
-        ("validation loss", "loss", "{:.4g}", 1.0),
-        ("RMS position error CVaR90 [mm]", "rms_position_cvar90_m", "{:.4g}", 1e3),
-        ("RMS position error p95 [mm]", "rms_position_p95_m", "{:.4g}", 1e3),
-        ("RMS position error mean [mm]", "rms_position_mean_m", "{:.4g}", 1e3),
-        ("saturated share mean", "saturation_mean", "{:.3g}", 1.0),
-        ("control TV p95 [V]", "control_tv_p95_V", "{:.4g}", 1.0),
-        ("failed samples", "failed", "{}", 1),
-    ]
+
+
+def _lines(adam: dict, cma: dict, result: dict, finals: tuple) -> list[str]:
+    """The markdown of the comparison: the table of ``finals`` (design-rule gains, Adam,
+    CMA-ES on the whole validation set), the trajectories to reach and the curves."""
+    design, adam_final, cma_final = finals
+    curve_n, cma_budget = result["curve_samples"], result["cmaes_trajectories"]
     lines = [
         f"# Adam (gradients through the simulation) vs CMA-ES: {result['axis']} axis",
         "",
@@ -127,38 +148,14 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         "|---|---|---|---|",
         f"| simulated trajectories (all) | 0 | {adam_final['trajectories']} | {cma_budget} |",
     ]
-    for label, key, fmt, scale in rows:
+    for label, key, fmt, scale in ROWS:
 
         def f(rec, key=key, fmt=fmt, scale=scale):
             v = rec.get(key)
             return "n/a" if v is None else fmt.format(v * scale if scale != 1 else v)
 
         lines.append(f"| {label} | {f(design)} | {f(adam_final)} | {f(cma_final)} |")
-    lines += [""]
-    if reached:
-        lines.append(
-            f"Adam first reached CMA-ES's final validation loss ({cma_curve['loss']:.4g} on "
-            f"the curve's {curve_n} plants) after "
-            f"**{reached}** trajectories (at a validation point), against CMA-ES's {cma_budget}: "
-            f"**{cma_budget / reached:.1f}x fewer** simulated trajectories (a lower bound: "
-            f"the previous validation point was at {_previous_point(adam, reached)})."
-        )
-    else:
-        lines.append(
-            f"Adam did not reach CMA-ES's final validation loss ({cma_curve['loss']:.4g}) "
-            "within its budget."
-        )
-    if reached_cvar:
-        lines.append(
-            f"\nOn the headline metric, Adam first reached CMA-ES's final validation CVaR90 "
-            f"({cma_curve['rms_position_cvar90_m'] * 1e3:.4g} mm) after **{reached_cvar}** "
-            f"trajectories: **{cma_budget / reached_cvar:.1f}x fewer**."
-        )
-    else:
-        lines.append(
-            f"\nAdam did not reach CMA-ES's final validation CVaR90 "
-            f"({cma_curve['rms_position_cvar90_m'] * 1e3:.4g} mm) within its budget."
-        )
+    lines += ["", *_reach_lines(adam, result)]
     lines += [
         "",
         f"Learning curves ({curve_n} validation plants; trajectories: loss):",
@@ -169,7 +166,40 @@ def compare(adam_dir: Path, cmaes_dir: Path) -> tuple[str, dict]:
         + ", ".join(f"{r['trajectories']}: {r['loss']:.4g}" for r in cma["history"]["validation"]),
         "",
     ]
-    return "\n".join(lines), result
+    return lines
+
+
+def _reach_lines(adam: dict, result: dict) -> list[str]:
+    """How many trajectories Adam needed to reach CMA-ES's final loss and CVaR90."""
+    reached = result["adam_trajectories_to_reach_cmaes_final"]
+    reached_cvar = result["adam_trajectories_to_reach_cmaes_final_cvar90"]
+    cma_budget, curve_n = result["cmaes_trajectories"], result["curve_samples"]
+    cma_loss, cma_cvar = result["cmaes_curve_final_loss"], result["cmaes_curve_final_cvar90_m"]
+    lines = []
+    if reached:
+        lines.append(
+            f"Adam first reached CMA-ES's final validation loss ({cma_loss:.4g} on "
+            f"the curve's {curve_n} plants) after "
+            f"**{reached}** trajectories (at a validation point), against CMA-ES's {cma_budget}: "
+            f"**{cma_budget / reached:.1f}x fewer** simulated trajectories (a lower bound: "
+            f"the previous validation point was at {_previous_point(adam, reached)})."
+        )
+    else:
+        lines.append(
+            f"Adam did not reach CMA-ES's final validation loss ({cma_loss:.4g}) within its budget."
+        )
+    if reached_cvar:
+        lines.append(
+            f"\nOn the headline metric, Adam first reached CMA-ES's final validation CVaR90 "
+            f"({cma_cvar * 1e3:.4g} mm) after **{reached_cvar}** "
+            f"trajectories: **{cma_budget / reached_cvar:.1f}x fewer**."
+        )
+    else:
+        lines.append(
+            f"\nAdam did not reach CMA-ES's final validation CVaR90 "
+            f"({cma_cvar * 1e3:.4g} mm) within its budget."
+        )
+    return lines
 
 
 def plot_comparison(runs: dict, path: Path, title: str | None = None) -> Path:

@@ -39,7 +39,6 @@ same); argparse errors exit with 2 as well.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shlex
 import sys
 import time
@@ -48,7 +47,7 @@ from pathlib import Path
 
 import jax
 
-from ._config import TuningConfig, load_config
+from ._config import TuningConfig, field_defaults, load_config
 from ._config_checks import DTYPES, METHODS
 
 
@@ -67,9 +66,9 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 # The defaults from the dataclass fields, not from an instance: TuningConfig() validates
 # itself, which starts JAX's backend, and the XLA CPU options of main() must come first.
 _CONFIG_DEFAULTS = {
-    f.name: f.default
-    for f in dataclasses.fields(TuningConfig)
-    if f.name
+    name: default
+    for name, default in field_defaults().items()
+    if name
     in (
         "axis",
         "steps",
@@ -228,6 +227,8 @@ def main(argv=None) -> int:
             resume=args.resume,
             progress=not args.no_progress,
             stop_after=args.stop_after,
+            # Compiles ahead and the worst-case searches on a worker thread (tuning._background).
+            background=True,
         )
     except jh.batch.TooManyFailuresError as err:
         print(f"error: {err}", file=sys.stderr)

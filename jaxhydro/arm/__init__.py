@@ -71,8 +71,37 @@ from ._params import arm_from_reference_pose as arm_from_reference_pose
 from ._params import arm_provenance as arm_provenance
 from ._params import load_arm as load_arm
 from ._params import read_arm_file as read_arm_file
+from ._sweep import ArmSweepResult as ArmSweepResult
+from ._sweep import arm_batch_size as arm_batch_size
+from ._sweep import run_arm_sweep as run_arm_sweep
+from ._tip_loads import SOIL_LEVER_RATIO as SOIL_LEVER_RATIO
+from ._tip_loads import AbstractTipLoad as AbstractTipLoad
+from ._tip_loads import ConstantTipForce as ConstantTipForce
+from ._tip_loads import TipSoilLoad as TipSoilLoad
+from ._tip_loads import tip_soil as tip_soil
+from ._tip_path import DIG_CYCLE_DURATIONS as DIG_CYCLE_DURATIONS
+from ._tip_path import DIG_CYCLE_PHASES as DIG_CYCLE_PHASES
+from ._tip_path import TipPath as TipPath
+from ._tip_path import TipPathReference as TipPathReference
+from ._tip_path import check_tip_path as check_tip_path
+from ._tip_path import dig_cycle_path as dig_cycle_path
+from ._tip_path import tip_angle as tip_angle
+from ._tip_path import tip_inverse_kinematics as tip_inverse_kinematics
+from ._tip_path import tip_path_joint_angles as tip_path_joint_angles
+from ._tip_path import tip_path_references as tip_path_references
+from ._tip_path import wrist_position as wrist_position
+from ._uncertainty import ARM_AXIS_QUANTITIES as ARM_AXIS_QUANTITIES
+from ._uncertainty import MINI_PAYLOAD_MAX as MINI_PAYLOAD_MAX
+from ._uncertainty import NOT_ON_ARM as NOT_ON_ARM
+from ._uncertainty import ArmUncertainty as ArmUncertainty
+from ._uncertainty import add_tip_payload as add_tip_payload
+from ._uncertainty import sample_arms as sample_arms
 
 __all__ = [
+    "AbstractTipLoad",
+    "add_tip_payload",
+    "ARM_AXIS_QUANTITIES",
+    "arm_batch_size",
     "arm_from_reference_pose",
     "arm_joint_acceleration",
     "arm_plant_provenance",
@@ -86,18 +115,25 @@ __all__ = [
     "ARMS",
     "ArmSimulationResult",
     "ArmState",
+    "ArmSweepResult",
     "ArmTrajectory",
+    "ArmUncertainty",
     "AXES",
     "axis_cylinder_length",
     "axis_models",
     "bias_forces",
     "check_arm",
     "check_pose",
+    "check_tip_path",
+    "ConstantTipForce",
     "coriolis_matrix",
     "cylinder_lengths",
     "cylinder_moment_arms",
     "default_supply",
     "design_arm_control",
+    "DIG_CYCLE_DURATIONS",
+    "dig_cycle_path",
+    "DIG_CYCLE_PHASES",
     "four_bar",
     "gravity_loads",
     "gravity_torques",
@@ -116,6 +152,8 @@ __all__ = [
     "load_arm_plant",
     "lock_joints",
     "mass_matrix",
+    "MINI_PAYLOAD_MAX",
+    "NOT_ON_ARM",
     "PARAMETER_UNITS",
     "PIN_NAMES",
     "piston_positions",
@@ -129,15 +167,27 @@ __all__ = [
     "relief_limit_pressure",
     "RELIEF_SHARPNESS",
     "rotate",
+    "run_arm_sweep",
+    "sample_arms",
     "simulate_arm",
+    "SOIL_LEVER_RATIO",
     "stack_axes",
     "stack_control",
     "stack_models",
     "supply_flows",
     "SUPPLY_UNITS",
     "SupplyParams",
+    "tip_angle",
     "tip_force_torques",
+    "tip_inverse_kinematics",
     "tip_jacobian",
+    "tip_path_joint_angles",
+    "tip_path_references",
     "tip_position",
+    "tip_soil",
+    "TipPath",
+    "TipPathReference",
+    "TipSoilLoad",
     "within_strokes",
+    "wrist_position",
 ]

@@ -39,7 +39,14 @@ from ._hydraulics import (
     holding_state,
     relief_limit_pressure,
 )
-from ._kinematics import joint_angles_from_lengths, linkage_margin, piston_positions, tip_position
+from ._kinematics import (
+    joint_angles_from_lengths,
+    linkage_margin,
+    piston_positions,
+    tip_jacobian,
+    tip_position,
+)
+from ._tip_loads import AbstractTipLoad
 
 _RK4_TABLEAU = _explicit_tableau(RK4())  # (a_lower, b_sol, c) as floats
 
@@ -70,6 +77,7 @@ class ArmTrajectory(eqx.Module):
     force: Float[Array, "n 3"]  # hydraulic forces A1 p1 - A2 p2 [N]
     force_desired: Float[Array, "n 3"]  # desired forces F_d [N]
     tip: Float[Array, "n 2"]  # bucket tip position [m]
+    tip_force: Float[Array, "n 2"]  # force on the bucket tip (F_x, F_y) [N], world frame
 
 
 class ArmSimulationResult(eqx.Module):
@@ -156,25 +164,38 @@ def initial_pose(plant: ArmPlant, references: Sequence[AbstractReference]) -> Ar
     return joint_angles_from_lengths(y0 + g.retracted_length, g)
 
 
+def _tip_force(load, t, state: ArmState, g):
+    # a constant force (or None) as it is; a tip load at the tip's position and velocity
+    if not isinstance(load, AbstractTipLoad):
+        return load
+    velocity = tip_jacobian(state.q, g) @ state.qd
+    return load(t, tip_position(state.q, g), velocity)
+
+
 def _arm_rate(elapsed, state: ArmState, args) -> ArmState:
-    # the arm's field a time ``elapsed`` [s] into the period, the commands held
-    u, spool_start, plant, tip_force = args
+    # the arm's field a time ``elapsed`` [s] into the period starting at t0, the commands held
+    u, spool_start, plant, tip_load, t0 = args
     spools = spool_position(u, spool_start, elapsed, plant.axes.spool_time_constant)
-    return arm_vector_field(state, spools, plant, tip_force)
+    force = _tip_force(tip_load, t0 + elapsed, state, plant.arm.geometry)
+    return arm_vector_field(state, spools, plant, force)
 
 
-def _rk4_period(state: ArmState, u, spool_start, plant: ArmPlant, tip_force, period, substeps):
+def _rk4_period(
+    state: ArmState, u, spool_start, plant: ArmPlant, tip_load, t0, period, substeps, unroll
+):
     """RK4 over one period with the commands held (the single axis's unrolled stages,
     :func:`jaxhydro.plant._period._explicit_rk_step`), pressures projected after each
-    substep; ``substeps`` equal steps in a ``fori_loop``."""
+    substep; ``substeps`` equal steps, unrolled or in a ``fori_loop``."""
     h = period / substeps
-    args = (u, spool_start, plant, tip_force)
+    args = (u, spool_start, plant, tip_load, t0)
 
     def substep(i, state):
         return _clip(_explicit_rk_step(_RK4_TABLEAU, i * h, h, state, args, rate=_arm_rate), plant)
 
-    # A loop over the substeps, not unrolled: the arm's field (mass matrix and bias forces by
-    # forward-mode derivatives) is large, and one copy compiles much faster.
+    if unroll:
+        for i in range(substeps):
+            state = substep(i, state)
+        return state
     return jax.lax.fori_loop(0, substeps, substep, state)
 
 
@@ -200,7 +221,7 @@ def simulate_arm(
     references: Sequence[AbstractReference],
     *,
     options: SimulationOptions = SimulationOptions(),
-    tip_force: Float[ArrayLike, "2"] | None = None,
+    tip_force: Float[ArrayLike, "2"] | AbstractTipLoad | None = None,
     initial_state: ArmState | None = None,
     save_trajectory: bool = True,
 ) -> ArmSimulationResult:
@@ -213,9 +234,13 @@ def simulate_arm(
     - ``model``: the three axes' nominal models stacked (:func:`stack_models`,
       :func:`pose_models`).
     - ``references``: the boom's, stick's and bucket's piston references y_d(t) [m].
-    - ``options``: duration, control period, substeps (``solver``/``integrator`` other than
-      fixed-step RK4 are refused), scored window and status thresholds.
-    - ``tip_force``: a constant force on the bucket tip ``(F_x, F_y)`` [N]; default none.
+    - ``options``: duration, control period, substeps (``unroll_substeps=True`` unrolls
+      them in the program: faster batched runs, longer compiles; default a loop;
+      ``solver``/``integrator`` other than fixed-step RK4 are refused), scored window and
+      status thresholds.
+    - ``tip_force``: a constant force on the bucket tip ``(F_x, F_y)`` [N], or a tip load
+      (:class:`~jaxhydro.arm.AbstractTipLoad`, e.g. the soil, :class:`TipSoilLoad`) evaluated
+      at every stage at the tip's position and velocity; default none.
     - ``initial_state``: default the arm at rest at the references' start pose with the
       pressures that hold it (:func:`~jaxhydro.arm.holding_state`).
     - ``save_trajectory``: also return the sampled :class:`ArmTrajectory`.
@@ -254,10 +279,12 @@ def simulate_arm(
     loop0 = ArmLoopState(state0, observer0, controller0, zero, zero)
     acc0 = jax.tree.map(lambda x: x + zero, init_accumulator(dtype))
     period = options.control_period
+    unroll = bool(options.unroll_substeps)  # None (default): a loop
     final_start = options.duration * 0.9
     stroke_tol = options.stroke_tolerance * g.stroke
-    if tip_force is not None:
+    if tip_force is not None and not isinstance(tip_force, AbstractTipLoad):
         tip_force = jnp.asarray(tip_force, dtype)
+    zero_force = jnp.zeros(2, dtype)
 
     def axis_control(ctrl, obs_state, ctrl_state, m, t, k, ref, meas):
         force_m = hydraulic_force(meas.p_cap, meas.p_rod, m)
@@ -277,7 +304,9 @@ def simulate_arm(
         out, obs_next, ctrl_next = jax.vmap(axis_control, in_axes=(0, 0, 0, 0, None, None, 0, 0))(
             control, loop.observer, loop.controller, model, t, k, tuple(refs.T), meas
         )
-        s_next = _rk4_period(s, out.u, loop.spool, plant, tip_force, period, options.substeps)
+        s_next = _rk4_period(
+            s, out.u, loop.spool, plant, tip_force, t, period, options.substeps, unroll
+        )
         spool_next = spool_position(out.u, loop.spool, period, axes.spool_time_constant)
         force = hydraulic_force(s.p_cap, s.p_rod, axes)
         du = jnp.where(k > 0, out.u - loop.u, 0.0)
@@ -305,6 +334,7 @@ def simulate_arm(
             record = ArmTrajectory(
                 t, s.q, s.qd, y, refs[:, 0], s.p_cap, s.p_rod, s.p_supply, out.u, force,
                 out.force_desired, tip_position(s.q, g),
+                zero_force if tip_force is None else zero_force + _tip_force(tip_force, t, s, g),
             )  # fmt: skip
         loop_next = ArmLoopState(s_next, obs_next, ctrl_next, spool_next, out.u)
         return (loop_next, acc, status, pinned), record

@@ -82,4 +82,33 @@ def auto_chunk_size(
     return max(1, min(size, -(-n // devices)))
 
 
-__all__ = ["auto_chunk_size", "l2_cache_bytes"]
+def run_chunks(n: int, chunk_size: int, call, collect, bar=None) -> None:
+    """Run ``call(index)`` on each chunk of ``chunk_size`` sample indices of ``range(n)`` (the
+    last chunk padded with copies of its first index, so that every call has one shape) and
+    ``collect(outputs, count)`` on each chunk's outputs with its number of real samples.
+
+    Each chunk is dispatched (JAX runs it asynchronously) before the previous one is
+    collected: at most two chunks are in flight and the host's work overlaps the computation.
+    ``bar``: a :class:`~jaxhydro.io._cli.Progress`, told when the first call has compiled and
+    closed at the end.
+    """
+    pending = None
+    try:
+        for start in range(0, n, chunk_size):
+            stop = min(start + chunk_size, n)
+            index = np.arange(start, start + chunk_size)
+            index = np.where(index < stop, index, start)
+            current = (call(index), stop - start)
+            if bar is not None:
+                bar.compiled()  # jit compiles synchronously at the first call
+            if pending is not None:
+                collect(*pending)
+            pending = current
+        if pending is not None:
+            collect(*pending)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+__all__ = ["auto_chunk_size", "l2_cache_bytes", "run_chunks"]

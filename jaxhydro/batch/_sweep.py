@@ -57,7 +57,7 @@ from ..loop._metrics import METRIC_NAMES, AbstractMetric, Metrics
 from ..loop._options import SimulationOptions
 from ..loop._references import check_reference
 from ..loop._sensors import AbstractSensor
-from ._chunks import auto_chunk_size
+from ._chunks import auto_chunk_size, run_chunks
 from ._scenarios import Scenarios
 
 _BATCH_AXIS = "batch"
@@ -82,16 +82,21 @@ class SweepResult(eqx.Module):
 
     def failure_reasons(self) -> list[str]:
         """Reason per sample: ``"ok"``, ``status_message`` text or ``"non-finite metrics"``."""
-        ok = self.ok
-        out = []
-        for s, good in zip(np.asarray(self.status), ok, strict=True):
-            if good:
-                out.append("ok")
-            elif s != RESULTS.ok:
-                out.append(status_message(int(s)))
-            else:
-                out.append("non-finite metrics")
-        return out
+        return failure_reasons(self.status, self.ok)
+
+
+def failure_reasons(status, ok) -> list[str]:
+    """Reason per sample: ``"ok"`` where ``ok``, else the ``status`` bits' message
+    (:func:`~jaxhydro.loop.status_message`), or ``"non-finite metrics"`` with no bit set."""
+    out = []
+    for s, good in zip(np.asarray(status), np.asarray(ok), strict=True):
+        if good:
+            out.append("ok")
+        elif s != RESULTS.ok:
+            out.append(status_message(int(s)))
+        else:
+            out.append("non-finite metrics")
+    return out
 
 
 def _cast(tree, dtype):
@@ -342,7 +347,6 @@ def run_sweep(
     model_dev = jax.tree.map(put_shared, model)
     gains_dev = jax.tree.map(put_shared, gains_np) if gains_axis is None else None
 
-    starts = range(0, n, chunk_size)
     bar = None
     if progress:
         from ..io._cli import Progress
@@ -351,48 +355,30 @@ def run_sweep(
         bar = Progress(n, "sweep", "sample")
     metric_parts, status_parts, extra_parts = [], [], []
 
-    def collect(pending):
-        (chunk_metrics, status, extra), count = pending
+    def call(index):
+        def take(x):
+            return put_batch(np.asarray(x)[index])
+
+        return fn(
+            jax.tree.map(take, plant_np),
+            take(p1_np),
+            take(p2_np),
+            take(keys_np),
+            jax.tree.map(take, task_np),
+            gains_dev if gains_axis is None else jax.tree.map(take, gains_np),
+            model_dev,
+            numbers,
+        )
+
+    def collect(outputs, count):
+        chunk_metrics, status, extra = outputs
         metric_parts.append(jax.tree.map(lambda x: _to_host(x)[:count], chunk_metrics))
         status_parts.append(_to_host(status)[:count])
         extra_parts.append(jax.tree.map(lambda x: _to_host(x)[:count], extra))
         if bar is not None:
             bar.update(count)
 
-    pending = None
-    try:
-        for start in starts:
-            stop = min(start + chunk_size, n)
-            # Pad the last chunk with copies of its first (valid) sample; dropped in collect.
-            index = np.arange(start, start + chunk_size)
-            index = np.where(index < stop, index, start)
-
-            def take(x, index=index):
-                return put_batch(np.asarray(x)[index])
-
-            args = (
-                jax.tree.map(take, plant_np),
-                take(p1_np),
-                take(p2_np),
-                take(keys_np),
-                jax.tree.map(take, task_np),
-                gains_dev if gains_axis is None else jax.tree.map(take, gains_np),
-                model_dev,
-                numbers,
-            )
-            # Dispatch this chunk (asynchronous), then fetch the previous one: at most two
-            # chunks in flight, and the host work overlaps the computation.
-            current = (fn(*args), stop - start)
-            if bar is not None:
-                bar.compiled()  # jit compiles synchronously at the first call
-            if pending is not None:
-                collect(pending)
-            pending = current
-        if pending is not None:
-            collect(pending)
-    finally:
-        if bar is not None:
-            bar.close()
+    run_chunks(n, chunk_size, call, collect, bar)
     concat = functools.partial(jax.tree.map, lambda *xs: np.concatenate(xs))
     return SweepResult(
         concat(*metric_parts),
