@@ -4,8 +4,9 @@ In one process, interleaved: ``--n`` mini arms (link masses and the pump's flow 
 independent uniform factors in [0.8, 1.2], seed 0) run through ``jax.vmap`` of
 :func:`jaxhydro.arm.simulate_arm` with the design gains at the start pose, and ``--n`` boom
 plants of the default uncertainty box through :func:`jaxhydro.run_sweep` with the boom's design
-gains, both over ``--duration`` seconds of 2 ms control periods with RK4 x 6 (substeps
-unrolled in both), float64, without trajectories. Reported: the compile time of each program
+gains, both over ``--duration`` seconds of 2 ms control periods with RK4 x 6 (each with its
+default: a substep loop for the arm, unrolled substeps for the axis's sweep), float64, without
+trajectories. Reported: the compile time of each program
 (``jax.monitoring``), the median wall time of ``--repeats`` calls after it, the cost per
 sample-step, and the arm's cost per arm-step as a multiple of one axis's cost per step.
 
@@ -15,7 +16,6 @@ Writes markdown to ``--out`` (default ``runs/bench/arm.md``). ``--quick``: a smo
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import statistics
 import sys
 from pathlib import Path
@@ -87,11 +87,8 @@ def main(argv=None) -> int:
     q0 = arm.initial_pose(plant, refs)
     control, model = arm.design_arm_control(plant, q0)
 
-    # Substeps unrolled, as run_sweep does for batched forward runs of one axis.
-    arm_options = dataclasses.replace(options, unroll_substeps=True)
-
     def run_arm(p):
-        r = arm.simulate_arm(p, control, model, refs, options=arm_options, save_trajectory=False)
+        r = arm.simulate_arm(p, control, model, refs, options=options, save_trajectory=False)
         return r.metrics.rms_position_error_m, r.status
 
     arm_fn = jax.jit(jax.vmap(run_arm))
@@ -116,7 +113,7 @@ def main(argv=None) -> int:
     body = [
         f"{args.n} mini arms (link masses and pump flow x U(0.8, 1.2)) through `jax.vmap` of "
         f"`simulate_arm`, and {args.n} boom plants of the default box through `run_sweep`, "
-        f"{args.duration:g} s ({steps} control periods), RK4 x 6 (substeps unrolled), "
+        f"{args.duration:g} s ({steps} control periods), RK4 x 6 (each with its default substeps), "
         f"float64, one process; median of {args.repeats} calls after the first.",
         "",
         markdown_table(["run", "compile [s]", "wall [s]", "us per sample-step"], rows),

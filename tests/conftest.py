@@ -48,6 +48,9 @@ What only the slow tier checks (run it before a change to these lands):
   early phase's minibatch sizes and the learning curve's plants in a run (the schedule
   itself is in the default tier); the paired acceptance test undoing steps in a run (its
   decision functions are in the default tier, test_tuning_transforms.py);
+- a tuning run with the CLI's worker thread against one without it, bit for bit (the worker's
+  ordering, errors and compile-ahead are in the default tier, and the default tier's CLI run
+  uses the worker);
 - the training programs' text being the same for every seed; the forward sweep sharded over
   two host devices against one device;
 - sweeps over uncertain arms: chunked against a loop of ``simulate_arm``, a NaN arm flagged

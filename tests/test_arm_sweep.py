@@ -171,7 +171,7 @@ def test_sample_arms_refuses_bad_configuration():
 # The sweep: four arms over 0.1 s (50 control periods, RK4 x 2) through small moves of all
 # three cylinders, the design at the start pose shared.
 N_ARMS = 4
-# Substeps in a loop (the default, unrolled, compiles longer: test_default_unrolls_substeps).
+# Substeps in a loop (the default; test_default_keeps_the_substep_loop).
 OPTIONS = jh.SimulationOptions(duration=0.1, metric_start=0.0, substeps=2, unroll_substeps=False)
 
 
@@ -256,9 +256,9 @@ def test_run_arm_sweep_refuses_bad_input(arm_case):
         run_arm_sweep(arms, control, model, refs, options=OPTIONS, chunk_size=0)
 
 
-def test_default_unrolls_substeps(arm_case, monkeypatch):
-    """``unroll_substeps=None`` runs the sweep's program with the substeps unrolled, as
-    ``run_sweep`` does (the unrolled substeps equal the loop: tests/test_arm_loop.py)."""
+def test_default_keeps_the_substep_loop(arm_case, monkeypatch):
+    """``unroll_substeps`` reaches the sweep's program as given: ``None`` (the loop) by default,
+    ``True`` unrolled (the unrolled substeps equal the loop: tests/test_arm_loop.py)."""
     arms, refs, control, model = arm_case
     seen = []
 
@@ -267,7 +267,7 @@ def test_default_unrolls_substeps(arm_case, monkeypatch):
         raise RuntimeError("recorded")
 
     monkeypatch.setattr(arm_sweep, "_chunk_function", record)
-    for unroll, expected in ((None, True), (False, False)):
+    for unroll, expected in ((None, None), (True, True)):
         options = jh.SimulationOptions(
             duration=0.1, metric_start=0.0, substeps=2, unroll_substeps=unroll
         )

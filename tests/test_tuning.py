@@ -1197,6 +1197,7 @@ def test_compile_ahead_leaves_the_program_for_the_later_call():
     np.testing.assert_array_equal(np.asarray(y), np.asarray(jax.jit(f)(x + 1.0, jnp.asarray(3.0))))
 
 
+@pytest.mark.slow
 def test_background_run_gives_the_inline_runs_outputs_and_compiles_each_update_once(tmp_path):
     """A run with the background worker (the CLI's) writes the same gains, validation and
     worst-case check, bit for bit, as the same run with everything on the main thread; the

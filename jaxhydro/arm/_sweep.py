@@ -12,7 +12,6 @@ in ``status`` and ``axis_status`` and its metrics are whatever its run produced.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from collections.abc import Sequence
 
@@ -125,8 +124,8 @@ def run_arm_sweep(
       (:func:`~jaxhydro.arm.design_arm_control`), shared by every arm; cast to the arms'
       float dtype.
     - ``references``: the boom's, stick's and bucket's piston references, shared.
-    - ``options``: as for ``simulate_arm``; ``unroll_substeps=None`` (default) unrolls the
-      substeps, as :func:`~jaxhydro.run_sweep` does for batched forward runs.
+    - ``options``: as for ``simulate_arm`` (substeps in a loop unless
+      ``unroll_substeps=True``: unrolled, the arm compiles longer and runs no faster).
     - ``tip_force``: a constant force on the bucket tip ``(F_x, F_y)`` [N], one for all arms
       (shape ``(2,)``) or one per arm (``(N, 2)``); default none.
     - ``chunk_size``: arms per compiled call; default :func:`~jaxhydro.auto_chunk_size`
@@ -140,8 +139,6 @@ def run_arm_sweep(
     (a solver other than fixed-step RK4, not three references).
     """
     n = arm_batch_size(plants)
-    if options.unroll_substeps is None:  # batched forward runs: unrolled substeps are fastest
-        options = dataclasses.replace(options, unroll_substeps=True)
     dtype = jnp.result_type(plants.axes.area_cap)
     control = _cast(control, dtype)
     model = _cast(model, dtype)
