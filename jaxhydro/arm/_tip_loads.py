@@ -40,7 +40,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .._util import all_concrete as _all_concrete
 from .._util import float_array as _float_array
-from ..plant._loads import SoilParams, _rise, load_soil
+from ..plant._loads import SoilParams, load_soil, soil_window
 
 SOIL_LEVER_RATIO = 3.0  # r: tool travel per cylinder travel of jaxhydro/data/soil.toml [1]
 
@@ -96,12 +96,6 @@ class TipSoilLoad(AbstractTipLoad):
             if not bool(jnp.all(self.ramp_time >= 0)):
                 raise ValueError("TipSoilLoad.ramp_time: must be >= 0 s")
 
-    def _window(self, t):
-        # w(t): SoilContactLoad's window, the same quintic steps
-        t = jnp.asarray(t, self.surface.dtype)
-        on = _rise(t, self.engaged_from, self.ramp_time)
-        return on * (1.0 - _rise(t, self.engaged_until, self.ramp_time))
-
     def __call__(self, t, tip, tip_velocity):
         s = self.soil
         depth = jnp.maximum(self.surface - tip[1], 0.0)
@@ -109,7 +103,9 @@ class TipSoilLoad(AbstractTipLoad):
         normal = jnp.maximum(depth * (s.stiffness + s.damping * rate), 0.0)
         cutting = depth * (s.cutting_linear + s.cutting_quadratic * depth)
         along = -cutting * jnp.tanh(tip_velocity[0] / s.cutting_velocity)
-        return self._window(t) * jnp.stack([along, normal])
+        t = jnp.asarray(t, self.surface.dtype)
+        w = soil_window(t, self.engaged_from, self.engaged_until, self.ramp_time)
+        return w * jnp.stack([along, normal])
 
 
 def tip_soil(

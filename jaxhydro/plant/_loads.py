@@ -78,6 +78,12 @@ def _rise(t: Array, t0: Array, rise_time: Array) -> Array:
     return jnp.where(smooth, _smoothstep((t - t0) / safe), (t >= t0).astype(safe.dtype))
 
 
+def soil_window(t: Array, engaged_from, engaged_until, ramp_time) -> Array:
+    """w(t) in [0, 1]: 0 before ``engaged_from``, rising to 1 over ``ramp_time`` [s], back to 0
+    over ``ramp_time`` after ``engaged_until`` (quintic steps; hard switches if 0)."""
+    return _rise(t, engaged_from, ramp_time) * (1.0 - _rise(t, engaged_until, ramp_time))
+
+
 class StepLoad(AbstractLoad):
     """A load ``force`` [N] arriving at ``time`` t0 (e.g. the bucket meeting a rock).
 
@@ -350,9 +356,7 @@ class SoilContactLoad(AbstractLoad):
     def window(self, t: ArrayLike) -> Array:
         """w(t) in [0, 1]: whether the soil is present (class docstring)."""
         t = jnp.asarray(t, self.contact_position.dtype)
-        on = _rise(t, self.engaged_from, self.ramp_time)
-        off = _rise(t, self.engaged_until, self.ramp_time)
-        return on * (1.0 - off)
+        return soil_window(t, self.engaged_from, self.engaged_until, self.ramp_time)
 
     def __call__(self, t, position, velocity):
         return float(self.direction) * self.window(t) * self.resistance(position, velocity)
