@@ -1,19 +1,31 @@
 """The coupled arm in closed loop: ``python -m experiments.arm``.
 
-    python -m experiments.arm [--duration S] [--out DIR] [--overwrite]
+    python -m experiments.arm [--task dig_cycle|move] [--soil NAME,...] [--surface M]
+                              [--duration S] [--out DIR] [--overwrite]
 
-Runs the mini arm (``jaxhydro/data/arm_mini.toml`` on the shipped boom, stick and bucket axes)
-through one simultaneous move of all three cylinders (boom out, stick in, bucket out, minimum-
-jerk moves that overlap in time) with the paper's controller and observer on each axis and the
-design-rule gains at the start pose (:func:`jaxhydro.arm.design_arm_control`), twice: with the
-shipped pump (one fixed-displacement pump for all three valves) and with an unlimited one (the
-constant-supply limit), so that what the shared pump does to the tracking shows.
+The mini arm (``jaxhydro/data/arm_mini.toml`` on the shipped boom, stick and bucket axes) with
+the paper's controller and observer on each axis and the design-rule gains at the start pose
+(:func:`jaxhydro.arm.design_arm_control`), on one of two tasks:
 
-Writes to ``--out`` (default ``runs/arm/``), as one set (an existing run directory needs
-``--overwrite``): ``summary.json`` (per supply and axis: RMS and maximum position error, status),
-``report.md``, ``strobe.png`` (the links at evenly spaced instants and the bucket tip's path) and
-``trajectories.png`` (piston positions against their references, position errors, valve
-commands, chamber and supply pressures).
+- ``dig_cycle`` (default): the bucket tip through the digging cycle of
+  :func:`jaxhydro.arm.dig_cycle_path` (approach, penetrate, drag, curl, lift, dump, return),
+  the cylinder references from the tip path through inverse kinematics, on the shipped pump:
+  once in the air and once in each soil of ``--soil`` (names of ``jaxhydro/data/soil.toml``),
+  the soil acting at the cutting edge below the surface y = ``--surface`` (default 0, the
+  ground the path is laid out for; :class:`jaxhydro.arm.TipSoilLoad`). The tip tracking
+  error is the distance of the bucket tip from the path.
+- ``move``: one simultaneous move of all three cylinders (boom out, stick in, bucket out,
+  minimum-jerk moves that overlap in time), with the shipped pump (one fixed-displacement pump
+  for all three valves) and with an unlimited one (the constant-supply limit), so that what the
+  shared pump does to the tracking shows.
+
+Writes to ``--out`` (default ``runs/arm/<task>``), as one set (an existing run directory needs
+``--overwrite``): ``summary.json`` (per run and axis: RMS and maximum position error, status;
+per run: lowest supply pressure, largest tip force, and on the dig cycle the tip tracking
+error), ``report.md``, ``strobe.png`` (the links at evenly spaced instants and the bucket tip's
+path), ``trajectories.png`` (piston positions against their references, position errors, valve
+commands, chamber and supply pressures, joint angles, tip force) and, on the dig cycle,
+``dig_cycle.gif`` (an animation of the arm along the cycle in the first soil).
 """
 
 from __future__ import annotations
@@ -35,19 +47,47 @@ from jaxhydro.io._files import OutputDir, atomic_write_json, atomic_write_text  
 MOVES = (0.12, -0.10, 0.08)  # piston travel of boom, stick, bucket [m]
 STARTS = (0.3, 0.6, 0.9)  # start of each move [s]
 MOVE_TIME = 1.5  # duration of each move [s]
+DIG_START = 0.3  # the dig cycle's first move starts here [s]
+DIG_TAIL = 0.5  # simulated time after the cycle's end [s]
+GROUND = 0.0  # ground surface height of the dig cycle [m]
+DEFAULT_SOILS = ("loose_sand", "medium_clay")
+TASKS = ("dig_cycle", "move")
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m experiments.arm",
-        description="The mini arm's three axes in closed loop through one simultaneous move, "
-        "with the shared pump and with an unlimited one.",
+        description="The mini arm's three axes in closed loop: the bucket tip through a dig "
+        "cycle in the air and in soils, or one simultaneous move of the three cylinders with "
+        "the shared pump and with an unlimited one.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--duration", type=float, default=3.5, help="simulated time [s]")
-    p.add_argument("--out", type=Path, default=Path("runs") / "arm")
+    p.add_argument("--task", choices=TASKS, default="dig_cycle")
+    p.add_argument(
+        "--soil",
+        default=",".join(DEFAULT_SOILS),
+        help="dig cycle: comma-separated soils of jaxhydro/data/soil.toml",
+    )
+    p.add_argument(
+        "--surface",
+        type=float,
+        default=GROUND,
+        help="dig cycle: height of the soil surface [m]; the path is laid out for a ground at "
+        "0, so a lower surface is a shallower cut",
+    )
+    p.add_argument(
+        "--duration", type=float, default=None, help="simulated time [s] (default: the task's)"
+    )
+    p.add_argument("--out", type=Path, default=None, help="default runs/arm/<task>")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run's outputs")
     return p
+
+
+def minimum_duration(task: str) -> float:
+    """The shortest simulated time that holds the task's whole reference [s]."""
+    if task == "move":
+        return max(STARTS) + MOVE_TIME
+    return DIG_START + float(np.sum(arm.DIG_CYCLE_DURATIONS))
 
 
 def references(plant: arm.ArmPlant):
@@ -60,25 +100,58 @@ def references(plant: arm.ArmPlant):
     ]
 
 
-def run(duration: float) -> dict:
-    """Both supplies' results: ``{name: (plant, ArmSimulationResult)}``."""
+def _simulate(plant, refs, options, tip_loads):
+    """One design and one compiled program per tip-load type: ``{name: result}``."""
+    control, model = arm.design_arm_control(plant, arm.initial_pose(plant, refs))
+    programs = {}
+    out = {}
+    for name, load in tip_loads.items():
+        kind = type(load)
+        if kind not in programs:
+            programs[kind] = jax.jit(
+                lambda c, f: arm.simulate_arm(plant, c, model, refs, options=options, tip_force=f)
+            )
+        out[name] = programs[kind](control, load)
+    return out
+
+
+def run_move(duration: float) -> dict:
+    """Both supplies' results: ``{name: (plant, path or None, ArmSimulationResult)}``."""
     options = jh.SimulationOptions(duration=duration, metric_start=0.0)
     out = {}
     for name, constant in (("shared pump", False), ("unlimited pump", True)):
         plant = arm.load_arm_plant("mini", constant_supply=constant)
-        refs = references(plant)
-        control, model = arm.design_arm_control(plant, arm.initial_pose(plant, refs))
-        result = jax.jit(
-            lambda c, p=plant, r=refs, m=model: arm.simulate_arm(p, c, m, r, options=options)
-        )(control)
-        out[name] = (plant, result)
+        result = _simulate(plant, references(plant), options, {name: None})[name]
+        out[name] = (plant, None, result)
     return out
+
+
+def run_dig(duration: float, soils, surface: float = GROUND) -> dict:
+    """The dig cycle in the air and in each soil with its surface at height ``surface`` [m]:
+    ``{name: (plant, path, result)}``."""
+    plant = arm.load_arm_plant("mini")
+    g = plant.arm.geometry
+    path = arm.dig_cycle_path(g, ground=GROUND, start_time=DIG_START)
+    refs = arm.tip_path_references(path, g)
+    options = jh.SimulationOptions(duration=duration, metric_start=0.0)
+    loads = {"air": None}
+    loads.update({s: arm.TipSoilLoad(surface, arm.tip_soil(s)) for s in soils})
+    results = _simulate(plant, refs, options, loads)
+    return {name: (plant, path, r) for name, r in results.items()}
+
+
+def tip_errors(path, result) -> np.ndarray:
+    """Distance of the bucket tip from the path at every sample [m]."""
+    tr = result.trajectory
+    want = np.asarray(jax.vmap(lambda t: path(t)[0][:2])(tr.t))
+    return np.linalg.norm(np.asarray(tr.tip) - want, axis=1)
 
 
 def summary(results: dict) -> dict:
     rows = {}
-    for name, (_, r) in results.items():
-        rows[name] = {
+    for name, (_, path, r) in results.items():
+        tr = r.trajectory
+        row = {
             axis: {
                 "rms_position_error_m": float(r.metrics.rms_position_error_m[i]),
                 "max_position_error_m": float(r.metrics.max_position_error_m[i]),
@@ -86,15 +159,21 @@ def summary(results: dict) -> dict:
             }
             for i, axis in enumerate(arm.AXES)
         }
-        tr = r.trajectory
-        rows[name]["supply_pressure_min_Pa"] = float(np.min(np.asarray(tr.p_supply)))
+        row["supply_pressure_min_Pa"] = float(np.min(np.asarray(tr.p_supply)))
+        row["tip_force_max_N"] = [float(x) for x in np.max(np.abs(np.asarray(tr.tip_force)), 0)]
+        if path is not None:
+            e = tip_errors(path, r)
+            row["tip_error_rms_m"] = float(np.sqrt(np.mean(e**2)))
+            row["tip_error_max_m"] = float(np.max(e))
+        rows[name] = row
     return rows
 
 
-def report(s: dict, command: str) -> str:
-    lines = ["# The mini arm in closed loop", "", f"Command: `{command}`", ""]
+def report(s: dict, command: str, task: str) -> str:
+    title = "the dig cycle" if task == "dig_cycle" else "one simultaneous move"
+    lines = [f"# The mini arm in closed loop: {title}", "", f"Command: `{command}`", ""]
     lines += [
-        "| supply | axis | RMS error [mm] | max error [mm] | status |",
+        "| run | axis | RMS error [mm] | max error [mm] | status |",
         "|---|---|---|---|---|",
     ]
     for name, row in s.items():
@@ -104,94 +183,80 @@ def report(s: dict, command: str) -> str:
                 f"| {name} | {axis} | {a['rms_position_error_m'] * 1e3:.3f} | "
                 f"{a['max_position_error_m'] * 1e3:.3f} | {a['status']} |"
             )
+    lines += [
+        "",
+        "| run | lowest supply [MPa] | largest tip force x, y [kN] | tip error RMS, max [mm] |",
+        "|---|---|---|---|",
+    ]
     for name, row in s.items():
+        fx, fy = (f / 1e3 for f in row["tip_force_max_N"])
+        tip = (
+            f"{row['tip_error_rms_m'] * 1e3:.2f}, {row['tip_error_max_m'] * 1e3:.2f}"
+            if "tip_error_rms_m" in row
+            else "-"
+        )
         lines.append(
-            f"\n{name}: lowest supply pressure {row['supply_pressure_min_Pa'] / 1e6:.2f} MPa."
+            f"| {name} | {row['supply_pressure_min_Pa'] / 1e6:.2f} | {fx:.2f}, {fy:.2f} | {tip} |"
         )
     lines += ["", "![strobe](strobe.png)", "", "![trajectories](trajectories.png)", ""]
+    if task == "dig_cycle":
+        lines += ["![animation](dig_cycle.gif)", ""]
     return "\n".join(lines)
-
-
-def figures(outdir: OutputDir, results: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    plant, r = results["shared pump"]
-    tr = r.trajectory
-    g = plant.arm.geometry
-    points = np.asarray(jax.vmap(lambda q: arm.joint_positions(q, g))(tr.q))  # [n, 4, 2]
-    fig, ax = plt.subplots(figsize=(7, 5))
-    n = points.shape[0]
-    for k, i in enumerate(np.linspace(0, n - 1, 12).astype(int)):
-        ax.plot(points[i, :, 0], points[i, :, 1], "-o", color=plt.cm.viridis(k / 11), lw=2, ms=3)
-    ax.plot(points[:, 3, 0], points[:, 3, 1], "k:", lw=1, label="bucket tip")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title("mini arm, shared pump: links every 1/11 of the run (dark = start)")
-    ax.legend()
-    fig.savefig(outdir.file("strobe.png"), dpi=120, bbox_inches="tight")
-    plt.close(fig)
-
-    fig, axes = plt.subplots(4, 1, figsize=(9, 11), sharex=True)
-    for name, style in (("shared pump", "-"), ("unlimited pump", "--")):
-        _, res = results[name]
-        t = np.asarray(res.trajectory.t)
-        for i, axis in enumerate(arm.AXES):
-            y = np.asarray(res.trajectory.position[:, i])
-            e = y - np.asarray(res.trajectory.reference[:, i])
-            c = f"C{i}"
-            axes[0].plot(t, y * 1e3, style, color=c, label=f"{axis}, {name}")
-            axes[1].plot(t, e * 1e3, style, color=c, label=f"{axis}, {name}")
-            axes[2].plot(t, np.asarray(res.trajectory.u[:, i]), style, color=c)
-        axes[3].plot(
-            t, np.asarray(res.trajectory.p_supply) / 1e6, style, color="k", label=f"supply, {name}"
-        )
-    t = np.asarray(tr.t)
-    for i in range(3):
-        axes[0].plot(t, np.asarray(tr.reference[:, i]) * 1e3, ":", color="gray")
-        axes[3].plot(t, np.asarray(tr.p_cap[:, i]) / 1e6, color=f"C{i}", lw=0.8)
-        axes[3].plot(t, np.asarray(tr.p_rod[:, i]) / 1e6, color=f"C{i}", lw=0.8, alpha=0.5)
-    axes[0].set_ylabel("piston [mm]")
-    axes[1].set_ylabel("error [mm]")
-    axes[2].set_ylabel("valve command [V]")
-    axes[3].set_ylabel("pressure [MPa]")
-    axes[3].set_xlabel("t [s]")
-    axes[0].legend(fontsize=7, ncol=2)
-    axes[3].legend(fontsize=7)
-    fig.savefig(outdir.file("trajectories.png"), dpi=110, bbox_inches="tight")
-    plt.close(fig)
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    needed = max(STARTS) + MOVE_TIME
-    if not args.duration >= needed:
+    needed = minimum_duration(args.task)
+    duration = needed + DIG_TAIL if args.duration is None else args.duration
+    if not duration >= needed:
         parser.error(
-            f"--duration: must be at least {needed:g} s (the moves' end), got {args.duration}"
+            f"--duration: must be at least {needed:g} s (the {args.task} task's end), got "
+            f"{args.duration}"
         )
+    soils = tuple(s.strip() for s in args.soil.split(",") if s.strip())
+    if args.task == "dig_cycle":
+        if not soils:
+            parser.error("--soil: name at least one soil")
+        if not np.isfinite(args.surface):
+            parser.error(f"--surface: must be a finite height [m], got {args.surface}")
+        for name in soils:
+            try:
+                arm.tip_soil(name)
+            except ValueError as err:
+                parser.error(f"--soil: {err}")
+    out = Path("runs") / "arm" / args.task if args.out is None else args.out
     command = "python -m experiments.arm " + " ".join(sys.argv[1:] if argv is None else argv)
     try:
-        outdir = OutputDir(args.out, command, overwrite=args.overwrite)
+        outdir = OutputDir(out, command, overwrite=args.overwrite)
     except ValueError as err:
         parser.error(str(err))
+    from experiments._arm_figures import animation, figures
+
     with outdir:
-        results = run(args.duration)
+        if args.task == "dig_cycle":
+            results = run_dig(duration, soils, args.surface)
+        else:
+            results = run_move(duration)
         s = summary(results)
         atomic_write_json(outdir.file("summary.json"), s)
-        atomic_write_text(outdir.file("report.md"), report(s, command.strip()))
-        figures(outdir, results)
+        atomic_write_text(outdir.file("report.md"), report(s, command.strip(), args.task))
+        figures(outdir, results, args.task, args.surface)
+        if args.task == "dig_cycle":
+            animation(outdir, results, soils[0], args.surface)
         outdir.commit()
     for name, row in s.items():
         errs = ", ".join(f"{a} {row[a]['rms_position_error_m'] * 1e3:.3f}" for a in arm.AXES)
+        tip = (
+            f"; tip error RMS {row['tip_error_rms_m'] * 1e3:.2f} mm"
+            if "tip_error_rms_m" in row
+            else ""
+        )
         print(
             f"{name}: RMS position error [mm] {errs}; lowest supply pressure "
-            f"{row['supply_pressure_min_Pa'] / 1e6:.2f} MPa"
+            f"{row['supply_pressure_min_Pa'] / 1e6:.2f} MPa{tip}"
         )
-    print(f"outputs in {args.out}")
+    print(f"outputs in {out}")
     return 0
 
 

@@ -59,7 +59,8 @@ What only the slow tier checks (run it before a change to these lands):
 - the arm's closed loop under a tip load: a constant one against the constant force, the soil
   pushing a descending tip back (the tip loads' force laws are in the default tier);
 - the arm's closed loop following a bucket-tip path (the path's inverse kinematics, its
-  exact derivatives and its workspace checks are in the default tier);
+  exact derivatives and its workspace checks are in the default tier), and the arm
+  experiment's dig cycle in the air and in two soils (its refusals are in the default tier);
 - the impact gradient through ``solver="etdrk4p"`` (not the default; the default's is in the
   default tier);
 - RK4 with projected stages (``solver="rk4p"``, not the default) against the independent

@@ -149,12 +149,24 @@ def test_simulate_arm_refuses_bad_configuration():
         arm_loop.simulate_arm(plant, control, model, outside)
 
 
-def test_arm_experiment_refuses_a_short_duration_and_a_taken_directory(tmp_path, capsys):
+def test_arm_experiment_refuses_a_short_duration_an_unknown_soil_and_a_taken_directory(
+    tmp_path, capsys
+):
     from experiments import arm as experiment
 
+    for task, shortest in (("move", "2.4"), ("dig_cycle", "15.3")):
+        with pytest.raises(SystemExit) as err:
+            experiment.main(["--task", task, "--duration", "1.0", "--out", str(tmp_path / "a")])
+        message = capsys.readouterr().err
+        assert err.value.code == 2 and f"--duration: must be at least {shortest} s" in message
     with pytest.raises(SystemExit) as err:
-        experiment.main(["--duration", "1.0", "--out", str(tmp_path / "a")])
-    assert err.value.code == 2 and "--duration: must be at least 2.4 s" in capsys.readouterr().err
+        experiment.main(["--soil", "loose_sand,peat", "--out", str(tmp_path / "b")])
+    message = capsys.readouterr().err
+    assert err.value.code == 2 and "--soil" in message and "'peat'" in message
+    assert "medium_clay" in message  # the shipped soils are named
+    with pytest.raises(SystemExit) as err:
+        experiment.main(["--surface", "nan", "--out", str(tmp_path / "c")])
+    assert err.value.code == 2 and "--surface: must be a finite height" in capsys.readouterr().err
     taken = tmp_path / "taken"
     taken.mkdir()
     (taken / "other.txt").write_text("another run's output")
@@ -170,13 +182,51 @@ def test_arm_experiment_writes_its_outputs_and_the_shared_pump_sags(tmp_path):
     from experiments import arm as experiment
 
     out = tmp_path / "arm"
-    assert experiment.main(["--out", str(out)]) == 0
+    assert experiment.main(["--task", "move", "--out", str(out)]) == 0
     for name in ("summary.json", "report.md", "strobe.png", "trajectories.png"):
         assert (out / name).is_file(), name
     summary = json.loads((out / "summary.json").read_text())
     shared, unlimited = summary["shared pump"], summary["unlimited pump"]
     assert shared["supply_pressure_min_Pa"] < unlimited["supply_pressure_min_Pa"]
     for row in (shared, unlimited):
+        assert row["tip_force_max_N"] == [0.0, 0.0]
         for axis in ("boom", "stick", "bucket"):
             assert row[axis]["status"] == jh.RESULTS(0).message
             assert row[axis]["max_position_error_m"] < 1e-3  # within 1 mm on every axis
+
+
+@pytest.mark.slow
+def test_arm_experiment_digs_in_the_air_and_in_soils(tmp_path):
+    """The dig cycle: the air run tracks and feels no tip force; in loose sand the soil pushes
+    on the tip and every axis still tracks; in medium clay the drag needs more force than the
+    stick has (its valve saturates) and the stick's error is an order of magnitude larger."""
+    import json
+
+    from PIL import Image
+
+    from experiments import arm as experiment
+
+    out = tmp_path / "dig"
+    assert experiment.main(["--out", str(out)]) == 0
+    for name in ("summary.json", "report.md", "strobe.png", "trajectories.png"):
+        assert (out / name).is_file(), name
+    with Image.open(out / "dig_cycle.gif") as gif:
+        assert gif.n_frames == experiment_frames()
+    s = json.loads((out / "summary.json").read_text())
+    assert list(s) == ["air", "loose_sand", "medium_clay"]
+    air, sand, clay = s["air"], s["loose_sand"], s["medium_clay"]
+    assert air["tip_force_max_N"] == [0.0, 0.0]
+    assert min(sand["tip_force_max_N"]) > 500.0 and min(clay["tip_force_max_N"]) > 500.0
+    for row in (air, sand):
+        for axis in ("boom", "stick", "bucket"):
+            assert row[axis]["status"] == jh.RESULTS(0).message, (axis, row[axis])
+            assert row[axis]["max_position_error_m"] < 5e-3
+    assert air["tip_error_max_m"] < 0.01 < clay["tip_error_max_m"]
+    assert sand["stick"]["rms_position_error_m"] > air["stick"]["rms_position_error_m"]
+    assert clay["stick"]["rms_position_error_m"] > 10 * sand["stick"]["rms_position_error_m"]
+
+
+def experiment_frames():
+    from experiments import _arm_figures
+
+    return _arm_figures.FRAMES
