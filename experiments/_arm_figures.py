@@ -28,6 +28,11 @@ def _points(plant, result) -> np.ndarray:
     return np.asarray(jax.vmap(lambda q: arm.joint_positions(q, g))(result.trajectory.q))
 
 
+def path_tips(path, t) -> np.ndarray:
+    """The path's bucket-tip positions (x, y) at the times ``t`` [s], [n, 2] [m]."""
+    return np.asarray(jax.vmap(lambda s: path(s)[0][:2])(t))
+
+
 def _phase_of(path, t: np.ndarray) -> np.ndarray:
     """Index of the dig-cycle phase at each time (0 before the first, last after it)."""
     times = np.asarray(path.times)
@@ -59,7 +64,7 @@ def strobe(ax, plant, path, result, name, ground=None):
             ax.plot(points[i, :, 0], points[i, :, 1], "-o", color=cmap(k), lw=2, ms=3)
         for k, label in enumerate(labels):
             ax.plot([], [], color=cmap(k), lw=2, label=label)
-        want = np.asarray(jax.vmap(lambda s: path(s)[0][:2])(result.trajectory.t))
+        want = path_tips(path, result.trajectory.t)
         ax.plot(want[:, 0], want[:, 1], color="gray", lw=3, alpha=0.4, label="tip path")
     else:
         for k, i in enumerate(picks):
@@ -109,8 +114,8 @@ def figures(outdir, results: dict, task: str, surface: float = 0.0) -> None:
         f = np.asarray(tr.tip_force)
         axes[5].plot(t, f[:, 0] / 1e3, style, color="C3", label=f"F_x, {name}")
         axes[5].plot(t, f[:, 1] / 1e3, style, color="C4", label=f"F_y, {name}")
-    _, _, first = results[names[-1]]
-    tr = first.trajectory
+    _, _, last = results[names[-1]]
+    tr = last.trajectory
     t = np.asarray(tr.t)
     for i in range(3):
         axes[0].plot(t, np.asarray(tr.reference[:, i]) * 1e3, ":", color="gray")
@@ -144,7 +149,7 @@ def animation(outdir, results: dict, name: str, ground: float) -> None:
     tr = r.trajectory
     t = np.asarray(tr.t)
     force = np.asarray(tr.tip_force)
-    want = np.asarray(jax.vmap(lambda s: path(s)[0][:2])(tr.t))
+    want = path_tips(path, tr.t)
     picks = np.linspace(0, len(t) - 1, FRAMES).astype(int)
     fig, ax = plt.subplots(figsize=(6.5, 5))
     _ground(ax, points, ground)

@@ -41,6 +41,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import jaxhydro as jh  # noqa: E402
+from experiments._arm_figures import animation, figures, path_tips  # noqa: E402
 from jaxhydro import arm  # noqa: E402
 from jaxhydro.io._files import OutputDir, atomic_write_json, atomic_write_text  # noqa: E402
 
@@ -101,18 +102,13 @@ def references(plant: arm.ArmPlant):
 
 
 def _simulate(plant, refs, options, tip_loads):
-    """One design and one compiled program per tip-load type: ``{name: result}``."""
+    """One design, and the runs ``{name: result}`` of each tip load (``jax.jit`` compiles once
+    per kind of load: the air's ``None``, the soils' :class:`~jaxhydro.arm.TipSoilLoad`)."""
     control, model = arm.design_arm_control(plant, arm.initial_pose(plant, refs))
-    programs = {}
-    out = {}
-    for name, load in tip_loads.items():
-        kind = type(load)
-        if kind not in programs:
-            programs[kind] = jax.jit(
-                lambda c, f: arm.simulate_arm(plant, c, model, refs, options=options, tip_force=f)
-            )
-        out[name] = programs[kind](control, load)
-    return out
+    program = jax.jit(
+        lambda c, f: arm.simulate_arm(plant, c, model, refs, options=options, tip_force=f)
+    )
+    return {name: program(control, load) for name, load in tip_loads.items()}
 
 
 def run_move(duration: float) -> dict:
@@ -143,8 +139,7 @@ def run_dig(duration: float, soils, surface: float = GROUND) -> dict:
 def tip_errors(path, result) -> np.ndarray:
     """Distance of the bucket tip from the path at every sample [m]."""
     tr = result.trajectory
-    want = np.asarray(jax.vmap(lambda t: path(t)[0][:2])(tr.t))
-    return np.linalg.norm(np.asarray(tr.tip) - want, axis=1)
+    return np.linalg.norm(np.asarray(tr.tip) - path_tips(path, tr.t), axis=1)
 
 
 def summary(results: dict) -> dict:
@@ -231,8 +226,6 @@ def main(argv=None) -> int:
         outdir = OutputDir(out, command, overwrite=args.overwrite)
     except ValueError as err:
         parser.error(str(err))
-    from experiments._arm_figures import animation, figures
-
     with outdir:
         if args.task == "dig_cycle":
             results = run_dig(duration, soils, args.surface)
