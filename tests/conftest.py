@@ -21,8 +21,9 @@ The README's test command (what CI runs) skips the **slow tier**: end-to-end run
 whose parts have a test of their own in the default tier. They are the quick modes of the
 benchmark and experiment scripts that regenerate the README's tables, the training step split
 over two host devices, the runs of two training options that are off by default (adversarial
-training, iterate averaging), the worst-case search under sampled tasks, and notebooks 02-05
-(sensitivity, the tuning walkthrough, scaling, identification). Each compiles its own
+training, iterate averaging), the worst-case search under sampled tasks, the notebooks
+(the paper reproduction, sensitivity, the tuning walkthrough, scaling, identification) and
+the documentation build. Each compiles its own
 training or sweep programs, most in a subprocess or a notebook kernel. ``--slow`` runs them
 too (the whole suite), ``--slow -m slow`` only them. A test joins the tier by
 ``@pytest.mark.slow``, a notebook by ``SLOW_NOTEBOOKS``.
@@ -65,7 +66,13 @@ What only the slow tier checks (run it before a change to these lands):
   default tier);
 - RK4 with projected stages (``solver="rk4p"``, not the default) against the independent
   reference on every open-loop case (its projection is in the default tier);
-- notebooks 02-05 as documents that run.
+- the notebooks as documents that run (their API paths: test_paper_simulation.py,
+  test_gradients.py, test_tuning.py, test_sweep.py and test_estimation.py);
+- ``mkdocs build --strict`` and the rendered API pages (the docs' links, cited files, API
+  names and headings are checked in the default tier, test_docs.py), and the extension example
+  of docs/simulation.md (the same kinds of component: test_components.py);
+- a second process loading the compilation cache with identical results (the cache's
+  switches and directories are in the default tier, test_cache.py);
 """
 
 import os
@@ -96,9 +103,11 @@ _MIN_COMPILE_TIME_S = "0.5"  # programs compiled faster than this are not stored
 
 
 # Notebooks of the slow tier (nbmake items have no decorator): their API paths are tested in
-# test_gradients.py, test_tuning.py, test_sweep.py and test_estimation.py.
+# test_paper_simulation.py, test_gradients.py, test_tuning.py, test_sweep.py and
+# test_estimation.py.
 SLOW_NOTEBOOKS = frozenset(
     {
+        "01_paper_reproduction.ipynb",
         "02_sensitivity.ipynb",
         "03_tuning_walkthrough.ipynb",
         "04_scaling.ipynb",
@@ -112,7 +121,7 @@ def pytest_addoption(parser):
         "--slow",
         action="store_true",
         default=False,
-        help="also run the slow tier (end-to-end runs, benchmark quick modes, notebooks 02-05)",
+        help="also run the slow tier (end-to-end runs, benchmark quick modes, notebooks)",
     )
 
 

@@ -42,6 +42,7 @@ def _run(cache_dir, env_extra=None, program="loop"):
     return run_json(_SCRIPT, devices=1, args=(cache_dir, program), env=env)
 
 
+@pytest.mark.slow
 def test_second_run_loads_from_the_cache_with_identical_results(tmp_path):
     cache = tmp_path / "xla"
     first = _run(cache)

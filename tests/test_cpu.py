@@ -1,7 +1,8 @@
 """jaxhydro.configure_cpu: XLA CPU options set before JAX starts, never over the user's own.
 
 The option takes effect only in a fresh process (JAX reads XLA_FLAGS once), so the checks run
-small Python subprocesses (~3 s each, no compilation).
+small Python subprocesses (~3 s each, no compilation). One process tries several settings in
+turn (each before JAX's backend starts), then starts the backend under the last one.
 """
 
 import json
@@ -15,21 +16,34 @@ import pytest
 
 import jaxhydro as jh
 
+# argv[1]: JSON list of [devices, XLA_FLAGS or None, multi_output_fusion or None]. Each case
+# starts from those XLA_FLAGS and JAX's default device count; the last case's settings stay,
+# and the device count JAX then starts with is reported with it (each case reports the device
+# count it asked JAX for, -1: JAX's default of one).
 _PROBE = """
 import json, os, sys
-import jaxhydro as jh
-kwargs = {} if sys.argv[2] == "default" else {"multi_output_fusion": sys.argv[2] == "1"}
-info = jh.configure_cpu(devices=int(sys.argv[1]) if sys.argv[1] != "none" else None, **kwargs)
 import jax
-print(json.dumps({"info": info, "env": os.environ.get("XLA_FLAGS", ""),
-                  "devices": jax.device_count()}))
+import jaxhydro as jh
+out = []
+for devices, flags, mof in json.loads(sys.argv[1]):
+    if flags is None:
+        os.environ.pop("XLA_FLAGS", None)
+    else:
+        os.environ["XLA_FLAGS"] = flags
+    jax.config.update("jax_num_cpu_devices", -1)
+    kwargs = {} if mof is None else {"multi_output_fusion": mof}
+    info = jh.configure_cpu(devices=devices, **kwargs)
+    env = os.environ.get("XLA_FLAGS", "")
+    out.append({"info": info, "env": env, "num_cpu_devices": jax.config.jax_num_cpu_devices})
+out[-1]["devices"] = jax.device_count()
+print(json.dumps(out))
 """
 
 
 MOF = "xla_cpu_use_multi_output_fusion"
 
 
-def _run_python(code: str, *args: str, xla_flags=None, timeout=120) -> dict:
+def _run_python(code: str, *args: str, xla_flags=None, timeout=120):
     """Run ``code`` in a fresh Python without the caller's XLA settings; its last line's JSON."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
     if xla_flags is not None:
@@ -45,23 +59,22 @@ def _run_python(code: str, *args: str, xla_flags=None, timeout=120) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def _probe(devices, xla_flags=None, multi_output_fusion=None):
-    mof = {None: "default", True: "1", False: "0"}[multi_output_fusion]
-    return _run_python(_PROBE, str(devices), mof, xla_flags=xla_flags)
+def _probe(*cases):
+    """configure_cpu's result and XLA_FLAGS per case (devices, user XLA_FLAGS, fusion)."""
+    return _run_python(_PROBE, json.dumps([list(c) for c in cases]))
 
 
 def test_sets_options_when_user_set_none():
-    r = _probe(2)
+    fused, plain = _probe((2, None, True), (2, None, None))
     option = f"{jh.io._cpu.SMALL_WHILE_LOOP_OPTION}={jh.io._cpu.DEFAULT_SMALL_WHILE_LOOP_BYTES}"
     # multi-output fusion is opt-in (it slows reverse-mode gradients down)
-    assert r["env"] == f"--xla_backend_extra_options={option}"
-    assert r["devices"] == 2
-    assert r["info"]["applied"] == [option, "jax_num_cpu_devices=2"]
-    assert r["info"]["kept"] == []
+    assert plain["env"] == f"--xla_backend_extra_options={option}"
+    assert plain["devices"] == 2
+    assert plain["info"]["applied"] == [option, "jax_num_cpu_devices=2"]
+    assert plain["info"]["kept"] == []
     assert jh.io._cpu.MULTI_OUTPUT_FUSION_OPTION == MOF
-    r = _probe(2, multi_output_fusion=True)
-    assert r["env"] == f"--xla_backend_extra_options={option},{MOF}"
-    assert r["info"]["applied"] == [option, MOF, "jax_num_cpu_devices=2"]
+    assert fused["env"] == f"--xla_backend_extra_options={option},{MOF}"
+    assert fused["info"]["applied"] == [option, MOF, "jax_num_cpu_devices=2"]
 
 
 def test_keeps_and_merges_user_flags():
@@ -69,25 +82,28 @@ def test_keeps_and_merges_user_flags():
         "--xla_force_host_platform_device_count=3 "
         "--xla_backend_extra_options=xla_cpu_disable_loop_unrolling=false"
     )
-    r = _probe(2, user, multi_output_fusion=True)
+    user_threshold = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=4096"
+    user_both = f"--xla_backend_extra_options={MOF},xla_cpu_small_while_loop_byte_threshold=64"
+    untouched, merged, both, r = _probe(
+        (None, user_threshold, False),
+        (None, user_threshold, True),
+        (None, user_both, True),
+        (2, user, True),
+    )
     assert r["devices"] == 3  # the user's device count wins over devices=2
     option = f"{jh.io._cpu.SMALL_WHILE_LOOP_OPTION}={jh.io._cpu.DEFAULT_SMALL_WHILE_LOOP_BYTES}"
     # merged into the user's own extra-options flag, nothing removed
     assert r["env"] == user + "," + option + "," + MOF
     assert any("device_count=3" in k for k in r["info"]["kept"])
 
-    user_threshold = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=4096"
-    r = _probe("none", user_threshold, multi_output_fusion=False)
-    assert r["env"] == user_threshold  # untouched
-    assert r["devices"] == 1
-    assert r["info"]["applied"] == [] and len(r["info"]["kept"]) == 1
-    r = _probe("none", user_threshold, multi_output_fusion=True)  # kept; the fusion merged
-    assert r["env"] == user_threshold + "," + MOF
-    assert r["info"]["applied"] == [MOF] and len(r["info"]["kept"]) == 1
-    user_both = f"--xla_backend_extra_options={MOF},xla_cpu_small_while_loop_byte_threshold=64"
-    r = _probe("none", user_both, multi_output_fusion=True)
-    assert r["env"] == user_both
-    assert r["info"]["applied"] == [] and len(r["info"]["kept"]) == 2
+    assert untouched["env"] == user_threshold
+    assert untouched["info"]["applied"] == [] and len(untouched["info"]["kept"]) == 1
+    assert merged["env"] == user_threshold + "," + MOF  # kept; the fusion merged
+    assert merged["info"]["applied"] == [MOF] and len(merged["info"]["kept"]) == 1
+    assert both["env"] == user_both
+    assert both["info"]["applied"] == [] and len(both["info"]["kept"]) == 2
+    # Without devices=, JAX keeps its default of one device.
+    assert [r["num_cpu_devices"] for r in (untouched, merged, both)] == [-1, -1, -1]
 
 
 def test_warns_once_jax_has_started():

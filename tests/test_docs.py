@@ -5,6 +5,8 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 README_LIMIT = 12_000  # bytes
@@ -181,6 +183,7 @@ def test_design_notes_pointers_name_a_heading():
     assert not missing, "docs/design.md has no heading for:\n" + "\n".join(missing)
 
 
+@pytest.mark.slow
 def test_mkdocs_build_strict(tmp_path):
     # mkdocs, mkdocstrings and mkdocstrings-python are in the [test] extras.
     site = tmp_path / "site"

@@ -5,6 +5,7 @@ import re
 import shlex
 
 import numpy as np
+import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -157,6 +158,7 @@ def test_headline_numbers_are_in_the_tables_their_commands_write():
             )
 
 
+@pytest.mark.slow
 def test_extension_example_runs(capsys):
     """The worked extension (a reference, a load, a controller, a metric) in the docs."""
     page = DOCS / "simulation.md"
