@@ -29,7 +29,10 @@ too (the whole suite), ``--slow -m slow`` only them. A test joins the tier by
 ``@pytest.mark.slow``, a notebook by ``SLOW_NOTEBOOKS``.
 
 What only the slow tier checks (run it before a change to these lands):
-- that each benchmark and experiment script runs end to end and writes its table;
+- that each benchmark and experiment script runs end to end and writes its table; the
+  benchmarks' other checks (tables rebuilt from run folders, reuse of a CMA-ES run, argument
+  checks, help text; the sweep and simulate benchmarks' user errors are in the default
+  tier's CLI error test, test_cli_errors.py);
 - the tuner's training step on two host devices: the single-device costs and gradients, and
   one compile of the update step;
 - adversarial rounds inside ``run_adam`` and their plant buffer across a checkpoint (the
@@ -62,15 +65,19 @@ What only the slow tier checks (run it before a change to these lands):
 - the arm's closed loop following a bucket-tip path (the path's inverse kinematics, its
   exact derivatives and its workspace checks are in the default tier), and the arm
   experiment's dig cycle in the air and in two soils (its refusals are in the default tier);
-- the impact gradient through ``solver="etdrk4p"`` (not the default; the default's is in the
-  default tier);
-- RK4 with projected stages (``solver="rk4p"``, not the default) against the independent
-  reference on every open-loop case (its projection is in the default tier);
+- the integrators that are not the default: the impact gradient through ``solver="etdrk4p"``,
+  RK4 with projected stages (``"rk4p"``) against the independent reference on every open-loop
+  case and its smaller valve-step error, the exponential step's stability at the stiffest
+  corner and its reduction to RK4 without a stiff part, ``integrator="diffeqsolve"`` against
+  the default's steps (the default's accuracy on every case, its impact gradient and the
+  exponential weights are in the default tier);
 - the notebooks as documents that run (their API paths: test_paper_simulation.py,
   test_gradients.py, test_tuning.py, test_sweep.py and test_estimation.py);
 - ``mkdocs build --strict`` and the rendered API pages (the docs' links, cited files, API
   names and headings are checked in the default tier, test_docs.py), and the extension example
   of docs/simulation.md (the same kinds of component: test_components.py);
+- the sensor noise's Box-Muller transform over every value of its two 23-bit fields (every
+  61st value and random words in the default tier);
 - a second process loading the compilation cache with identical results (the cache's
   switches and directories are in the default tier, test_cache.py);
 """

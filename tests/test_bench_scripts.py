@@ -7,6 +7,9 @@ import re
 import pytest
 from _bench_helpers import run_benchmark
 
+# The benchmark scripts are developer tools: all their tests are in the slow tier.
+pytestmark = pytest.mark.slow
+
 
 def _rows(text):
     return [

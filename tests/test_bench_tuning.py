@@ -9,6 +9,9 @@ from _bench_helpers import run_benchmark
 
 from tuning._config import TuningConfig, load_config
 
+# The benchmark scripts are developer tools: all their tests are in the slow tier.
+pytestmark = pytest.mark.slow
+
 
 def _bench_tuning(args):
     proc = run_benchmark("bench_tuning", args)

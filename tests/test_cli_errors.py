@@ -215,6 +215,7 @@ def test_help_of_the_tuner_and_other_clis_shows_defaults_without_markup(capsys):
         assert "``" not in out and ":func:" not in out and "issue" not in out.lower()
 
 
+@pytest.mark.slow
 def test_help_of_benchmarks_shows_a_run_directory_default_and_no_markup():
     """The benchmarks write under runs/bench/ unless --out names a file (their committed
     tables change only then); their help has no markup."""

@@ -171,6 +171,7 @@ def test_chattering_is_flagged_from_the_valve_command(bucket, short_runs):
     assert "chatters" in jh.loop.status_message(int(bang_bang.status))
 
 
+@pytest.mark.slow
 def test_steps_and_diffeqsolve_agree(bucket, short_runs):
     plant, model, gains = bucket
     steps = short_runs[0](plant, gains)

@@ -345,11 +345,12 @@ def test_float64_noise_is_the_float32_erfinv_draw_cast():
     np.testing.assert_array_equal(np.asarray(z), np.asarray(ref, np.float64))
 
 
-def test_box_muller_against_numpy_and_over_every_word():
+def _check_box_muller(stride: int):
     """The float32 transform against numpy's float64 log, cos and sin of the same words
     (an independent evaluation of ``r cos theta``, ``r sin theta``), for random words and for
-    every value of the radius's 23 bits and of the angle's: finite, within 4 eps of the
-    radius, the extreme radius sqrt(2 ln 2^23), and a symmetric angle grid."""
+    every ``stride``-th value of the radius's 23 bits and of the angle's (and both ends):
+    finite, within 4 eps of the radius, the extreme radius sqrt(2 ln 2^23), and a symmetric
+    angle grid."""
     from jaxhydro.loop._sensors import box_muller_from_bits
 
     eps = np.finfo(np.float32).eps
@@ -361,10 +362,13 @@ def test_box_muller_against_numpy_and_over_every_word():
         theta = 2 * np.pi * (k1 + 0.5) * 2.0**-23
         return r, r * np.cos(theta), r * np.sin(theta)
 
+    def words(k):
+        return (np.asarray(k, np.uint32) << np.uint32(9)) | np.uint32(0x1FF)
+
     f = jax.jit(jax.vmap(box_muller_from_bits))
     rng = np.random.default_rng(9)
     w = rng.integers(0, 2**32, size=(2, 200_000), dtype=np.uint32)
-    every = (np.arange(2**23, dtype=np.uint32) << np.uint32(9)) | np.uint32(0x1FF)
+    every = words(np.union1d(np.arange(0, 2**23, stride), [2**23 - 1]))
     for w0, w1 in ((w[0], w[1]), (every, rng.permutation(every)), (rng.permutation(every), every)):
         z0, z1 = (np.asarray(x, np.float64) for x in f(jnp.asarray(w0), jnp.asarray(w1)))
         assert np.all(np.isfinite(z0)) and np.all(np.isfinite(z1))
@@ -372,14 +376,26 @@ def test_box_muller_against_numpy_and_over_every_word():
         # errors relative to the radius (the scale of both coordinates), plus a tiny floor
         assert np.max(np.abs(z0 - c) / (r + 1e-30)) < 4 * eps
         assert np.max(np.abs(z1 - s) / (r + 1e-30)) < 4 * eps
-    radius = np.hypot(z0, z1)  # w0 = every word: every radius
+    radius = np.hypot(z0, z1)  # w0 = every word: every radius, both ends included
     assert radius.max() == pytest.approx(np.sqrt(2 * 23 * np.log(2)), rel=1e-6)
     assert radius.min() == 0  # u = 1
     # the angle grid is symmetric: the words k and 2^23 - 1 - k give mirrored angles
-    one = np.full(2**23, (2**22) << 9, np.uint32)  # a fixed radius word
-    a0, a1 = (np.asarray(x) for x in f(jnp.asarray(one), jnp.asarray(every)))
-    np.testing.assert_array_equal(a1, -a1[::-1])
-    np.testing.assert_array_equal(a0, a0[::-1])
+    k = np.arange(0, 2**22, stride)
+    one = jnp.full(k.shape, (2**22) << 9, jnp.uint32)  # a fixed radius word
+    a0, a1 = (np.asarray(x) for x in f(one, jnp.asarray(words(k))))
+    b0, b1 = (np.asarray(x) for x in f(one, jnp.asarray(words(2**23 - 1 - k))))
+    np.testing.assert_array_equal(a1, -b1)
+    np.testing.assert_array_equal(a0, b0)
+
+
+def test_box_muller_against_numpy():
+    """Random words and every 61st value of each 23-bit field (the slow tier: every value)."""
+    _check_box_muller(61)
+
+
+@pytest.mark.slow
+def test_box_muller_over_every_word():
+    _check_box_muller(1)
 
 
 def test_unrolled_threefry_is_jax_threefry_bit_for_bit():

@@ -203,6 +203,7 @@ def test_etd_weights(dtype, rtol):
     assert np.isfinite(g)
 
 
+@pytest.mark.slow
 def test_etdrk4_without_stiff_part_is_rk4():
     """With no orifice flow and no leakage L = 0: the exponential step is the RK4 step."""
     import equinox as eqx
@@ -253,6 +254,7 @@ def test_projected_rk4_matches_independent_reference(case):
         assert e_rest.max() <= REST_TOL, (case, e_rest.max())
 
 
+@pytest.mark.slow
 def test_projected_stages_halve_the_valve_step_error():
     """Projection matters where a stage overshoots the p = 0 gate (valve steps), and only
     there: the end-stop drive is the same with and without it."""
@@ -281,6 +283,7 @@ def _stiffest_case(case: str):
     return (plants, *_references(plants, case))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["extend_to_stop", "retract_to_stop", "zero_pressure_start"])
 def test_exponential_step_is_stable_at_the_stiffest_corner(case):
     """ETDRK4 with 2 steps per period stays stable and rests correctly where the laminar
