@@ -106,7 +106,9 @@ from jaxhydro.io._cache import switched_off  # noqa: E402
 
 _SESSION_DIR_ENV = "JAXHYDRO_TEST_SESSION_CACHE_DIR"  # set by the session's first process
 _SWITCH_ENV = "JAXHYDRO_TEST_COMPILATION_CACHE"  # "0": no cache in the tests
-_MIN_COMPILE_TIME_S = "0.5"  # programs compiled faster than this are not stored
+# Every program is stored, down to single eager operations: the two workers and the
+# subprocesses compile many of the same small ones.
+_MIN_COMPILE_TIME_S = "0"
 
 
 # Notebooks of the slow tier (nbmake items have no decorator): their API paths are tested in
