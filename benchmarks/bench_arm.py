@@ -10,6 +10,13 @@ trajectories. Reported: the compile time of each program
 (``jax.monitoring``), the median wall time of ``--repeats`` calls after it, the cost per
 sample-step, and the arm's cost per arm-step as a multiple of one axis's cost per step.
 
+A second table splits one evaluation of the arm's vector field (``arm_vector_field``, 24 per
+arm-step) into its mechanics (``joint_acceleration``: mass matrix, bias forces, solve) and its
+kinematics (``piston_states``: cylinder lengths and moment arms), beside one axis's vector
+field and three axes' (``plant_vector_field``), each jitted and vmapped over
+:data:`FIELD_STATES` copies of one state (4 with ``--quick``), :data:`FIELD_CALLS`
+evaluations per timed call.
+
 Writes markdown to ``--out`` (default ``runs/bench/arm.md``). ``--quick``: a smoke test.
 """
 
@@ -48,6 +55,69 @@ def _arm_batch(n: int, seed: int):
         return eqx.tree_at(lambda a: a.supply.pump_flow, p, q)
 
     return plant, jax.vmap(one)(mass, pump)
+
+
+FIELD_CALLS = 20  # evaluations per timed call of the field table (dispatch amortised)
+FIELD_STATES = 4096  # states per evaluation in the field table
+
+
+def _field_costs(plant, n: int, repeats: int) -> list[list[str]]:
+    """Rows of the field table: name, ns per sample and evaluation, multiple of one axis's."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import jaxhydro as jh
+    from jaxhydro import arm
+    from jaxhydro.arm._dynamics import joint_acceleration
+    from jaxhydro.arm._hydraulics import piston_states
+    from jaxhydro.plant._cylinder import plant_vector_field
+
+    def batch(tree, *shape):
+        return jax.tree.map(
+            lambda x: jnp.broadcast_to(jnp.asarray(x, float), (*shape, *jnp.shape(x))), tree
+        )
+
+    start = arm.holding_state(jnp.asarray([0.1, -0.3, 0.2]), plant)
+    start = batch(eqx.tree_at(lambda s: s.qd, start, jnp.asarray([0.06, -0.12, 0.6])), n)
+    axis = plant.axis(0)
+    one = jh.plant.PlantState(*(jnp.full((n,), x) for x in (0.1, 0.05, 4e6, 3e6)))
+    three = jax.tree.map(lambda x: jnp.stack([x] * 3, 1), one)
+    cases = {
+        "arm_vector_field": (
+            jax.vmap(lambda s, u: arm.arm_vector_field(s, u, plant)),
+            (start, jnp.ones((n, 3))),
+        ),
+        "of which joint_acceleration (mechanics)": (
+            jax.vmap(lambda q, qd: joint_acceleration(q, qd, qd, plant.arm)),
+            (start.q, start.qd),
+        ),
+        "of which piston_states (kinematics)": (
+            jax.vmap(lambda q, qd: piston_states(q, qd, plant.arm)),
+            (start.q, start.qd),
+        ),
+        "plant_vector_field, one axis": (
+            jax.vmap(plant_vector_field),
+            (one, jnp.ones(n), batch(axis, n)),
+        ),
+        "plant_vector_field, three axes": (
+            jax.vmap(jax.vmap(plant_vector_field)),
+            (three, jnp.ones((n, 3)), batch(axis, n, 3)),
+        ),
+    }
+    costs = {}
+    for name, (fn, fn_args) in cases.items():
+        jitted = jax.jit(fn)
+
+        def call(jitted=jitted, fn_args=fn_args):
+            for _ in range(FIELD_CALLS):
+                out = jitted(*fn_args)
+            jax.block_until_ready(out)
+
+        _, wall, _, _ = timed(call, repeats)
+        costs[name] = statistics.median(wall) / (FIELD_CALLS * n) * 1e9
+    unit = costs["plant_vector_field, one axis"]
+    return [[k, fmt(v, ".3g"), fmt(v / unit, ".3g")] for k, v in costs.items()]
 
 
 def main(argv=None) -> int:
@@ -110,6 +180,7 @@ def main(argv=None) -> int:
         rows.append([name, fmt(compile_s, ".1f"), fmt(walls[name], ".3f")])
         rows[-1].append(fmt(walls[name] / (args.n * steps) * 1e6, ".3g"))
     ratio = walls["arm"] / walls["axis"]
+    field_states = 4 if args.quick else FIELD_STATES
     body = [
         f"{args.n} mini arms (link masses and pump flow x U(0.8, 1.2)) through `jax.vmap` of "
         f"`simulate_arm`, and {args.n} boom plants of the default box through `run_sweep`, "
@@ -119,6 +190,14 @@ def main(argv=None) -> int:
         markdown_table(["run", "compile [s]", "wall [s]", "us per sample-step"], rows),
         "",
         f"Arm-step cost / single-axis step cost: **{ratio:.2f}**.",
+        "",
+        f"One evaluation of the vector field ({field_states} states, float64, median of "
+        f"{args.repeats} timed calls of {FIELD_CALLS} evaluations):",
+        "",
+        markdown_table(
+            ["function", "ns per sample", "x one axis's field"],
+            _field_costs(plant, field_states, args.repeats),
+        ),
     ]
     command = "python -m benchmarks.bench_arm " + " ".join(sys.argv[1:] if argv is None else argv)
     return write_report(args.out, "Arm against one axis", command.strip(), body)

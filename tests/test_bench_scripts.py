@@ -36,10 +36,20 @@ def test_bench_arm_quick_times_the_arm_and_one_axis(tmp_path):
     out = tmp_path / "arm.md"
     proc = run_benchmark("bench_arm", ["--quick", "--out", str(out)])
     assert proc.returncode == 0, proc.stderr
-    rows = _rows(out.read_text())
+    steps, fields = out.read_text().split("One evaluation of the vector field")
+    rows = _rows(steps)
     assert [r[0] for r in rows] == ["arm", "axis"]
     assert all(float(r[2]) > 0 and float(r[3]) > 0 for r in rows)
-    assert re.search(r"Arm-step cost / single-axis step cost: \*\*[0-9.]+\*\*", out.read_text())
+    assert re.search(r"Arm-step cost / single-axis step cost: \*\*[0-9.]+\*\*", steps)
+    rows = _rows(fields)
+    assert [r[0] for r in rows] == [
+        "arm_vector_field",
+        "of which joint_acceleration (mechanics)",
+        "of which piston_states (kinematics)",
+        "plant_vector_field, one axis",
+        "plant_vector_field, three axes",
+    ]
+    assert all(float(r[1]) > 0 for r in rows) and float(rows[3][2]) == 1.0
 
 
 @pytest.mark.slow
