@@ -23,8 +23,8 @@ benchmark and experiment scripts that regenerate the README's tables, the traini
 over two host devices, the runs of two training options that are off by default (adversarial
 training, iterate averaging), the worst-case search under sampled tasks, the notebooks
 (the paper reproduction, sensitivity, the tuning walkthrough, scaling, identification) and
-the documentation build. Each compiles its own
-training or sweep programs, most in a subprocess or a notebook kernel. ``--slow`` runs them
+the documentation build. Each compiles its own training or sweep programs, most in a
+subprocess or a notebook kernel. ``--slow`` runs them
 too (the whole suite), ``--slow -m slow`` only them. A test joins the tier by
 ``@pytest.mark.slow``, a notebook by ``SLOW_NOTEBOOKS``.
 
@@ -79,7 +79,7 @@ What only the slow tier checks (run it before a change to these lands):
 - the sensor noise's Box-Muller transform over every value of its two 23-bit fields (every
   61st value and random words in the default tier);
 - a second process loading the compilation cache with identical results (the cache's
-  switches and directories are in the default tier, test_cache.py);
+  switches and directories are in the default tier, test_cache.py).
 """
 
 import os
