@@ -49,7 +49,7 @@ MOVES = (0.12, -0.10, 0.08)  # piston travel of boom, stick, bucket [m]
 STARTS = (0.3, 0.6, 0.9)  # start of each move [s]
 MOVE_TIME = 1.5  # duration of each move [s]
 DIG_START = 0.3  # the dig cycle's first move starts here [s]
-DIG_TAIL = 0.5  # simulated time after the cycle's end [s]
+TAIL = 0.5  # default simulated time after the task's reference ends [s]
 GROUND = 0.0  # ground surface height of the dig cycle [m]
 DEFAULT_SOILS = ("loose_sand", "medium_clay")
 TASKS = ("dig_cycle", "move")
@@ -203,7 +203,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     needed = minimum_duration(args.task)
-    duration = needed + DIG_TAIL if args.duration is None else args.duration
+    duration = needed + TAIL if args.duration is None else args.duration
     if not duration >= needed:
         parser.error(
             f"--duration: must be at least {needed:g} s (the {args.task} task's end), got "

@@ -205,13 +205,14 @@ def test_arm_experiment_digs_in_the_air_and_in_soils(tmp_path):
     from PIL import Image
 
     from experiments import arm as experiment
+    from experiments._arm_figures import FRAMES
 
     out = tmp_path / "dig"
     assert experiment.main(["--out", str(out)]) == 0
     for name in ("summary.json", "report.md", "strobe.png", "trajectories.png"):
         assert (out / name).is_file(), name
     with Image.open(out / "dig_cycle.gif") as gif:
-        assert gif.n_frames == experiment_frames()
+        assert gif.n_frames == FRAMES
     s = json.loads((out / "summary.json").read_text())
     assert list(s) == ["air", "loose_sand", "medium_clay"]
     air, sand, clay = s["air"], s["loose_sand"], s["medium_clay"]
@@ -224,9 +225,3 @@ def test_arm_experiment_digs_in_the_air_and_in_soils(tmp_path):
     assert air["tip_error_max_m"] < 0.01 < clay["tip_error_max_m"]
     assert sand["stick"]["rms_position_error_m"] > air["stick"]["rms_position_error_m"]
     assert clay["stick"]["rms_position_error_m"] > 10 * sand["stick"]["rms_position_error_m"]
-
-
-def experiment_frames():
-    from experiments import _arm_figures
-
-    return _arm_figures.FRAMES

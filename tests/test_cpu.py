@@ -43,11 +43,9 @@ print(json.dumps(out))
 MOF = "xla_cpu_use_multi_output_fusion"
 
 
-def _run_python(code: str, *args: str, xla_flags=None, timeout=120):
+def _run_python(code: str, *args: str, timeout=120):
     """Run ``code`` in a fresh Python without the caller's XLA settings; its last line's JSON."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
-    if xla_flags is not None:
-        env["XLA_FLAGS"] = xla_flags
     out = subprocess.run(
         [sys.executable, "-c", code, *args],
         env=env,
