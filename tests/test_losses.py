@@ -83,6 +83,42 @@ def test_sample_costs_follow_the_definition():
     assert float(info.failed) == 0.0
 
 
+def test_chattering_limit_adds_a_hinge_above_the_limit_only():
+    # TV rates 5, 95 and 150 V/s (scored over 4 s) against a 100 V/s limit: only the third
+    # sample is above it, by half; its hinge term is w_lim * 0.5.
+    tv = jnp.asarray([20.0, 380.0, 600.0])
+    base = jh.LossConfig(chattering_weight=0.2, chattering_scale_V_per_s=50.0)
+    limited = jh.LossConfig(
+        chattering_weight=0.2,
+        chattering_scale_V_per_s=50.0,
+        chattering_limit_V_per_s=100.0,
+        chattering_limit_weight=3.0,
+    )
+
+    def chattering(config, tv):
+        m = _metrics([1e-3] * 3, tv=tv)
+        return jh.batch.sample_costs(m, jnp.zeros(3, jnp.int32), config, scored_time=4.0)
+
+    rate = np.asarray(tv) / 4.0
+    np.testing.assert_allclose(np.asarray(chattering(base, tv).chattering), 0.2 * rate / 50.0)
+    expected = 0.2 * rate / 50.0 + 3.0 * np.maximum(rate / 100.0 - 1.0, 0.0)
+    got = chattering(limited, tv)
+    np.testing.assert_allclose(np.asarray(got.chattering), expected, rtol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(got.total) - np.asarray(chattering(base, tv).total), [0.0, 0.0, 1.5]
+    )
+    # d cost / d TV: w_TV / (T TV_ref) below the limit, plus w_lim / (T TV_lim) above it,
+    # against central differences
+    grad = np.asarray(jax.grad(lambda x: jnp.sum(chattering(limited, x).total))(tv))
+    np.testing.assert_allclose(grad, [0.001, 0.001, 0.001 + 3.0 / 400.0], rtol=1e-12)
+    for i in (0, 2):
+        d = jnp.zeros(3).at[i].set(1e-3)
+        fd = (
+            jnp.sum(chattering(limited, tv + d).total) - jnp.sum(chattering(limited, tv - d).total)
+        ) / 2e-3
+        np.testing.assert_allclose(float(fd), grad[i], rtol=1e-8)
+
+
 def test_failed_samples_are_masked_without_nan_in_gradients():
     rms = jnp.asarray([1e-3, jnp.nan, 2e-3, 3e-3, jnp.inf])
     status = jnp.asarray([0, 1, 0, 2, 0], jnp.int32)  # sample 3 finite but flagged
@@ -119,7 +155,13 @@ def test_check_failures_threshold_and_message():
 
 @pytest.mark.parametrize(
     "field, value",
-    [("position_scale_m", 0.0), ("force_weight", -1.0), ("cvar_alpha", 1.0)],
+    [
+        ("position_scale_m", 0.0),
+        ("force_weight", -1.0),
+        ("cvar_alpha", 1.0),
+        ("chattering_limit_V_per_s", -1.0),
+        ("chattering_limit_weight", float("nan")),
+    ],
 )
 def test_loss_config_names_bad_field(field, value):
     with pytest.raises(ValueError, match=f"LossConfig.{field}"):

@@ -160,7 +160,7 @@ def _without_wall_time(x):
     return x
 
 
-def _smooth_setup(**changes):
+def _smooth_setup(chattering_limit=None, **changes):
     # Plants that neither chatter nor saturate (narrow box, no noise or spool lag, null initial
     # pressures), as the finite-difference comparison needs a smooth loss.
     table = dict(TINY, samples_train=5, **changes)  # the default precision (float64)
@@ -170,6 +170,8 @@ def _smooth_setup(**changes):
         "coulomb_friction": {"lo": 0.7, "hi": 1.3},
     }
     table["loss"] = {"saturation_weight": 0.0}  # piecewise constant: no derivative to check
+    if chattering_limit is not None:  # else the tuner's own, from the design gains
+        table["loss"]["chattering_limit_V_per_s"] = chattering_limit
     config = tuning.config_from_dict(table)
     return tuning.make_setup(config)
 
@@ -218,8 +220,9 @@ def test_gradient_matches_finite_differences_through_the_whole_loss():
 
 def test_sliding_penalty_adds_relu_of_the_demand_ratio_to_each_sample_cost():
     # onset 0.1: every plant's demand D exceeds 0.1 K, so the term is active on all of them.
-    setup = _smooth_setup(sliding_weight=2.0, sliding_onset=0.1)
-    plain = _smooth_setup(sliding_weight=0.0)
+    # The chattering limit off: its hinge is test_chattering_limit_is_set_from_the_design_gains'.
+    setup = _smooth_setup(0.0, sliding_weight=2.0, sliding_onset=0.1)
+    plain = _smooth_setup(0.0, sliding_weight=0.0)
     obj, batch = setup.objective, setup.pool
     assert plain.objective.sliding is None and obj.sliding.weight == 2.0
     theta = setup.param.init(jnp.float64)
@@ -253,6 +256,28 @@ def test_sliding_penalty_adds_relu_of_the_demand_ratio_to_each_sample_cost():
     e = jnp.zeros_like(vec).at[k].set(h)
     fd = (float(split(unravel(vec + e))[0]) - float(split(unravel(vec - e))[0])) / (2 * h)
     assert fd < 0
+
+
+def test_chattering_limit_is_set_from_the_design_gains():
+    # TV_lim = 0.9 x chattering_limit_ratio x the p95 total variation rate of the design gains
+    # on the first 512 pool plants (here the whole 5-plant pool), from the validation options;
+    # [tuning.loss] chattering_limit_V_per_s replaces it.
+    setup = _smooth_setup()
+    config = setup.config
+    options = config.val_options()
+    gains = setup.param.gains(setup.param.init(jnp.float64))
+    result = jh.run_sweep(setup.pool, gains, setup.model, options=options)
+    assert np.all(np.asarray(result.status) == 0)
+    tv = np.asarray(result.metrics.control_total_variation_V)
+    scored = options.duration - options.metric_start
+    ratio = config.report.chattering_limit_ratio
+    expected = 0.9 * ratio * np.percentile(tv, 95) / scored
+    limit = setup.objective.loss_config.chattering_limit_V_per_s
+    assert limit == pytest.approx(expected, rel=1e-9)
+    # the hinge is active at the design gains for the plants above 1.125x the p95
+    assert 0 < limit < np.max(tv) / scored * ratio
+    assert _smooth_setup(0.0).objective.loss_config.chattering_limit_V_per_s == 0.0
+    assert _smooth_setup(50.0).objective.loss_config.chattering_limit_V_per_s == 50.0
 
 
 # -- the CLI: outputs, compile once, resume, CMA-ES ----------------------------------------

@@ -119,9 +119,11 @@ class TuningConfig:
 
     # -- derived objects ------------------------------------------------------------------
 
-    def loss_config(self) -> jh.LossConfig:
+    def loss_config(self, **defaults) -> jh.LossConfig:
+        """The :class:`jaxhydro.LossConfig` of ``[tuning.loss]``; ``defaults``: values for the
+        fields that ``[tuning.loss]`` leaves out (the setup's chattering limit)."""
         fields = {f.name for f in dataclasses.fields(jh.LossConfig)}
-        kwargs = {}
+        kwargs = dict(defaults)
         for name, value in self.loss:
             if name not in fields:
                 raise ValueError(

@@ -94,11 +94,16 @@ def make_setup(config: TuningConfig) -> Setup:
             weight=float(config.barrier.sliding_weight),
             onset=float(config.barrier.sliding_onset),
         )
+    defaults = {}
+    if "chattering_limit_V_per_s" not in dict(config.loss):  # [tuning.loss] overrides it
+        defaults["chattering_limit_V_per_s"] = design_chattering_limit(
+            config, pool, param, model, dtype
+        )
     objective = Objective(
         param,
         model,
         config.train_options(),
-        config.loss_config(),
+        config.loss_config(**defaults),
         outlier_factor=float(config.optimiser.outlier_factor),
         barrier=barrier,
         sliding=sliding,
@@ -112,6 +117,31 @@ def make_setup(config: TuningConfig) -> Setup:
     return Setup(
         config, nominal, param, objective, pool, val, config.val_options(), uncertainty, dtype
     )
+
+
+DESIGN_TV_SAMPLES = 512  # pool plants whose design-gain chattering sets the loss's limit
+# Where the loss's chattering hinge starts, as a share of the verdict's limit: held-out plants
+# chatter a little more than the training plants the hinge sees (docs/tuning.md, "Loss").
+CHATTERING_MARGIN = 0.9
+
+
+def design_chattering_limit(config: TuningConfig, pool, param, model, dtype) -> float:
+    """The loss's chattering limit TV_lim [V/s] (:class:`jaxhydro.LossConfig`):
+    :data:`CHATTERING_MARGIN` x the report's ``chattering_limit_ratio`` x the p95 total
+    variation rate of the valve command at the
+    design gains, over the first :data:`DESIGN_TV_SAMPLES` training-pool plants (the
+    validation options: the program that the learning curve's sweeps use). The verdict
+    checks the same ratio on the validation set; the loss's hinge keeps the training
+    plants under it (docs/tuning.md, "Loss"); ``[tuning.loss] chattering_limit_V_per_s``
+    replaces it (0: off)."""
+    ratio = config.report.chattering_limit_ratio
+    n = min(DESIGN_TV_SAMPLES, pool.size)
+    options = config.val_options()
+    gains = param.gains(param.init(dtype))
+    sharded = len(jax.devices()) > 1
+    result = jh.run_sweep(pool.take(slice(0, n)), gains, model, options=options, sharded=sharded)
+    p95 = jh.summarize(result)["control_total_variation_V"]["p95"]
+    return float(CHATTERING_MARGIN * ratio * p95 / jh.batch.scored_time(options))
 
 
 def edge_weighted(pool: jh.Scenarios, nominal, uncertainty, config: TuningConfig):

@@ -9,6 +9,8 @@ A closed-loop run is scored by a **per-sample cost** built from its streaming
       + w_TV (TV(u) / T) / TV_ref                  chattering: total variation of the valve
                                                    command per second of the scored window
       + w_sat saturation_fraction                  share of steps with |u_eq20| >= u_max
+      + w_lim max(TV(u) / (T TV_lim) - 1, 0)       chattering above a limit TV_lim [V/s]
+                                                   (off when TV_lim = 0, the default)
 
 with T the scored window (``duration - metric_start``). The batch is aggregated as
 
@@ -60,6 +62,9 @@ class LossConfig(eqx.Module):
     - ``force_weight``, ``force_scale_N``: w_F [-], F_ref [N].
     - ``chattering_weight``, ``chattering_scale_V_per_s``: w_TV [-], TV_ref [V/s].
     - ``saturation_weight``: w_sat [-] on the saturated share of steps.
+    - ``chattering_limit_V_per_s``, ``chattering_limit_weight``: TV_lim [V/s] (0: off) and
+      w_lim [-] of the hinge on the total variation rate above it (the tuner sets
+      TV_lim from the design gains' chattering; docs/tuning.md, "Loss").
     - ``cvar_alpha``: tail level alpha in [0, 1) (0.9: the worst 10 %).
     - ``cvar_weight``: lambda >= 0 (0: the mean only).
     - ``max_failure_fraction``: the largest tolerated share of failed samples in a batch
@@ -79,6 +84,8 @@ class LossConfig(eqx.Module):
     chattering_weight: float = eqx.field(static=True, default=0.25)
     chattering_scale_V_per_s: float = eqx.field(static=True, default=1.0e3)
     saturation_weight: float = eqx.field(static=True, default=1.0)
+    chattering_limit_V_per_s: float = eqx.field(static=True, default=0.0)
+    chattering_limit_weight: float = eqx.field(static=True, default=1.0)
     cvar_alpha: float = eqx.field(static=True, default=0.9)
     cvar_weight: float = eqx.field(static=True, default=1.0)
     max_failure_fraction: float = eqx.field(static=True, default=0.1)
@@ -89,7 +96,15 @@ class LossConfig(eqx.Module):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"LossConfig.{name}: must be finite and > 0, got {v!r}")
-        for name in ("force_weight", "chattering_weight", "saturation_weight", "cvar_weight"):
+        names = (
+            "force_weight",
+            "chattering_weight",
+            "saturation_weight",
+            "cvar_weight",
+            "chattering_limit_V_per_s",
+            "chattering_limit_weight",
+        )
+        for name in names:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"LossConfig.{name}: must be finite and >= 0, got {v!r}")
@@ -168,6 +183,9 @@ def sample_costs(
     position = e**2
     force = config.force_weight * f**2
     chattering = config.chattering_weight * tv_rate / config.chattering_scale_V_per_s
+    if config.chattering_limit_V_per_s > 0:  # static: no term at all when off
+        excess = jnp.maximum(tv_rate / config.chattering_limit_V_per_s - 1.0, 0.0)
+        chattering = chattering + config.chattering_limit_weight * excess
     saturation = config.saturation_weight * safe(metrics.saturation_fraction)
     total = position + force + chattering + saturation
 
