@@ -129,7 +129,8 @@ def test_tuning_cli_has_the_switch():
 
 @pytest.mark.slow
 def test_training_programs_are_the_same_for_every_seed():
-    # A seed-dependent constant in the compiled step (the minibatch key closed over) would
+    # A seed-dependent constant in the compiled step (the minibatch key or the chattering
+    # limit closed over) would
     # give every seed its own cache entry: a later run would compile everything again.
     import jax
     import jax.numpy as jnp
@@ -149,10 +150,10 @@ def test_training_programs_are_the_same_for_every_seed():
             state = optimizer.init(trainable)
         update = make_update(setup, optimizer)
         step, scale = jnp.asarray(0), jnp.asarray(1.0, setup.dtype)
-        args = (trainable, fixed, state, setup.pool, step, scale, None, update.key)
+        args = (trainable, fixed, state, setup.pool, step, scale, None, update.bound)
         pop = make_population_loss(setup)
         vectors = jnp.zeros((2, len(setup.param.trainable)), setup.dtype)
-        pop_args = (vectors, setup.pool, jnp.asarray(0), pop.key)
+        pop_args = (vectors, setup.pool, jnp.asarray(0), pop.bound)
         texts.append((update.jitted.lower(*args).as_text(), pop.jitted.lower(*pop_args).as_text()))
     assert texts[0][0] == texts[1][0]
     assert texts[0][1] == texts[1][1]

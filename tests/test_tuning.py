@@ -272,12 +272,16 @@ def test_chattering_limit_is_set_from_the_design_gains():
     scored = options.duration - options.metric_start
     ratio = config.report.chattering_limit_ratio
     expected = 0.9 * ratio * np.percentile(tv, 95) / scored
-    limit = setup.objective.loss_config.chattering_limit_V_per_s
+    # a traced value of the objective (an argument of the compiled steps), the config's off
+    limit = float(setup.objective.chattering_limit)
+    assert setup.objective.loss_config.chattering_limit_V_per_s == 0.0
     assert limit == pytest.approx(expected, rel=1e-9)
     # the hinge is active at the design gains for the plants above 1.125x the p95
     assert 0 < limit < np.max(tv) / scored * ratio
-    assert _smooth_setup(0.0).objective.loss_config.chattering_limit_V_per_s == 0.0
-    assert _smooth_setup(50.0).objective.loss_config.chattering_limit_V_per_s == 50.0
+    for value in (0.0, 50.0):
+        objective = _smooth_setup(value).objective
+        assert objective.chattering_limit is None
+        assert objective.loss_config.chattering_limit_V_per_s == value
 
 
 # -- the CLI: outputs, compile once, resume, CMA-ES ----------------------------------------

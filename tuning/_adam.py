@@ -199,7 +199,7 @@ class AdamStrategy:
             ("compile_update", self.update),
         ):
             if update is not None and update.jitted._cache_size() == 0:
-                background.submit(name, compile_ahead, update.jitted, *args, update.key)
+                background.submit(name, compile_ahead, update.jitted, *args, update.bound)
 
     def _compiled(self, early: bool) -> None:
         """Wait for the update step's compile ahead (:meth:`precompile`), if one was started."""

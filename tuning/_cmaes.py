@@ -16,7 +16,14 @@ from ._config import TuningConfig
 from ._io import ResumeError
 from ._loop import run_loop
 from ._setup import RunResult, Setup, cached
-from ._steps import key_bound, make_pool_loss, minibatch, monitor_pool
+from ._steps import (
+    bind_constants,
+    key_bound,
+    make_pool_loss,
+    minibatch,
+    monitor_pool,
+    run_constants,
+)
 
 
 def cmaes_generations(config: TuningConfig) -> int:
@@ -27,14 +34,16 @@ def cmaes_generations(config: TuningConfig) -> int:
 
 def make_population_loss(setup: Setup):
     """Jitted ``(vectors [P, n], pool, generation) -> losses [P], failed [P]``."""
-    config, param, objective = setup.config, setup.param, setup.objective
+    config, param = setup.config, setup.param
     key = jax.random.fold_in(jax.random.key(config.seed), 0x434D41)  # "CMA"
+    bound = run_constants(setup.objective, key)
 
     def population_loss(vectors, pool, generation):
-        return _population_loss(vectors, pool, generation, key)
+        return _population_loss(vectors, pool, generation, bound)
 
-    @jax.jit  # the key an argument: one program for every seed (see make_update)
-    def _population_loss(vectors, pool, generation, key):
+    @jax.jit  # the key and the limit arguments: one program for every seed (run_constants)
+    def _population_loss(vectors, pool, generation, bound):
+        key, objective = bind_constants(setup.objective, bound)
         batch = minibatch(pool, key, generation, config.cmaes.cmaes_batch)
 
         def one(v):
@@ -43,7 +52,7 @@ def make_population_loss(setup: Setup):
 
         return jax.vmap(one)(vectors)
 
-    return key_bound(population_loss, _population_loss, key)
+    return key_bound(population_loss, _population_loss, bound)
 
 
 def run_cmaes(

@@ -119,11 +119,9 @@ class TuningConfig:
 
     # -- derived objects ------------------------------------------------------------------
 
-    def loss_config(self, **defaults) -> jh.LossConfig:
-        """The :class:`jaxhydro.LossConfig` of ``[tuning.loss]``; ``defaults``: values for the
-        fields that ``[tuning.loss]`` leaves out (the setup's chattering limit)."""
+    def loss_config(self) -> jh.LossConfig:
         fields = {f.name for f in dataclasses.fields(jh.LossConfig)}
-        kwargs = dict(defaults)
+        kwargs = {}
         for name, value in self.loss:
             if name not in fields:
                 raise ValueError(

@@ -95,6 +95,10 @@ class Objective(eqx.Module):
     outlier_factor: float = eqx.field(static=True, default=0.0)  # 0: no outlier clipping
     barrier: StabilityBarrier | None = None
     sliding: SlidingBarrier | None = None
+    # TV_lim [V/s] of the loss's chattering hinge (jaxhydro.batch.sample_costs): a traced
+    # value, bound as an argument of the compiled steps (tuning._steps.key_bound), so that
+    # every seed's steps are one program; None: LossConfig.chattering_limit_V_per_s applies.
+    chattering_limit: jax.Array | None = None
     # Split the per-sample gradients of a batch over all host devices (``shard_map``) when
     # there are several and they divide the batch; each device computes exactly what the
     # single-device vmap computes for its block (the results are the same).
@@ -124,7 +128,11 @@ class Objective(eqx.Module):
         """Per-sample :class:`jaxhydro.batch.SampleCosts` of a batch or one run, the sliding
         penalty (when used) added to ``total``."""
         costs = jh.batch.sample_costs(
-            result.metrics, result.status, self.loss_config, scored_time=self.scored_time
+            result.metrics,
+            result.status,
+            self.loss_config,
+            scored_time=self.scored_time,
+            chattering_limit=self.chattering_limit,
         )
         if self.sliding is None:
             return costs

@@ -94,19 +94,18 @@ def make_setup(config: TuningConfig) -> Setup:
             weight=float(config.barrier.sliding_weight),
             onset=float(config.barrier.sliding_onset),
         )
-    defaults = {}
-    if "chattering_limit_V_per_s" not in dict(config.loss):  # [tuning.loss] overrides it
-        defaults["chattering_limit_V_per_s"] = design_chattering_limit(
-            config, pool, param, model, dtype
-        )
+    limit = None  # [tuning.loss] chattering_limit_V_per_s replaces the design's
+    if "chattering_limit_V_per_s" not in dict(config.loss):
+        limit = jnp.asarray(design_chattering_limit(config, pool, param, model, dtype), dtype)
     objective = Objective(
         param,
         model,
         config.train_options(),
-        config.loss_config(**defaults),
+        config.loss_config(),
         outlier_factor=float(config.optimiser.outlier_factor),
         barrier=barrier,
         sliding=sliding,
+        chattering_limit=limit,
         # Split the minibatch over the host devices only where they divide it (the same
         # decision for the gradients and for replicate(): no half-sharded run).
         sharded=len(jax.devices()) > 1

@@ -88,21 +88,21 @@ def make_update(
     state holds too (``optimizer`` from :func:`make_optimizer`; one without that piece raises
     ``ValueError`` at the first call).
     """
-    config, param, objective = setup.config, setup.param, setup.objective
-    # The minibatch key is an argument, not a constant of the program: the compiled step is
-    # then the same for every seed, and a later run loads it from the persistent compilation
-    # cache (jaxhydro.io._cache) instead of compiling it again.
-    key = jax.random.key(config.seed)
+    config, param = setup.config, setup.param
+    # The minibatch key and the chattering limit are arguments, not constants of the program
+    # (run_constants).
+    bound = run_constants(setup.objective, jax.random.key(config.seed))
     paired = uses_paired_test(setup)
     size = config.budget.batch if size is None else size
 
     def update(trainable, fixed, opt_state, pool, step, lr_scale, extra=None):
-        return _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, key)
+        return _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, bound)
 
     @jax.jit
-    def _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, key):
+    def _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, bound):
         if counter is not None:
             counter.count += 1  # Python side effect: runs only while tracing
+        key, objective = bind_constants(setup.objective, bound)
         batch = minibatch(pool, key, step, size, extra, overlap=paired)
         if paired:
             loss, grad, info, costs = objective.value_grad_and_costs(trainable, fixed, batch)
@@ -142,14 +142,32 @@ def make_update(
         }
         return trainable, opt_state, stats
 
-    return key_bound(update, _update, key)
+    return key_bound(update, _update, bound)
 
 
-def key_bound(wrapper, jitted, key):
-    """``wrapper`` (which calls ``jitted`` with ``key`` as its last argument) with the
-    compiled program exposed: ``_cache_size`` (compile-once tests), ``jitted`` and ``key``."""
+def run_constants(objective: Objective, key):
+    """What a compiled step takes as its last argument instead of closing over it: the
+    minibatch key and the objective's chattering limit. As arguments, not constants of the
+    program, they leave the compiled step the same for every seed, so that a later run loads
+    it from the persistent compilation cache (jaxhydro.io._cache)."""
+    return key, objective.chattering_limit
+
+
+def bind_constants(objective: Objective, bound):
+    """``(key, objective)`` inside a compiled step: :func:`run_constants`' values, the
+    objective with its chattering limit the step's argument."""
+    key, limit = bound
+    if limit is not None:
+        objective = eqx.tree_at(lambda o: o.chattering_limit, objective, limit)
+    return key, objective
+
+
+def key_bound(wrapper, jitted, bound):
+    """``wrapper`` (which calls ``jitted`` with ``bound``, :func:`run_constants`, as its last
+    argument) with the compiled program exposed: ``_cache_size`` (compile-once tests),
+    ``jitted`` and ``bound``."""
     wrapper._cache_size = jitted._cache_size
-    wrapper.jitted, wrapper.key = jitted, key
+    wrapper.jitted, wrapper.bound = jitted, bound
     return wrapper
 
 

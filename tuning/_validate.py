@@ -40,6 +40,7 @@ def summarize_result(setup: Setup, result: jh.SweepResult, options=None) -> dict
         jnp.asarray(result.status),
         setup.objective.loss_config,
         scored_time=jh.batch.scored_time(options),
+        chattering_limit=setup.objective.chattering_limit,
     )
     summary["loss"] = {f.name: float(getattr(info, f.name)) for f in dataclasses.fields(info)}
     return summary

@@ -164,12 +164,15 @@ def sample_costs(
     config: LossConfig = LossConfig(),
     *,
     scored_time: float,
+    chattering_limit: Float[ArrayLike, ""] | None = None,
 ) -> SampleCosts:
     """Per-sample cost (module docstring) from batched metrics and status flags.
 
     ``scored_time`` is the window the metrics cover, ``duration - metric_start`` [s]. Failed
     samples get cost 0 and ``valid = False``; their metrics are replaced before use, so no
-    NaN or inf propagates into values or derivatives.
+    NaN or inf propagates into values or derivatives. ``chattering_limit``: TV_lim [V/s] as
+    a (traced) value in place of ``config.chattering_limit_V_per_s`` (``<= 0``: no hinge), so
+    that programs that differ only in it are one program.
     """
     valid = sample_valid(metrics, status)
 
@@ -183,7 +186,12 @@ def sample_costs(
     position = e**2
     force = config.force_weight * f**2
     chattering = config.chattering_weight * tv_rate / config.chattering_scale_V_per_s
-    if config.chattering_limit_V_per_s > 0:  # static: no term at all when off
+    if chattering_limit is not None:  # traced: the hinge where the limit is > 0
+        limit = jnp.asarray(chattering_limit, tv_rate.dtype)
+        on = limit > 0
+        excess = jnp.maximum(tv_rate / jnp.where(on, limit, 1.0) - 1.0, 0.0)
+        chattering = chattering + jnp.where(on, config.chattering_limit_weight * excess, 0.0)
+    elif config.chattering_limit_V_per_s > 0:  # static: no term at all when off
         excess = jnp.maximum(tv_rate / config.chattering_limit_V_per_s - 1.0, 0.0)
         chattering = chattering + config.chattering_limit_weight * excess
     saturation = config.saturation_weight * safe(metrics.saturation_fraction)
@@ -266,15 +274,19 @@ def robust_loss(
     config: LossConfig = LossConfig(),
     *,
     scored_time: float,
+    chattering_limit: Float[ArrayLike, ""] | None = None,
 ) -> tuple[Float[Array, ""], LossInfo]:
     """The robust loss of a batch of runs: per-sample costs, then mean + lambda CVaR.
 
     ``metrics`` and ``status`` are batched (leading axis N), e.g. from
     :func:`~jaxhydro.batch.simulate_scenarios`; ``scored_time = duration - metric_start`` [s].
     Returns ``(loss, info)``. Pure and differentiable with respect to anything the metrics
-    depend on.
+    depend on. ``chattering_limit``: as for :func:`sample_costs`.
     """
-    return aggregate(sample_costs(metrics, status, config, scored_time=scored_time), config)
+    costs = sample_costs(
+        metrics, status, config, scored_time=scored_time, chattering_limit=chattering_limit
+    )
+    return aggregate(costs, config)
 
 
 def check_failures(info: LossInfo, config: LossConfig = LossConfig(), where: str = "batch"):
