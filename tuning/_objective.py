@@ -96,7 +96,7 @@ class Objective(eqx.Module):
     barrier: StabilityBarrier | None = None
     sliding: SlidingBarrier | None = None
     # TV_lim [V/s] of the loss's chattering hinge (jaxhydro.batch.sample_costs): a traced
-    # value, bound as an argument of the compiled steps (tuning._steps.key_bound), so that
+    # value, bound as an argument of the compiled steps (tuning._steps.run_constants), so that
     # every seed's steps are one program; None: LossConfig.chattering_limit_V_per_s applies.
     chattering_limit: jax.Array | None = None
     # Split the per-sample gradients of a batch over all host devices (``shard_map``) when

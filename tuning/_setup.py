@@ -125,14 +125,14 @@ CHATTERING_MARGIN = 0.9
 
 
 def design_chattering_limit(config: TuningConfig, pool, param, model, dtype) -> float:
-    """The loss's chattering limit TV_lim [V/s] (:class:`jaxhydro.LossConfig`):
-    :data:`CHATTERING_MARGIN` x the report's ``chattering_limit_ratio`` x the p95 total
-    variation rate of the valve command at the
+    """The loss's chattering limit TV_lim [V/s] (:class:`jaxhydro.LossConfig`,
+    ``Objective.chattering_limit``): :data:`CHATTERING_MARGIN` x the report's
+    ``chattering_limit_ratio`` x the p95 total variation rate of the valve command at the
     design gains, over the first :data:`DESIGN_TV_SAMPLES` training-pool plants (the
-    validation options: the program that the learning curve's sweeps use). The verdict
-    checks the same ratio on the validation set; the loss's hinge keeps the training
-    plants under it (docs/tuning.md, "Loss"); ``[tuning.loss] chattering_limit_V_per_s``
-    replaces it (0: off)."""
+    validation options: the program that the learning curve's sweeps use). The verdict checks
+    the same ratio on the validation set; the loss's hinge keeps the training plants under it
+    (docs/tuning.md, "Loss"); ``[tuning.loss] chattering_limit_V_per_s`` replaces it (0: off).
+    """
     ratio = config.report.chattering_limit_ratio
     n = min(DESIGN_TV_SAMPLES, pool.size)
     options = config.val_options()

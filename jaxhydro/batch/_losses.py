@@ -186,14 +186,13 @@ def sample_costs(
     position = e**2
     force = config.force_weight * f**2
     chattering = config.chattering_weight * tv_rate / config.chattering_scale_V_per_s
-    if chattering_limit is not None:  # traced: the hinge where the limit is > 0
+    if chattering_limit is None and config.chattering_limit_V_per_s > 0:
+        chattering_limit = config.chattering_limit_V_per_s
+    if chattering_limit is not None:  # else no term at all; a traced limit <= 0: no hinge
         limit = jnp.asarray(chattering_limit, tv_rate.dtype)
         on = limit > 0
         excess = jnp.maximum(tv_rate / jnp.where(on, limit, 1.0) - 1.0, 0.0)
         chattering = chattering + jnp.where(on, config.chattering_limit_weight * excess, 0.0)
-    elif config.chattering_limit_V_per_s > 0:  # static: no term at all when off
-        excess = jnp.maximum(tv_rate / config.chattering_limit_V_per_s - 1.0, 0.0)
-        chattering = chattering + config.chattering_limit_weight * excess
     saturation = config.saturation_weight * safe(metrics.saturation_fraction)
     total = position + force + chattering + saturation
 
