@@ -20,8 +20,7 @@ Two tiers
 The README's test command (what CI runs) skips the **slow tier**: end-to-end runs, most of
 whose parts have a test of their own in the default tier. They are the quick modes of the
 benchmark and experiment scripts that regenerate the README's tables, the training step split
-over two host devices, the runs of two training options that are off by default (adversarial
-training, iterate averaging), the worst-case search under sampled tasks, the notebooks
+over two host devices, the worst-case search under sampled tasks, the notebooks
 (the paper reproduction, sensitivity, the tuning walkthrough, scaling, identification) and
 the documentation build. Each compiles its own training or sweep programs, most in a
 subprocess or a notebook kernel. ``--slow`` runs them
@@ -35,8 +34,6 @@ What only the slow tier checks (run it before a change to these lands):
   tier's CLI error test, test_cli_errors.py);
 - the tuner's training step on two host devices: the single-device costs and gradients, and
   one compile of the update step;
-- adversarial rounds inside ``run_adam`` and their plant buffer across a checkpoint (the
-  search itself, ``jaxhydro.worst_case``, is in the default tier), and iterate averaging;
 - the worst-case CLI's report (its error paths are in the default tier);
 - the arm's gradients: of an open-loop trajectory loss and of the closed loop's tracking
   error against central differences, reverse mode against forward mode (the single axis's

@@ -97,10 +97,20 @@ def test_a_saved_cmaes_run_is_reused_only_where_it_is_the_same_run(tmp_path):
     assert why is not None and "cmaes_popsize" in why
     # An Adam-only option at another value: CMA-ES never reads it, so the same run.
     optimiser, barrier = dict(fields["optimiser"]), dict(fields["barrier"])
-    changed = {**fields, "optimiser": {**optimiser, "adam_b1": 0.8}}
-    changed["barrier"] = {**barrier, "barrier_step": 0.5}
+    changed = {**fields, "optimiser": {**optimiser, "adam_b1": 0.8, "warmup_steps": 3}}
     saved.write_text(json.dumps(changed))
     assert reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
+    # A removed option (tuning._config_groups.REMOVED_FIELDS) saved at its off value, and the
+    # parameters of a removed group: the run was as this command's ...
+    changed["barrier"] = {**barrier, "barrier_step": 0.0, "barrier_projection": False}
+    changed["adversarial"] = {"adversarial_every": 0, "adversarial_keep": 4}
+    saved.write_text(json.dumps(changed))
+    assert reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
+    # ... but not with that option on.
+    changed["adversarial"]["adversarial_every"] = 10
+    saved.write_text(json.dumps(changed))
+    why = reusable_cmaes("bucket", 0, config, tmp_path / "runs")
+    assert why is not None and "'adversarial_every' is no longer a tuner option (at 10)" in why
     del fields["optimiser"]["adam_b1"], fields["validation"]["val_steps"]  # Adam-only, added since
     del fields["barrier"]["barrier_light_modal_scale"]  # added since: reused at its neutral value
     saved.write_text(json.dumps(fields))
@@ -122,7 +132,7 @@ def test_a_saved_cmaes_run_is_reused_only_where_it_is_the_same_run(tmp_path):
     assert reusable_cmaes("bucket", 1, config, tmp_path / "runs") is not None
 
 
-_GROUPS = ("budget", "optimiser", "barrier", "adversarial", "validation", "cmaes", "report")
+_GROUPS = ("budget", "optimiser", "barrier", "validation", "cmaes", "report")
 
 
 def _row(axis, seed, **changes):

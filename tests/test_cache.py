@@ -150,7 +150,7 @@ def test_training_programs_are_the_same_for_every_seed():
             state = optimizer.init(trainable)
         update = make_update(setup, optimizer)
         step, scale = jnp.asarray(0), jnp.asarray(1.0, setup.dtype)
-        args = (trainable, fixed, state, setup.pool, step, scale, None, update.bound)
+        args = (trainable, fixed, state, setup.pool, step, scale, update.bound)
         pop = make_population_loss(setup)
         vectors = jnp.zeros((2, len(setup.param.trainable)), setup.dtype)
         pop_args = (vectors, setup.pool, jnp.asarray(0), pop.bound)

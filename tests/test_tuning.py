@@ -413,9 +413,6 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     adam_only = {
         "adam_b1": 0.5,
         "adam_b2": 0.9,
-        "average_decay": 0.5,
-        "barrier_projection": True,
-        "barrier_step": 0.5,
         "clip_norm": 0.1,
         "final_lr_fraction": 0.5,
         "learning_rate": 0.3,
@@ -454,42 +451,6 @@ def test_paired_acceptance_test_undoes_steps_that_fail_the_shared_plants(tmp_pat
         assert scale < 0.75  # halved (the schedule itself changes by far less per step)
     assert all(r["paired_ratio"] is None or r["paired_ratio"] >= 0 for r in train)
     assert np.isfinite(run.after["rms_position_error_m"]["cvar90"])
-
-
-@pytest.mark.slow
-def test_iterate_averaging_validates_and_returns_the_weighted_geometric_mean(tmp_path):
-    """average_decay = d: after step t the gains validated and returned are the iterates'
-    geometric mean with weights d ** (t - i) (the log-gains' bias-corrected moving average),
-    computed here from the iterates' own gains in history; d = 0 is the last iterate."""
-    d = 0.5
-    config = tuning.config_from_dict(dict(TINY, steps=5, average_decay=d))
-    setup = tuning.make_setup(config)
-    run = tuning.run_adam(setup, tmp_path, progress=False)
-    train = run.history["train"]
-    names = list(setup.param.design)
-
-    def averaged(t):
-        w = np.array([d ** (t - i) for i in range(1, t + 1)])
-        logs = np.array(
-            [[np.log(train[i - 1][f"gain_{k}"]) for k in names] for i in range(1, t + 1)]
-        )
-        return dict(zip(names, np.exp(w @ logs / w.sum()), strict=True))
-
-    result = setup.param.gains_dict(run.theta)
-    expected = averaged(5)
-    assert [result[k] for k in names] == pytest.approx([expected[k] for k in names], rel=1e-10)
-    last = {k: train[-1][f"gain_{k}"] for k in names}
-    trained = [k for k in names if k in setup.param.trainable]
-    assert any(abs(result[k] / last[k] - 1) > 1e-6 for k in trained)  # not the last iterate
-    # The curve's point at step 2 is the average of the first two iterates.
-    point, _ = tuning.evaluate(setup, setup.param.theta_from_dict(averaged(2)), setup.val)
-    curve = {r["step"]: r for r in run.history["validation"]}
-    assert curve[2]["loss"] == pytest.approx(point["loss"]["loss"], rel=1e-9)
-    # Interrupted and resumed: the running average survives the checkpoint.
-    split = tmp_path / "split"
-    assert tuning.run_adam(setup, split, progress=False, stop_after=3) is None
-    resumed = tuning.run_adam(setup, split, resume=True, progress=False)
-    assert setup.param.gains_dict(resumed.theta) == pytest.approx(result, rel=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -602,41 +563,6 @@ def test_stability_barrier_margins_against_their_formulas():
     assert float(barrier(low)) == pytest.approx(expected, rel=1e-12)
     off = dataclasses.replace(barrier, edge_damping=0.0)
     assert "damping" not in off.ratios(low)
-
-
-def test_edge_weighted_pool_moves_a_share_of_plants_towards_the_box_faces():
-    base = dict(TINY, samples_train=400)
-    plain = tuning.make_setup(tuning.config_from_dict(base))
-    edge = tuning.make_setup(tuning.config_from_dict(dict(base, edge_fraction=0.5)))
-    unc, nominal = plain.uncertainty, plain.nominal
-    z0 = jh.batch.box_from_scenarios(plain.pool, unc, nominal)
-    z1 = jh.batch.box_from_scenarios(edge.pool, unc, nominal)
-    varying = np.ptp(z0, axis=0) > 0  # quantities the box lets vary
-    moved = np.any(np.abs(z1 - z0)[:, varying] > 1e-9, axis=1)
-    # about half the plants moved (seeded share), the others bit for bit unchanged
-    assert 150 < moved.sum() < 250
-    for a, b in zip(
-        jax.tree.leaves(plain.pool.plant), jax.tree.leaves(edge.pool.plant), strict=True
-    ):
-        np.testing.assert_array_equal(np.asarray(a)[~moved], np.asarray(b)[~moved])
-    # each moved coordinate keeps its side of the box and is nearer the face, by the formula
-    d0, d1 = 2 * z0[moved][:, varying] - 1, 2 * z1[moved][:, varying] - 1
-    np.testing.assert_allclose(d1, np.sign(d0) * np.abs(d0) ** 0.25, atol=1e-9)
-    # so the box's faces are reached far more often: share of coordinates within 5 % of a face
-    near = lambda z: np.mean(np.minimum(z, 1 - z)[:, varying] < 0.05)  # noqa: E731
-    assert near(z1[moved]) > 3 * near(z0[moved])
-    # the validation plants are the box's own distribution, the same in both runs
-    for a, b in zip(jax.tree.leaves(plain.val.plant), jax.tree.leaves(edge.val.plant), strict=True):
-        np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(
-        jax.random.key_data(edge.pool.noise_key), jax.random.key_data(plain.pool.noise_key)
-    )
-    for v in (-0.1, 1.5, "x"):
-        with pytest.raises(ValueError, match="tuning.budget.edge_fraction"):
-            tuning.BudgetConfig(edge_fraction=v)
-    for v in (0, 1.5, True):
-        with pytest.raises(ValueError, match="tuning.budget.edge_exponent"):
-            tuning.BudgetConfig(edge_exponent=v)
 
 
 def test_too_many_failures_stop_the_run(tiny_config, tmp_path):
@@ -796,14 +722,10 @@ def test_config_errors_name_the_field(tmp_path):
         ({"val_steps": 5}, "tuning.validation.val_steps: must be a list"),
         ({"adam_b1": 1.0}, "tuning.optimiser.adam_b1: must be a number in \\[0, 1\\)"),
         ({"adam_b2": -0.1}, "tuning.optimiser.adam_b2: must be a number in \\[0, 1\\)"),
-        ({"barrier_projection": 1}, "tuning.barrier.barrier_projection: expected bool"),
         (
             {"barrier_light_modal_scale": -0.25},
             "tuning.barrier.barrier_light_modal_scale: must be a",
         ),
-        ({"barrier_step": 1.5}, "tuning.barrier.barrier_step: must be a number in \\[0, 1\\]"),
-        ({"barrier_step": True}, "tuning.barrier.barrier_step: expected float, got True"),
-        ({"average_decay": 1.0}, "tuning.optimiser.average_decay: must be a number in \\[0, 1\\)"),
         (
             {"early_batch": 8, "early_steps": 0},
             "tuning.budget.early_steps: early_batch and early_steps",
@@ -835,7 +757,7 @@ def test_config_errors_name_the_field(tmp_path):
             tuning.config_from_dict(table)
 
 
-GROUPS = ("budget", "optimiser", "barrier", "adversarial", "validation", "cmaes", "report")
+GROUPS = ("budget", "optimiser", "barrier", "validation", "cmaes", "report")
 
 
 def test_config_is_grouped_with_unique_field_names():
@@ -895,8 +817,13 @@ def test_config_tables_nested_by_group_or_flat_give_the_same_config(tmp_path):
         ({"optimiser": {"learning_rate": "x"}}, "tuning.optimiser.learning_rate: expected float"),
         ({"cmaes": {"cmaes_popsize": 1}}, "tuning.cmaes.cmaes_popsize: must be >= 2"),
         ({"report": {"chattering_limit_ratio": 0.0}}, "tuning.report.chattering_limit_ratio"),
-        ({"adversarial": {"adversarial_every": 1, "adversarial_keep": 9}}, "adversarial_keep"),
-        ({"monitor_samples": 4096}, "tuning.optimiser.monitor_samples: exceeds samples_train"),
+        # Options the tuner no longer has: named, with the note that says why.
+        ({"adversarial": {"adversarial_every": 1}}, "tuning.adversarial: this option was removed"),
+        ({"monitor_every": 5}, "tuning.monitor_every: this option was removed"),
+        (
+            {"budget": {"edge_fraction": 0.2}},
+            "tuning.budget.edge_fraction: this option was removed",
+        ),
     ):
         with pytest.raises(ValueError, match=message):
             tuning.config_from_dict(table)
@@ -950,7 +877,7 @@ def test_tuning_code_has_no_function_over_80_lines_and_no_file_over_500():
         st.sampled_from(
             ["steps", "batch", "learning_rate", "dtype", "trainable", "bounds", "loss", "seed"]
             + ["samples_val", "train_duration_s", "method", "axis", "outlier_factor", "bogus"]
-            + ["val_steps", "adam_b1", "adam_b2", "barrier_light_modal_scale", "barrier_step"]
+            + ["val_steps", "adam_b1", "adam_b2", "barrier_light_modal_scale", "max_step"]
             + ["budget", "optimiser"]
         ),
         st.one_of(
@@ -1107,33 +1034,19 @@ def test_tuning_over_sampled_digging_tasks_holds_out_tasks():
 
 
 @pytest.mark.slow
-def test_adversarial_training_and_the_worst_case_check_carry_the_tasks(tmp_path):
-    """With a task distribution, the adversarial search runs each start under its pool
-    plant's task, the buffer (plants and tasks) survives a checkpoint: an interrupted and
-    resumed run ends with the same gains; the final worst-case check runs held-out tasks."""
+@pytest.mark.slow
+def test_the_worst_case_check_searches_held_out_tasks():
+    """With a task distribution, the final worst-case check runs each start under a held-out
+    validation task; the same gains give the same search (the starts are seeded)."""
     from tuning._checks import worst_case_check
 
-    config = tuning.config_from_dict(
-        dict(
-            TINY,
-            task="digging",
-            batch=6,
-            adversarial_every=2,
-            adversarial_starts=2,
-            adversarial_steps=1,
-            adversarial_keep=2,
-        )
-    )
-    setup = tuning.make_setup(config)
-    run = tuning.run_adam(setup, tmp_path / "whole", progress=False)
-    assert [r["step"] for r in run.history["adversarial"]] == [0, 2]
-    assert all(np.isfinite(r["costs"]).all() for r in run.history["adversarial"])
-    assert tuning.run_adam(setup, tmp_path / "split", progress=False, stop_after=3) is None
-    resumed = tuning.run_adam(setup, tmp_path / "split", progress=False, resume=True)
-    assert setup.param.gains_dict(resumed.theta) == setup.param.gains_dict(run.theta)
-    check = worst_case_check(setup, setup.param.init(jnp.float64), run.theta)
+    setup = tuning.make_setup(tuning.config_from_dict(dict(TINY, task="digging")))
+    theta0 = setup.param.init(jnp.float64)
+    check = worst_case_check(setup, theta0, theta0)
     assert check["tasks"] == "held-out validation tasks"
-    assert np.isfinite(check["after"]["worst_rms_position_error_m"])
+    worst = check["before"]["worst_rms_position_error_m"]
+    assert np.isfinite(worst) and worst > 0
+    assert check["after"]["worst_rms_position_error_m"] == worst
 
 
 # -- background work (tuning._background): compiles ahead, worst-case searches ------------

@@ -8,7 +8,7 @@ import numpy as np
 import optax
 import pytest
 
-from tuning._acceptance import halved, monitor_decision, paired_ratio, recovered, undo_last_step
+from tuning._acceptance import halved, paired_ratio, recovered, undo_last_step
 from tuning._config import TuningConfig
 from tuning._config_groups import BudgetConfig, OptimiserConfig
 from tuning._transforms import (
@@ -65,13 +65,10 @@ def _config(**changes):
     return TuningConfig().replace(**dict(table, early_steps=0, early_batch=0, **changes))
 
 
-def test_first_adam_step_is_scaled_then_clipped_by_the_trust_region():
-    """Adam's first step is -lr(0) g / (|g| + eps) per element (bias-corrected moments
-    ``g`` and ``g^2``); times the scale s, then clipped to +-max_step. With lr 0.2, s = 0.5
-    the step is 0.1 before the clip: max_step 0.06 clips it, and clipping before scaling
-    would give 0.03 instead."""
-    config = _config(max_step=0.06)
-    optimizer, schedule = make_optimizer(config)
+def test_first_adam_step_is_scaled_by_the_lr_scale():
+    """Adam's first step is -lr(0) s g / (|g| + eps) per element (bias-corrected moments ``g``
+    and ``g^2``), s the learning-rate scale held in the state (0.5 here)."""
+    optimizer, schedule = make_optimizer(_config())
     params = _params()
     grads = {"a": jnp.asarray([2.0, -3.0, 1e-12]), "b": jnp.asarray(-0.5)}
     state = set_lr_scale(optimizer.init(params), 0.5)
@@ -80,26 +77,18 @@ def test_first_adam_step_is_scaled_then_clipped_by_the_trust_region():
     assert lr0 == pytest.approx(0.2)
 
     def hand(g):
-        return np.clip(-lr0 * 0.5 * g / (abs(g) + eps), -0.06, 0.06)
+        return -lr0 * 0.5 * g / (abs(g) + eps)
 
     np.testing.assert_allclose(updates["a"], [hand(2.0), hand(-3.0), hand(1e-12)], rtol=1e-12)
     np.testing.assert_allclose(updates["b"], hand(-0.5), rtol=1e-12)
-    assert float(updates["a"][0]) == pytest.approx(-0.06)  # clipped
-    assert abs(float(updates["a"][2])) < 0.06  # tiny gradient: below the clip
-
-
-def test_without_max_step_the_chain_has_no_trust_region():
-    optimizer, _ = make_optimizer(_config())
-    params = _params()
-    grads = {"a": jnp.asarray([2.0, -3.0, 1.0]), "b": jnp.asarray(-0.5)}
+    # Without a scale set, the state's is 1: the plain Adam step.
     updates, _ = _update(optimizer, grads, optimizer.init(params), params)
-    g = np.array([2.0, 3.0, 1.0])
-    np.testing.assert_allclose(np.abs(updates["a"]), 0.2 * g / (g + 1e-8), rtol=1e-12)
+    np.testing.assert_allclose(updates["b"], 2 * hand(-0.5), rtol=1e-12)
 
 
 def _old_formulation(config, grads_seq, scales, params):
-    """The update as it was written before the chain held the scale and the trust region:
-    clipping and Adam as an optax chain, then ``u * s``, then ``jnp.clip``."""
+    """The update as it was written before the chain held the scale: clipping and Adam as an
+    optax chain, then ``u * s``."""
     schedule = make_schedule(config)
     chain = optax.chain(
         optax.clip_by_global_norm(config.optimiser.clip_norm),
@@ -109,16 +98,13 @@ def _old_formulation(config, grads_seq, scales, params):
     for g, s in zip(grads_seq, scales, strict=True):
         u, state = _update(chain, g, state, params)
         u = jax.tree.map(lambda x, s=s: x * jnp.asarray(s, x.dtype), u)
-        u = jax.tree.map(
-            lambda x: jnp.clip(x, -config.optimiser.max_step, config.optimiser.max_step), u
-        )
         params = optax.apply_updates(params, u)
         out.append(params)
     return out
 
 
 def test_the_chain_reproduces_the_old_formulation_bit_for_bit():
-    config = _config(max_step=0.03, clip_norm=0.7, steps=6, warmup_steps=2, learning_rate=0.08)
+    config = _config(clip_norm=0.7, steps=6, warmup_steps=2, learning_rate=0.08)
     optimizer, _ = make_optimizer(config)
     rng = np.random.default_rng(3)
     grads_seq = [
@@ -180,16 +166,6 @@ def test_undo_last_step_only_when_there_is_one_and_it_was_worse_or_fails():
     assert not undo_last_step(None, 2.0, True, False)  # no comparison this step
     assert undo_last_step(None, 2.0, True, True)  # fails too many plants
     assert not undo_last_step(9.0, 2.0, False, True)  # nothing to undo
-
-
-def test_monitor_decision_best_kept_or_rejected():
-    assert monitor_decision(5.0, None, 2.0) == "best"
-    assert monitor_decision(1.0, 1.0, 2.0) == "best"  # ties are a new best
-    assert monitor_decision(1.9, 1.0, 2.0) == "kept"
-    assert monitor_decision(2.0, 1.0, 2.0) == "kept"
-    assert monitor_decision(2.1, 1.0, 2.0) == "rejected"
-    assert monitor_decision(float("nan"), 1.0, 2.0) == "rejected"
-    assert monitor_decision(float("inf"), None, 2.0) == "best"  # the first value, whatever
 
 
 def test_lr_scale_halves_and_recovers_up_to_one():

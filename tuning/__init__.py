@@ -15,7 +15,6 @@ from ._cmaes import run_cmaes as run_cmaes
 from ._config import TuningConfig as TuningConfig
 from ._config import config_from_dict as config_from_dict
 from ._config import load_config as load_config
-from ._config_groups import AdversarialConfig as AdversarialConfig
 from ._config_groups import BarrierConfig as BarrierConfig
 from ._config_groups import BudgetConfig as BudgetConfig
 from ._config_groups import CmaesConfig as CmaesConfig
@@ -37,7 +36,6 @@ from ._steps import make_update as make_update
 from ._validate import evaluate as evaluate
 
 __all__ = [
-    "AdversarialConfig",
     "BarrierConfig",
     "BudgetConfig",
     "clip_outliers",

@@ -1,6 +1,6 @@
-"""The acceptance tests of the Adam run as small functions: the paired test of a step on the
-plants two minibatches share, the pool monitor's decision, and the learning-rate scale that
-both halve after a rejected step (:func:`tuning._transforms.scale_by_lr_scale` applies it)."""
+"""The paired acceptance test of the Adam run as small functions: the test of a step on the
+plants two minibatches share, and the learning-rate scale that it halves after a rejected
+step (:func:`tuning._transforms.scale_by_lr_scale` applies it)."""
 
 from __future__ import annotations
 
@@ -23,19 +23,6 @@ def undo_last_step(ratio: float | None, factor: float, can_undo: bool, too_many:
     point fails too many plants of this minibatch (``too_many``)."""
     worse = ratio is not None and not ratio <= factor
     return can_undo and (worse or too_many)
-
-
-def monitor_decision(value: float, best: float | None, reject_factor: float) -> str:
-    """The pool monitor's verdict on the pool loss ``value`` given the best so far ``best``
-    (``None``: none yet): ``"best"`` (a new best: no best yet, or finite and ``<= best``),
-    ``"rejected"`` (non-finite, or above ``reject_factor * best``: back to the best point)
-    or ``"kept"``."""
-    finite = np.isfinite(value)
-    if best is None or (finite and value <= best):
-        return "best"
-    if not finite or value > reject_factor * best:
-        return "rejected"
-    return "kept"
 
 
 def halved(lr_scale: float) -> float:

@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import equinox as eqx
@@ -186,27 +185,3 @@ def make_barrier(nominal: jh.PlantParams, uncertainty: jh.UncertaintyModel, opti
         viscous_min=min(ratio("viscous_friction", "lo"), 1.0),
         **kwargs,
     )
-
-
-def least_distance_multipliers(jac, excess):
-    """Multipliers ``lam >= 0`` of ``min ||d||^2 subject to excess + jac d <= 0`` (``d = -jac^T
-    lam``): the KKT conditions checked on every subset of active rows (a few: one per barrier
-    ratio), the valid subset with the shortest ``d`` taken (no rows active if none is exceeded)."""
-    n = excess.shape[0]
-    gram = jac @ jac.T
-    ridge = 1e-12 * (jnp.trace(gram) + 1.0)
-    tol = 1e-9 * (1.0 + jnp.max(jnp.abs(excess)))
-
-    def candidate(mask):
-        g = jnp.where(mask[:, None] & mask[None, :], gram, 0.0)
-        g = g + jnp.diag(jnp.where(mask, ridge, 1.0))
-        lam = jnp.where(mask, jnp.linalg.solve(g, jnp.where(mask, excess, 0.0)), 0.0)
-        slack = excess - gram @ lam  # the linearised ratios' excess after the move
-        valid = jnp.all(lam >= -tol) & jnp.all(jnp.where(mask, True, slack <= tol))
-        return lam, jnp.where(valid, lam @ gram @ lam, jnp.inf)
-
-    # Every subset at once (a batch of 2^n small solves), the empty subset first: the first
-    # valid subset of least norm (argmin's first minimum), lam = 0 if none is valid.
-    masks = jnp.asarray(list(itertools.product((False, True), repeat=n)))
-    lams, norms = jax.vmap(candidate)(masks)
-    return lams[jnp.argmin(norms)]

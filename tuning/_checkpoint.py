@@ -13,11 +13,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-
-import jaxhydro as jh
-
 from ._config import TuningConfig, dotted, flat_fields
 from ._io import ResumeError, save_checkpoint
 
@@ -46,23 +41,6 @@ def check_resume(payload: dict, config: TuningConfig, out_dir: Path):
 def config_key(config: TuningConfig) -> dict:
     """The configuration as a checkpoint records it (:meth:`TuningConfig.to_dict`)."""
     return config.to_dict()
-
-
-def extra_arrays(extra):
-    """The adversarial buffer as plain arrays (PRNG keys as their key data; the tasks, if
-    any) for checkpoints."""
-    if extra is None:
-        return None
-    return (extra.plant, extra.initial_pressures, jax.random.key_data(extra.noise_key), extra.task)
-
-
-def extra_from_arrays(arrays, nominal):
-    """The adversarial buffer rebuilt from :func:`extra_arrays` (``None`` stays ``None``)."""
-    if arrays is None:
-        return None
-    plant, p0, key_data, task = arrays
-    keys = jax.random.wrap_key_data(jnp.asarray(key_data))
-    return jh.Scenarios(plant, tuple(p0), keys, nominal, task)
 
 
 def save_state(out_dir, config, step, history, before, arrays, on_checkpoint, extra=None):

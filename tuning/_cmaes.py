@@ -16,14 +16,7 @@ from ._config import TuningConfig
 from ._io import ResumeError
 from ._loop import run_loop
 from ._setup import RunResult, Setup, cached
-from ._steps import (
-    bind_constants,
-    key_bound,
-    make_pool_loss,
-    minibatch,
-    monitor_pool,
-    run_constants,
-)
+from ._steps import bind_constants, key_bound, minibatch, run_constants
 
 
 def cmaes_generations(config: TuningConfig) -> int:
@@ -69,8 +62,7 @@ def run_cmaes(
 
     The arguments and the result as for :func:`tuning.run_adam` (the skeleton is
     :func:`tuning._loop.run_loop`, the method :class:`CmaesStrategy`). The result is the
-    distribution mean (pycma's estimate of the optimum under noise) with the best pool loss
-    (pool monitor on), else the last one.
+    last distribution mean (pycma's estimate of the optimum under noise), mapped into the box.
     """
     return run_loop(
         setup,
@@ -96,7 +88,7 @@ class CmaesStrategy:
     """
 
     name = "cmaes"
-    history_keys = ("train", "validation", "monitor")
+    history_keys = ("train", "validation")
     compiles = 0
 
     def __init__(self, setup: Setup):
@@ -126,8 +118,8 @@ class CmaesStrategy:
         self.rng_state = np.random.get_state()
         np.random.set_state(caller_state)
         self.tells: list[dict] = []  # every generation's candidates (digest) and losses
-        self.monitor = {"best_loss": None, "best_step": 0, "best": None, "trajectories": 0}
         self.step, self.history = 0, None
+        self.mean = np.zeros(len(param.trainable))  # the distribution's mean, in the box
 
     def like(self):
         return ()
@@ -136,13 +128,13 @@ class CmaesStrategy:
         return ()
 
     def extra(self) -> dict:
-        return {"cmaes_tells": self.tells, "monitor": self.monitor}
+        return {"cmaes_tells": self.tells}
 
     def restore(self, payload: dict, arrays) -> None:
         """Replay the checkpoint's ask/tell sequence with the saved losses (no simulation):
         deterministic from the seed, checked candidate by candidate (raises
         :class:`tuning._io.ResumeError` if a generation's candidates differ)."""
-        self.step, self.monitor = payload["step"], payload["monitor"]
+        self.step = payload["step"]
         for i, told in enumerate(payload["cmaes_tells"]):
             candidates = self._ask()
             if _digest(candidates) != told["candidates"]:
@@ -153,6 +145,7 @@ class CmaesStrategy:
                 )
             self._tell(candidates, [float(v) for v in told["losses"]])
             self.tells.append(told)
+            self.mean = np.asarray(self.es.result.xfavorite)
 
     def _ask(self):
         """pycma's candidates ``[P, n]``, drawn with NumPy's generator in the strategy's own
@@ -174,32 +167,9 @@ class CmaesStrategy:
         self.population_loss = cached(
             setup, "cmaes_population", lambda: make_population_loss(setup)
         )
-        self.pool_loss = cached(setup, "pool_loss", lambda: make_pool_loss(setup))
-        self.watched = monitor_pool(setup)
-
-    def start(self, bar) -> None:
-        if self.config.optimiser.monitor_every:
-            self.check_pool(np.zeros(len(self.param.trainable)))
-
-    def check_pool(self, vector) -> None:
-        """The same pool monitor as Adam's, at the same budget points: keep the mean with
-        the best pool loss (early stopping on training data); without it, the last mean."""
-        if not self.config.optimiser.monitor_every:
-            self.monitor.update(best_step=self.step, best=np.asarray(vector).tolist())
-            return
-        param, dtype = self.param, self.setup.dtype
-        train, fixed = param.partition(param.theta_from_vector(vector, dtype))
-        value = float(self.pool_loss(train, fixed, self.watched)[0])
-        self.monitor["trajectories"] += self.watched.size
-        self.history.setdefault("monitor", []).append({"step": self.step, "pool_loss": value})
-        best = self.monitor["best_loss"]
-        if best is None or (np.isfinite(value) and value <= best):
-            self.monitor.update(
-                best_loss=value, best_step=self.step, best=np.asarray(vector).tolist()
-            )
 
     def advance(self, bar) -> None:
-        config, dtype = self.config, self.setup.dtype
+        dtype = self.setup.dtype
         candidates = self._ask()
         losses, failed = self.population_loss(
             jnp.asarray(candidates, dtype), self.setup.pool, jnp.asarray(self.step)
@@ -212,9 +182,6 @@ class CmaesStrategy:
         # The distribution mean mapped into the box (pycma's es.mean is the unbounded
         # genotype and may lie outside the bounds; xfavorite is its bounded phenotype).
         self.mean = np.asarray(self.es.result.xfavorite)
-        monitor_budget = max(config.optimiser.monitor_every, 1) * config.budget.batch
-        if self._crossed(monitor_budget) or self.step == self.total:
-            self.check_pool(self.mean)
         gains = self.param.gains_dict(self.param.theta_from_vector(self.mean))
         record = {
             "step": self.step,
@@ -259,17 +226,11 @@ class CmaesStrategy:
         return self.param.theta_from_vector(self.mean, self.setup.dtype)
 
     def trajectories(self) -> int:
-        return self.step * self.per_generation + self.monitor["trajectories"]
+        return self.step * self.per_generation
 
     def finish(self):
-        theta = self.param.theta_from_vector(np.asarray(self.monitor["best"]), self.setup.dtype)
-        counts = {
-            "train": self.step * self.per_generation,
-            "monitor": self.monitor["trajectories"],
-            "adversarial": 0,
-            "total": self.trajectories(),
-        }
-        return theta, self.monitor["best_step"], counts
+        theta = self.param.theta_from_vector(self.mean, self.setup.dtype)
+        return theta, self.step, {"train": self.trajectories(), "total": self.trajectories()}
 
 
 def _digest(candidates) -> str:

@@ -2,7 +2,7 @@
 
 A config file is TOML with a ``[tuning]`` table of the top-level fields of
 :class:`TuningConfig` and a sub-table per group (``[tuning.budget]``, ``[tuning.optimiser]``,
-``[tuning.barrier]``, ``[tuning.adversarial]``, ``[tuning.validation]``, ``[tuning.cmaes]``,
+``[tuning.barrier]``, ``[tuning.validation]``, ``[tuning.cmaes]``,
 ``[tuning.report]``: the fields of :mod:`tuning._config_groups`), plus optional sub-tables
 ``[tuning.loss]`` (fields of :class:`jaxhydro.LossConfig`), ``[tuning.bounds]``
 (``K = [0.1, 10.0]``: ratios to the design gain) and ``[tuning.uncertainty]`` (an uncertainty
@@ -21,7 +21,8 @@ table as in ``jaxhydro/data/uncertainty_default.toml``; default: the axis's defa
     cvar_weight = 2.0
 
 A grouped field may also stand in ``[tuning]`` itself by its name (``steps = 200``: the names
-are unique across the groups). Unknown keys raise ``ValueError`` naming them.
+are unique across the groups). Unknown keys raise ``ValueError`` naming them; a removed option
+(:data:`tuning._config_groups.REMOVED_FIELDS`) says so.
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ from ._config_checks import check_config
 from ._config_groups import (
     FIELD_GROUP,
     GROUPS,
-    AdversarialConfig,
+    REMOVED_FIELDS,
+    REMOVED_GROUPS,
     BarrierConfig,
     BudgetConfig,
     CmaesConfig,
@@ -81,7 +83,6 @@ class TuningConfig:
     budget: BudgetConfig = dataclasses.field(default_factory=BudgetConfig)
     optimiser: OptimiserConfig = dataclasses.field(default_factory=OptimiserConfig)
     barrier: BarrierConfig = dataclasses.field(default_factory=BarrierConfig)
-    adversarial: AdversarialConfig = dataclasses.field(default_factory=AdversarialConfig)
     validation: ValidationConfig = dataclasses.field(default_factory=ValidationConfig)
     cmaes: CmaesConfig = dataclasses.field(default_factory=CmaesConfig)
     report: ReportConfig = dataclasses.field(default_factory=ReportConfig)
@@ -202,7 +203,8 @@ class TuningConfig:
         """A copy with ``changes``: top-level fields, whole groups (``budget=BudgetConfig(...)``)
         or a group's fields by their names (``steps=6``; those of one group are applied
         together, on top of that group as given here or as it is). Raises ``ValueError`` for
-        an unknown name, or from the checks of the result."""
+        an unknown or removed name, or from the checks of the result."""
+        _check_removed(changes)
         top: dict[str, Any] = {}
         grouped: dict[str, dict[str, Any]] = {}
         for key, value in changes.items():
@@ -232,10 +234,11 @@ def dotted(name: str) -> str:
 
 def flat_fields(table: dict[str, Any]) -> dict[str, Any]:
     """A config's plain form (:meth:`TuningConfig.to_dict`, or a flat one as runs saved before
-    the groups) keyed by field name: the groups' tables merged into the top level."""
+    the groups) keyed by field name: the groups' tables (and those of removed groups) merged
+    into the top level."""
     out = {}
     for key, value in table.items():
-        if key in GROUPS and isinstance(value, dict):
+        if (key in GROUPS or key in REMOVED_GROUPS) and isinstance(value, dict):
             out.update(value)
         else:
             out[key] = value
@@ -278,6 +281,7 @@ def _gather(table: dict[str, Any]) -> dict[str, Any]:
     """The ``[tuning]`` table's values by field name: top-level keys, a group's table's keys
     and a group's fields given at the top level by name. Raises ``ValueError`` for an unknown
     key, a group that is not a table, or a field given twice."""
+    _check_removed(table)
     unknown = [k for k in table if k not in _TOP_FIELDS and k not in FIELD_GROUP]
     if unknown:
         raise ValueError(f"tuning: unknown field(s) {', '.join(unknown)}; choose from {_choices()}")
@@ -300,6 +304,23 @@ def _gather(table: dict[str, Any]) -> dict[str, Any]:
                 raise ValueError(f"tuning.{key}.{name}: given twice ([tuning] {name} too)")
             values[name] = v
     return values
+
+
+def _check_removed(table: dict[str, Any]) -> None:
+    """``ValueError`` naming the first removed option (:data:`REMOVED_FIELDS`,
+    :data:`REMOVED_GROUPS`) that ``table`` (a ``[tuning]`` table) gives, at the top level or in
+    a group's table."""
+    keys = list(table)
+    for group, value in table.items():
+        if isinstance(value, dict) and (group in GROUPS or group in REMOVED_GROUPS):
+            keys += [f"{group}.{k}" for k in value]
+    for key in keys:
+        name = key.rsplit(".", 1)[-1]
+        if key in REMOVED_GROUPS or name in REMOVED_FIELDS:
+            raise ValueError(
+                f"tuning.{key}: this option was removed (it was off by default and did not "
+                "help; docs/design.md, Removed options); delete it from the config"
+            )
 
 
 def _converted(key: str, value, base: TuningConfig):

@@ -103,11 +103,6 @@ def check_config(config) -> None:
     if isinstance(config.seed, bool) or not isinstance(config.seed, int) or config.seed < 0:
         fail("seed", f"must be an integer >= 0, got {config.seed!r}")
     _check_minibatches(config)
-    if config.optimiser.monitor_samples > config.budget.samples_train:
-        fail(
-            "optimiser.monitor_samples",
-            f"exceeds samples_train ({config.budget.samples_train})",
-        )
     _check_gains_and_box(config)
     from jaxhydro.io._cli import check_memory
 
@@ -115,21 +110,17 @@ def check_config(config) -> None:
 
 
 def _check_minibatches(config) -> None:
-    """The minibatches against the paired acceptance test (an even number >= 2 of pool plants)
-    and the adversarial plants (fewer than the minibatch)."""
-    budget, adversarial = config.budget, config.adversarial
-    keep = adversarial.adversarial_keep if adversarial.adversarial_every else 0
+    """The minibatches against the paired acceptance test (an even number >= 2 of plants)."""
+    budget = config.budget
     for name in ("batch", "early_batch") if budget.early_batch else ("batch",):
-        pool_part = getattr(budget, name) - keep
+        size = getattr(budget, name)
         paired = config.optimiser.accept_factor and config.method == "adam"
-        if paired and (pool_part < 2 or pool_part % 2):
+        if paired and (size < 2 or size % 2):
             fail(
                 f"budget.{name}",
-                f"the paired acceptance test needs an even number >= 2 of pool plants per "
-                f"minibatch, got {pool_part} (set optimiser.accept_factor = 0 to turn it off)",
+                f"the paired acceptance test needs an even number >= 2 of plants per "
+                f"minibatch, got {size} (set optimiser.accept_factor = 0 to turn it off)",
             )
-        if adversarial.adversarial_every and pool_part < 1:
-            fail(f"budget.{name}", f"must exceed adversarial_keep ({keep})")
 
 
 def _check_gains_and_box(config) -> None:

@@ -43,13 +43,6 @@ class BudgetConfig:
     samples_train: int = 2048  # training pool the minibatches are drawn from
     samples_val: int = 4096  # held-out validation plants (another seed)
     val_seed_offset: int = 1_000_003  # validation uses seed + val_seed_offset (nonzero)
-    # Edge-weighted training pool (0: off): this share of the pool's plants (chosen at random)
-    # has its box coordinates z in [0, 1] of every uncertain quantity pushed towards the box's
-    # faces, z' = 1/2 + sign(d) |d|^edge_exponent / 2 with d = 2 z - 1 (exponent 1:
-    # unchanged); the validation plants stay as the box's own distribution
-    # (tuning._setup.edge_weighted). See docs/design.md, Edge-weighted pool.
-    edge_fraction: float = 0.0
-    edge_exponent: float = 0.25  # in (0, 1]
     # Training horizon [s]: the whole 20 s task. See docs/design.md, Training horizon.
     train_duration_s: float = 20.0
     # RK4 substeps per control period of the training simulations (the library's default,
@@ -80,10 +73,6 @@ class BudgetConfig:
                 "budget.early_batch",
                 f"({self.early_batch}) exceeds samples_train ({self.samples_train})",
             )
-        e = self.edge_exponent
-        if not (is_number(e) and not isinstance(e, bool) and 0 < e <= 1):
-            fail("budget.edge_exponent", f"must lie in (0, 1], got {e!r}")
-        check_unit_interval("budget", self, ("edge_fraction",))
         start, duration = self.train_metric_start_s, self.train_duration_s
         check_start_before("budget", "train_metric_start_s", start, duration)
 
@@ -100,7 +89,7 @@ class BudgetConfig:
 @dataclasses.dataclass(frozen=True)
 class OptimiserConfig:
     """Adam on the log-gains and its safeguards (``[tuning.optimiser]``): schedule, clipping,
-    moments, iterate averaging, the paired acceptance test and the pool monitor.
+    moments, per-plant outlier clipping and the paired acceptance test.
 
     Raises ``ValueError("tuning.optimiser.<field>: ...")`` for a field out of range or of the
     wrong type.
@@ -112,10 +101,6 @@ class OptimiserConfig:
     warmup_steps: int = 10  # linear warm-up steps (80 trajectories with the early phase)
     final_lr_fraction: float = 0.1  # cosine decay to this fraction of the peak, in [0, 1]
     clip_norm: float = 1.0  # global-norm gradient clipping before Adam (> 0)
-    # Iterate averaging (Polyak-Ruppert, exponential): the gains validated and returned are
-    # the bias-corrected exponential moving average of Adam's iterates (log-gains) with this
-    # decay per step, in [0, 1); 0: the last iterate. See docs/design.md, Iterate averaging.
-    average_decay: float = 0.0
     # Adam's first-moment (momentum) decay, in [0, 1). See docs/design.md, Adam momentum.
     adam_b1: float = 0.7
     # Adam's second-moment decay, in [0, 1). See docs/design.md, Adam second moment.
@@ -123,8 +108,6 @@ class OptimiserConfig:
     # Per-plant gradient outliers: each plant's gradient is scaled to at most this many times
     # the batch's median per-plant gradient norm (0: off); see tuning._gradients.clip_outliers.
     outlier_factor: float = 5.0
-    # Trust region: the largest change of any log-gain in one step (0: no cap).
-    max_step: float = 0.0
     # Paired acceptance test (0: off; reverse mode): consecutive minibatches share half their
     # plants, so each shared plant's cost is known before and after each step at no extra
     # simulation (same plant, same noise: only the gains differ). A step that raised any shared
@@ -134,20 +117,12 @@ class OptimiserConfig:
     accept_factor: float = 2.0  # 0 (off) or >= 1
     accept_recovery: float = 1.1  # >= 1
     accept_floor: float = 0.1  # costs below this count as this in the per-plant ratio
-    # Pool monitor (run_adam): robust loss of the whole training pool every monitor_every
-    # steps; a step that raises it above reject_factor x the best is undone (lr halved), and
-    # the result is the point with the best pool loss.
-    monitor_every: int = 0  # 0: no pool monitor
-    monitor_samples: int = 0  # plants of the pool the monitor evaluates (0: the whole pool)
-    reject_factor: float = 2.0  # >= 1
 
     def __post_init__(self):
-        check_integers("optimiser", self, ("warmup_steps", "monitor_every", "monitor_samples"), 0)
-        check_positive("optimiser", self, ("learning_rate", "clip_norm", "reject_factor"))
-        if not self.reject_factor >= 1:
-            fail("optimiser.reject_factor", f"must be >= 1, got {self.reject_factor!r}")
-        check_decays("optimiser", self, ("adam_b1", "adam_b2", "average_decay"))
-        names = ("outlier_factor", "max_step", "accept_factor", "accept_floor")
+        check_integers("optimiser", self, ("warmup_steps",), 0)
+        check_positive("optimiser", self, ("learning_rate", "clip_norm"))
+        check_decays("optimiser", self, ("adam_b1", "adam_b2"))
+        names = ("outlier_factor", "accept_factor", "accept_floor")
         check_nonnegative("optimiser", self, names)
         if self.accept_factor and not self.accept_factor >= 1:
             fail(
@@ -172,17 +147,6 @@ class BarrierConfig:
 
     barrier_weight: float = 10.0  # weight of the barrier (0: off)
     barrier_onset: float = 0.7  # the barrier is zero inside this fraction of each edge, [0, 1]
-    # Adam only: after each step, move the gains to the closest point where no barrier ratio
-    # exceeds the onset (Objective.project_onto_barrier) instead of letting the penalty push
-    # them back (False: off). See docs/design.md, Barrier projection.
-    barrier_projection: bool = False
-    # Adam only (0: off): the penalty's gradient is kept out of the gradient clipping and
-    # Adam's moments; instead each step, after Adam's, moves the gains this fraction (0, 1] of
-    # the way to the closest point where no barrier ratio exceeds the onset
-    # (Objective.project_onto_barrier, reference None). The gains settle past the onset where
-    # Adam's push and this pull balance (about learning_rate x (1 - barrier_step) /
-    # barrier_step in log-gains); 1 is barrier_projection. See docs/design.md, Barrier step.
-    barrier_step: float = 0.0
     # Position-loop damping edge of the barrier at the box's heaviest plant (0: no damping
     # margin); see StabilityBarrier.
     barrier_edge_damping: float = 0.25
@@ -200,14 +164,6 @@ class BarrierConfig:
     sliding_onset: float = 1.0
 
     def __post_init__(self):
-        if not isinstance(self.barrier_projection, bool):
-            fail(
-                "barrier.barrier_projection",
-                f"must be true or false, got {self.barrier_projection!r}",
-            )
-        b = self.barrier_step
-        if isinstance(b, bool) or not (is_number(b) and 0 <= b <= 1):
-            fail("barrier.barrier_step", f"must be a number in [0, 1], got {b!r}")
         names = (
             "barrier_weight",
             "barrier_edge_damping",
@@ -218,29 +174,6 @@ class BarrierConfig:
         )
         check_nonnegative("barrier", self, names)
         check_unit_interval("barrier", self, ("barrier_onset",))
-
-
-@dataclasses.dataclass(frozen=True)
-class AdversarialConfig:
-    """Adversarial training (``[tuning.adversarial]``): every adversarial_every steps (0:
-    never), a worst-case search (jaxhydro.worst_case) from adversarial_starts random plants of
-    the pool, for adversarial_steps ascent steps, adds its adversarial_keep worst plants to the
-    pool.
-
-    Raises ``ValueError("tuning.adversarial.<field>: ...")`` for a negative or non-integer
-    count, or more plants kept than searched from.
-    """
-
-    adversarial_every: int = 0  # steps between searches (0: off)
-    adversarial_starts: int = 8  # starts of each search
-    adversarial_steps: int = 10  # ascent steps of each search
-    adversarial_keep: int = 4  # worst plants each search adds (at most adversarial_starts)
-
-    def __post_init__(self):
-        names = ("adversarial_every", "adversarial_starts", "adversarial_steps", "adversarial_keep")
-        check_integers("adversarial", self, names, 0)
-        if self.adversarial_every and self.adversarial_keep > self.adversarial_starts:
-            fail("adversarial.adversarial_keep", "must not exceed adversarial_starts")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -334,7 +267,6 @@ GROUPS = {
     "budget": BudgetConfig,
     "optimiser": OptimiserConfig,
     "barrier": BarrierConfig,
-    "adversarial": AdversarialConfig,
     "validation": ValidationConfig,
     "cmaes": CmaesConfig,
     "report": ReportConfig,
@@ -342,3 +274,25 @@ GROUPS = {
 
 # Every grouped field's name -> its group's name (the names are unique across the groups).
 FIELD_GROUP = {f.name: group for group, cls in GROUPS.items() for f in dataclasses.fields(cls)}
+
+# Options the tuner no longer has (they were off by default and measured not to help: docs/
+# design.md, Removed options): field name -> its value when off (None: a parameter of an
+# option that its own switch turned off). A config naming one fails with a pointer to the
+# note (tuning._config); a saved CMA-ES run that holds one at its off value (or a parameter of
+# it) ran as the tuner runs now (tuning._reuse).
+REMOVED_FIELDS = {
+    "edge_fraction": 0.0,
+    "edge_exponent": None,
+    "average_decay": 0.0,
+    "max_step": 0.0,
+    "monitor_every": 0,
+    "monitor_samples": None,
+    "reject_factor": None,
+    "barrier_projection": False,
+    "barrier_step": 0.0,
+    "adversarial_every": 0,
+    "adversarial_starts": None,
+    "adversarial_steps": None,
+    "adversarial_keep": None,
+}
+REMOVED_GROUPS = ("adversarial",)

@@ -40,10 +40,7 @@ class Strategy(Protocol):
 
     def prepare(self, history: dict) -> None:
         """Build (or fetch from the setup's cache) the compiled functions; ``history``: the
-        run's history, which :meth:`start` and :meth:`advance` append to."""
-
-    def start(self, bar) -> None:
-        """What follows the validation of the design gains at step 0 (pool monitor, ...)."""
+        run's history, which :meth:`advance` appends to."""
 
     def advance(self, bar) -> None:
         """One step: draw, evaluate, update, record it in the history."""
@@ -55,7 +52,7 @@ class Strategy(Protocol):
         """The complete log-gains the learning curve validates now."""
 
     def trajectories(self) -> int:
-        """Simulated training-horizon trajectories so far (every kind)."""
+        """Simulated training-horizon trajectories so far."""
 
     def arrays(self):
         """The checkpoint's arrays (the optimiser state)."""
@@ -69,7 +66,7 @@ class Strategy(Protocol):
 
     def finish(self) -> tuple[Any, int, dict]:
         """``(theta, selected_step, trajectories)``: the result, the step it was taken at and
-        the trajectory counts by kind (``train``, ``monitor``, ``adversarial``, ``total``)."""
+        the trajectory counts (``train``, ``total``)."""
 
 
 def run_loop(
@@ -117,7 +114,6 @@ def run_loop(
     try:
         if before is None:
             before, before_result = validate_into(setup, theta0, 0, 0, history, bar, full=True)
-            strategy.start(bar)
             save()
         done_here = 0
         while strategy.step < strategy.total:

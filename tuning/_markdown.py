@@ -48,7 +48,7 @@ def write_markdown(out_dir, setup, run, validation, g0, g1, files, method, comma
 
 
 def _run_lines(setup: Setup, run: RunResult, method: str, command: str) -> list[str]:
-    """The report's title and the run: budget, validation set, monitor, wall time."""
+    """The report's title and the run: budget, validation set, paired test, wall time."""
     config = setup.config
     b, v = config.budget, config.validation
     budget = (
@@ -249,30 +249,9 @@ def _monitor_line(run: RunResult, config) -> str:
             f"too many plants, is undone and the step size halved): {len(undone)} of "
             f"{len(run.history['train'])} steps undone"
             + (f" (at steps {', '.join(map(str, undone))})" if undone else "")
-            + ".\n"
+            + "."
         )
-    return paired + _pool_monitor_line(run, config)
-
-
-def _pool_monitor_line(run: RunResult, config) -> str:
-    checks = run.history.get("monitor", [])
-    if not checks:
-        return "- Pool monitor: off (the result is the last point)."
-    rejected = [m["step"] for m in checks if str(m.get("action", "")).startswith("rejected")]
-    selected = run.after.get("selected_step")
-    n = config.budget.samples_train
-    text = (
-        f"- Pool monitor: the robust loss of all {n} training plants "
-        f"({config.budget.train_duration_s:g} s, forward only) at {len(checks)} points "
-        f"({len(checks) * n} extra trajectories); the result is the point "
-        f"with the best pool loss (step {selected})."
-    )
-    if rejected:
-        text += (
-            f" Steps undone (pool loss above {config.optimiser.reject_factor:g}x the best, "
-            f"learning rate halved): {', '.join(map(str, rejected))}."
-        )
-    return text
+    return paired or "- Paired acceptance test: off."
 
 
 def _loss_text(setup: Setup) -> str:

@@ -11,7 +11,7 @@ with each sample's cost raised by the sliding-demand penalty
 gain than K (eq. 19 along the run).
 
 Every per-sample simulation of the tuner goes through :func:`simulate_one` (training
-minibatches, CMA-ES candidates, the pool monitor, the worst-case search): the one place to
+minibatches, CMA-ES candidates, the worst-case search): the one place to
 extend when scenarios carry more than a plant (a task: reference, load).
 
 Gradients with respect to the trainable log-gains come in two modes:
@@ -37,11 +37,10 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jax.flatten_util import ravel_pytree
 
 import jaxhydro as jh
 
-from ._barriers import SlidingBarrier, StabilityBarrier, least_distance_multipliers
+from ._barriers import SlidingBarrier, StabilityBarrier
 from ._gains import GainParametrisation
 from ._gradients import clip_outliers, forward_value_and_grad, shard_over_batch
 
@@ -151,62 +150,6 @@ class Objective(eqx.Module):
         costs = self.sample_costs(result, self.param.gains(theta))
         loss, info = jh.batch.aggregate(costs, self.loss_config)
         return loss + self.penalty(theta), info
-
-    def barrier_ratios(self, trainable, fixed):
-        """The barrier's margin ratios (:meth:`StabilityBarrier.ratios`, in name order) of the
-        gains of ``(trainable, fixed)``, as one vector."""
-        ratios = self.barrier.ratios(self.param.gains(eqx.combine(trainable, fixed)))
-        return jnp.stack([ratios[k] for k in sorted(ratios)])
-
-    def project_onto_barrier(self, trainable, fixed, reference, iterations: int = 6):
-        """``trainable`` moved back to where no barrier ratio exceeds its onset (or its value
-        at ``reference``, the point before the step, where that was already above; ``None``:
-        the onset for every ratio).
-
-        The closest point in log-gain space, by sequential linearisation: with ``x`` the
-        point, each of ``iterations`` steps linearises the ratios at the current ``v``
-        (``q(v) + J (y - v)``, ``J`` their Jacobian at ``v``) and moves to the closest point
-        to ``x`` under the linearised limits, a quadratic programme with one inequality per
-        ratio solved exactly by its KKT conditions over every subset of active ratios (at most
-        2^4). The fixed point is the projection's KKT point: a ratio log-linear in the gains
-        (the force loop's ``K/phi``) is met on its plane's normal exactly, several curved ones
-        where an independent constrained solver meets them (tests/test_barrier_projection.py).
-        Then the gain box (:meth:`GainParametrisation.project`). A point that exceeds nothing
-        is returned unchanged (bit for bit).
-
-        With ``barrier_projection`` the Adam run applies it after each step: the optimiser
-        then slides along the barrier's onset instead of running into the penalty, whose
-        steep gradient (weight per ratio over ``1 - onset``) carries Adam's momentum and
-        second-moment estimate off for several steps (off by default; see docs/design.md,
-        Barrier projection). With ``barrier_step`` (and ``reference=None``) the Adam run moves
-        only that fraction of the way to this point, the penalty's gradient kept out of Adam.
-        """
-        if self.barrier is None:
-            return trainable
-        vector, unflatten = ravel_pytree(trainable)
-
-        def q(v):
-            return self.barrier_ratios(unflatten(v), fixed)
-
-        onset = jnp.asarray(self.barrier.onset, vector.dtype)
-        q_point = q(vector)
-        if reference is None:
-            limit = jnp.full_like(q_point, onset)
-        else:
-            limit = jnp.maximum(onset, q(ravel_pytree(reference)[0]))
-
-        def linearised_step(_, v):
-            # q(v) and its Jacobian from one forward pass (what jax.jacrev computes).
-            q_v, pullback = jax.vjp(q, v)
-            (jac,) = jax.vmap(pullback)(jnp.eye(q_v.shape[0], dtype=q_v.dtype))
-            excess = q_v - limit + jac @ (vector - v)  # the linearised ratios at `vector`
-            return vector - jac.T @ least_distance_multipliers(jac, excess)
-
-        # A loop, not Python-unrolled: one copy of the Jacobian and the KKT solves in the
-        # compiled program. See docs/design.md, Projection loop.
-        v = jax.lax.fori_loop(0, iterations, linearised_step, vector)
-        moved = jnp.any(q_point > limit)
-        return self.param.project(unflatten(jnp.where(moved, v, vector)))
 
     def split_loss(self, trainable, fixed, scenarios: jh.Scenarios):
         return self.loss(eqx.combine(trainable, fixed), scenarios)

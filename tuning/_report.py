@@ -84,7 +84,7 @@ def _write_outputs(out_dir: Path, setup: Setup, run: RunResult, *, method: str, 
         "limits": limits,
         "sliding_condition": sliding,
         "limit_cycle_plants": cycles,
-        # Where the time went [s]: the optimiser (training, monitor, adversarial searches),
+        # Where the time went [s]: the optimiser (the training steps),
         # the validation sweeps, the worst-case check (what the report waits for: its
         # searches run in the background during the run, tuning._background), and the
         # report's checks in all (trajectories, eq. 19, the worst-case check; the plots

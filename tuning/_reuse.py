@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from ._config import TuningConfig, config_from_dict, dotted, flat_fields, load_config
+from ._config_groups import REMOVED_FIELDS
 
 # Fields by name (unique across the groups; tuning._config.dotted gives the full name).
 # Tuner options that only the Adam run reads (tuning/_steps.py: make_optimizer; tuning/_adam.py:
@@ -15,9 +16,6 @@ ADAM_ONLY_FIELDS = frozenset(
     {
         "adam_b1",
         "adam_b2",
-        "average_decay",
-        "barrier_projection",
-        "barrier_step",
         "clip_norm",
         "final_lr_fraction",
         "learning_rate",
@@ -43,7 +41,8 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
     would run (every field it holds equal but those of :data:`ADAM_ONLY_FIELDS`, which the
     CMA-ES run never reads; a field it lacks must be one of them, or asked for at its value of
     :data:`NEUTRAL_DEFAULTS`: added to the tuner since; those of :data:`BUDGET_FIELDS` may
-    differ where the trajectory budget is the same)."""
+    differ where the trajectory budget is the same; a removed option,
+    :data:`tuning._config_groups.REMOVED_FIELDS`, must have been off)."""
     run = source / f"{axis}-{seed}" / "cmaes"
     if not (run / "validation.json").exists() or not (run / "config.json").exists():
         return f"{run}: no finished CMA-ES run"
@@ -54,7 +53,10 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
     have = flat_fields(json.loads((run / "config.json").read_text()))
     for key in sorted(set(want) | set(have)):
         if key not in want:
-            return f"{run}: field {key!r} is no longer a tuner option"
+            off = REMOVED_FIELDS.get(key, "not removed")
+            if key in REMOVED_FIELDS and (off is None or have[key] == off):
+                continue  # a removed option that was off (or a parameter of one)
+            return f"{run}: field {key!r} is no longer a tuner option (at {have[key]!r})"
         if key in ADAM_ONLY_FIELDS or key in BUDGET_FIELDS:  # budget: compared below
             continue
         if key not in have:
@@ -64,7 +66,8 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
         if have[key] != want[key]:
             return f"{run}: {dotted(key)} = {have[key]!r}, this command runs {want[key]!r}"
     # The saved run's own budget (a field it lacks: the default, i.e. no early phase).
-    have_budget = config_from_dict({k: v for k, v in have.items() if v is not None})
+    kept = {k: v for k, v in have.items() if v is not None and k not in REMOVED_FIELDS}
+    have_budget = config_from_dict(kept)
     have_budget = have_budget.budget.train_trajectories
     if have_budget != base.budget.train_trajectories:
         return (

@@ -17,7 +17,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 import jaxhydro as jh
 
@@ -70,8 +69,6 @@ def make_setup(config: TuningConfig) -> Setup:
         return jh.sample_scenarios(key, nominal, n, uncertainty, task=task)
 
     pool = draw(config.seed, config.budget.samples_train)
-    if config.budget.edge_fraction > 0:
-        pool = edge_weighted(pool, nominal, uncertainty, config)
     val = draw(config.seed + config.budget.val_seed_offset, config.budget.samples_val)
     pool, val = cast_floats(pool, dtype), cast_floats(val, dtype)
     model = cast_floats(jh.NominalModel.from_plant(nominal), dtype)
@@ -141,39 +138,6 @@ def design_chattering_limit(config: TuningConfig, pool, param, model, dtype) -> 
     result = jh.run_sweep(pool.take(slice(0, n)), gains, model, options=options, sharded=sharded)
     p95 = jh.summarize(result)["control_total_variation_V"]["p95"]
     return float(CHATTERING_MARGIN * ratio * p95 / jh.batch.scored_time(options))
-
-
-def edge_weighted(pool: jh.Scenarios, nominal, uncertainty, config: TuningConfig):
-    """The pool with ``config.budget.edge_fraction`` of its plants pushed towards the box's
-    faces.
-
-    A plant's box coordinates ``z`` (:func:`jaxhydro.batch.box_from_scenarios`; uniform for
-    the default box's uniform and log-uniform quantities) become ``1/2 + sign(d) |d|^g / 2``,
-    ``d = 2 z - 1``, ``g = config.budget.edge_exponent``: a monotone map of each coordinate
-    that keeps its side of the box, so a plant near a corner moves nearer it. The chosen
-    plants (a seeded random share) keep their noise keys and tasks; the others are unchanged
-    bit for bit. See docs/design.md, Edge-weighted pool.
-    """
-    z = jh.batch.box_from_scenarios(pool, uncertainty, nominal)
-    d = 2.0 * z - 1.0
-    z_edge = 0.5 + 0.5 * np.sign(d) * np.abs(d) ** float(config.budget.edge_exponent)
-    dtype = jnp.result_type(pool.plant.mass)
-    moved = jh.batch.scenarios_from_box(
-        jnp.asarray(z_edge, dtype), nominal, uncertainty, pool.noise_key
-    )
-    rng = np.random.default_rng([config.seed, 0xED6E])
-    chosen = rng.random(pool.size) < config.budget.edge_fraction
-    mask = jnp.asarray(chosen)
-
-    def pick(a, b):
-        m = mask.reshape(mask.shape + (1,) * (jnp.ndim(a) - 1))
-        return jnp.where(m, b, a)
-
-    plant = jax.tree.map(pick, pool.plant, moved.plant)
-    p0 = tuple(
-        pick(a, b) for a, b in zip(pool.initial_pressures, moved.initial_pressures, strict=True)
-    )
-    return jh.Scenarios(plant, p0, pool.noise_key, pool.nominal, pool.task)
 
 
 _CACHE: dict = {}

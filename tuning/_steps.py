@@ -1,6 +1,5 @@
 """The optimiser steps of a tuning run: minibatches, the jitted Adam update (its optax
-chain: :mod:`tuning._transforms`), the paired test's cost halves, the pool monitor's loss,
-adversarial plants and iterate averaging."""
+chain: :mod:`tuning._transforms`) and the paired test's cost halves."""
 
 from __future__ import annotations
 
@@ -14,27 +13,21 @@ import jaxhydro as jh
 
 from ._acceptance import paired_ratio as paired_ratio
 from ._config import TuningConfig
-from ._objective import Objective, cast_floats, simulate_one
+from ._objective import Objective
 from ._setup import Setup
 from ._transforms import apply_and_project, set_lr_scale
 from ._transforms import make_optimizer as make_optimizer
 
 
-def minibatch(
-    pool: jh.Scenarios, key, step, size: int, extra=None, overlap: bool = False
-) -> jh.Scenarios:
+def minibatch(pool: jh.Scenarios, key, step, size: int, overlap: bool = False) -> jh.Scenarios:
     """Minibatch ``step``: ``size`` pool samples, a function of (key, step) only.
 
-    ``extra`` (adversarial plants, fixed size ``a``): the batch is ``size - a`` pool samples
-    followed by ``extra``, so the budget per step stays ``size``.
-
-    ``overlap``: the pool part is two halves ``H(step), H(step + 1)`` (each ``(size - a) / 2``
-    distinct samples drawn by ``fold_in(key, .)``), so consecutive minibatches share a half:
-    the paired acceptance test compares the loss of the shared half before and after a step.
-    Without it: ``size - a`` distinct samples.
+    ``overlap``: two halves ``H(step), H(step + 1)`` (each ``size / 2`` distinct samples drawn
+    by ``fold_in(key, .)``), so consecutive minibatches share a half: the paired acceptance
+    test compares the loss of the shared half before and after a step. Without it: ``size``
+    distinct samples.
     """
-    n_extra = 0 if extra is None else extra.size
-    n = size - n_extra
+    n = size
     if overlap:
         half = n // 2
 
@@ -44,18 +37,16 @@ def minibatch(
         index = jnp.concatenate([draw(step), draw(step + 1)])
     else:
         index = jax.random.choice(jax.random.fold_in(key, step), pool.size, (n,), replace=False)
-    batch = pool.take(index)
-    return batch if extra is None else batch.concatenate(extra)
+    return pool.take(index)
 
 
 def paired_halves(costs, config: TuningConfig, size: int | None = None):
     """Per-sample costs (failure cost for invalid samples) of the two pool halves of an
     overlapping minibatch (:func:`minibatch`) of ``size`` plants (``config.budget.batch``):
     ``(head, tail)``, the shared-with-previous and the shared-with-next half, each
-    ``[(size - a) / 2]``."""
+    ``[size / 2]``."""
     size = config.budget.batch if size is None else size
-    adversarial = config.adversarial
-    half = (size - (adversarial.adversarial_keep if adversarial.adversarial_every else 0)) // 2
+    half = size // 2
     total = costs.total
     return total[:half], total[half : 2 * half]
 
@@ -83,7 +74,7 @@ def make_update(
 
     The minibatch is selected inside (from the pool, by step index), so the function's
     argument shapes never change and it compiles once. ``lr_scale`` multiplies the step (the
-    paired test and the pool monitor halve it after a rejected step): it is set into the
+    paired test halves it after a rejected step): it is set into the
     optimiser state's :func:`tuning._transforms.scale_by_lr_scale` piece, which the returned
     state holds too (``optimizer`` from :func:`make_optimizer`; one without that piece raises
     ``ValueError`` at the first call).
@@ -95,15 +86,15 @@ def make_update(
     paired = uses_paired_test(setup)
     size = config.budget.batch if size is None else size
 
-    def update(trainable, fixed, opt_state, pool, step, lr_scale, extra=None):
-        return _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, bound)
+    def update(trainable, fixed, opt_state, pool, step, lr_scale):
+        return _update(trainable, fixed, opt_state, pool, step, lr_scale, bound)
 
     @jax.jit
-    def _update(trainable, fixed, opt_state, pool, step, lr_scale, extra, bound):
+    def _update(trainable, fixed, opt_state, pool, step, lr_scale, bound):
         if counter is not None:
             counter.count += 1  # Python side effect: runs only while tracing
         key, objective = bind_constants(setup.objective, bound)
-        batch = minibatch(pool, key, step, size, extra, overlap=paired)
+        batch = minibatch(pool, key, step, size, overlap=paired)
         if paired:
             loss, grad, info, costs = objective.value_grad_and_costs(trainable, fixed, batch)
             head, tail = paired_halves(costs, config, size)
@@ -112,10 +103,6 @@ def make_update(
                 trainable, fixed, batch, config.gradient_mode
             )
             head = tail = jnp.full((), jnp.nan, loss.dtype)  # unused without the test
-        relax = config.barrier.barrier_step > 0 and objective.barrier is not None
-        if relax:  # the penalty's gradient stays out of the clipping and Adam's moments
-            g_barrier = jax.grad(lambda t: objective.penalty(eqx.combine(t, fixed)))(trainable)
-            grad = jax.tree.map(jnp.subtract, grad, g_barrier)
         # The optimiser chain (tuning._transforms.make_optimizer) scales the step by the
         # lr_scale held in its state: set it to this step's.
         opt_state = set_lr_scale(opt_state, lr_scale)
@@ -123,16 +110,7 @@ def make_update(
         # promotion rules, refused under "strict" (which the test suite enables).
         with jax.numpy_dtype_promotion("standard"):
             updates, opt_state = optimizer.update(grad, opt_state, trainable)
-        before = trainable
         trainable = apply_and_project(trainable, updates, param.project)
-        if config.barrier.barrier_projection:
-            trainable = objective.project_onto_barrier(trainable, fixed, before)
-        if relax:  # barrier_step of the way back to the onset of every exceeded ratio
-            target = objective.project_onto_barrier(trainable, fixed, None)
-            a = config.barrier.barrier_step
-            trainable = param.project(
-                jax.tree.map(lambda x, y: x + jnp.asarray(a, x.dtype) * (y - x), trainable, target)
-            )
         stats = {
             "loss": loss,
             "grad_norm": optax.tree.norm(grad),
@@ -200,75 +178,3 @@ def counted_update(setup, optimizer):
         else None
     )
     return counter, make_update(setup, optimizer, counter), early
-
-
-def make_pool_loss(setup: Setup):
-    """Jitted robust loss of the whole training pool (training horizon, forward only)."""
-    objective = setup.objective
-
-    @jax.jit
-    def pool_loss(trainable, fixed, pool):
-        return objective.split_loss(trainable, fixed, pool)
-
-    return pool_loss
-
-
-def monitor_pool(setup: Setup) -> jh.Scenarios:
-    """The plants the pool monitor evaluates: the first ``monitor_samples`` of the pool."""
-    n = setup.config.optimiser.monitor_samples
-    return setup.pool if n in (0, setup.pool.size) else setup.pool.take(slice(0, n))
-
-
-def adversarial_search(setup: Setup, theta, round_index: int):
-    """Worst plants of the box for ``theta``'s gains, searched from random pool plants.
-
-    Returns ``(scenarios, values, evaluations)``: the ``adversarial_keep`` worst (by the
-    per-sample cost, training horizon) and the trajectories spent.
-    """
-    from jaxhydro.batch._worst_case import box_from_scenarios, worst_case
-
-    config = setup.config
-    key = jax.random.fold_in(jax.random.key(config.seed), 0x414456 + round_index)  # "ADV"
-    index = np.asarray(
-        jax.random.choice(
-            key, setup.pool.size, (config.adversarial.adversarial_starts,), replace=False
-        )
-    )
-    starts = setup.pool.take(index)
-    result = worst_case(
-        setup.param.gains(theta),
-        setup.nominal,
-        setup.uncertainty,
-        setup.model,
-        options=setup.objective.options,
-        starts=config.adversarial.adversarial_starts,
-        steps=config.adversarial.adversarial_steps,
-        objective="cost",
-        loss_config=setup.objective.loss_config,
-        simulate_fn=simulate_one,
-        dtype=setup.dtype,
-        initial=(box_from_scenarios(starts, setup.uncertainty, setup.nominal), starts.noise_key),
-        task=starts.task,  # each start searched under its pool plant's task
-    )
-    keep = result.scenarios.take(slice(0, config.adversarial.adversarial_keep))
-    keep = cast_floats(keep, setup.dtype)
-    return keep, result.value[: config.adversarial.adversarial_keep], result.evaluations
-
-
-def average_iterate(avg_sum, avg_weight: float, trainable, decay: float):
-    """One step of the bias-corrected exponential moving average of the iterates:
-    ``(avg_sum, avg_weight)``. ``avg_sum`` starts at zeros and ``avg_weight`` at 0;
-    :func:`averaged_point` weighs the iterate of k steps ago by ``decay ** k`` (normalised),
-    so the first average is the first iterate itself (no pull towards zero)."""
-    avg_weight = decay * avg_weight + (1.0 - decay)
-    avg_sum = jax.tree.map(
-        lambda a, x: jnp.asarray(decay, a.dtype) * a + jnp.asarray(1.0 - decay, x.dtype) * x,
-        avg_sum,
-        trainable,
-    )
-    return avg_sum, avg_weight
-
-
-def averaged_point(avg_sum, avg_weight: float):
-    """The average of the iterates, ``avg_sum / avg_weight`` (:func:`average_iterate`)."""
-    return jax.tree.map(lambda a: a / jnp.asarray(avg_weight, a.dtype), avg_sum)

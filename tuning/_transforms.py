@@ -6,11 +6,9 @@ pieces became transformations, so that a run's results stay the same bit for bit
 1. ``optax.clip_by_global_norm(clip_norm)``: the gradient's global norm capped;
 2. ``optax.adam(schedule)``: Adam's moments, times ``-schedule(count)`` (warm-up and cosine
    decay, :func:`make_schedule`);
-3. :func:`scale_by_lr_scale`: times the run's learning-rate scale ``s`` (the paired test and
-   the pool monitor halve it after a rejected step; it recovers afterwards), which lives in
-   the optimiser state and is set by :func:`set_lr_scale`;
-4. ``optax.clip(max_step)`` when ``max_step > 0``: the trust region, every log-gain's step
-   clipped to ``[-max_step, max_step]``;
+3. :func:`scale_by_lr_scale`: times the run's learning-rate scale ``s`` (the paired test
+   halves it after a rejected step; it recovers afterwards), which lives in the optimiser
+   state and is set by :func:`set_lr_scale`;
 
 then :func:`apply_and_project`: ``theta + u`` projected onto the gain box.
 """
@@ -92,13 +90,11 @@ def make_schedule(config: TuningConfig) -> optax.Schedule:
 
 def make_optimizer(config: TuningConfig):
     """``(optimizer, schedule)``: the chain of the module docstring (global-norm clipping,
-    Adam with the schedule, the learning-rate scale, the trust region if ``max_step > 0``)."""
+    Adam with the schedule, the learning-rate scale)."""
     schedule = make_schedule(config)
-    pieces = [
+    optimizer = optax.chain(
         optax.clip_by_global_norm(config.optimiser.clip_norm),
         optax.adam(schedule, b1=config.optimiser.adam_b1, b2=config.optimiser.adam_b2),
         scale_by_lr_scale(),
-    ]
-    if config.optimiser.max_step > 0:  # trust region in log-gain space
-        pieces.append(optax.clip(config.optimiser.max_step))
-    return optax.chain(*pieces), schedule
+    )
+    return optimizer, schedule

@@ -9,7 +9,7 @@
 Both runs minimise the same loss on minibatches of the same training pool and are validated
 on the same held-out plants; the budget is counted in simulated training trajectories. The
 comparison counts every simulated trajectory of both methods (training minibatches or
-candidates, pool-monitor and adversarial evaluations), reports both final results side by side
+candidates), reports both final results side by side
 and the number of trajectories Adam needed
 to first reach (at a validation) the validation loss CMA-ES ended with: the ratio of the
 CMA-ES budget to that number measures what the gradient is worth. The Adam count is
@@ -218,7 +218,7 @@ def plot_comparison(runs: dict, path: Path, title: str | None = None) -> Path:
         cvar = [r["rms_position_cvar90_m"] * 1e3 for r in hist]
         axes[0].semilogy([r["trajectories"] for r in hist], cvar, "o-", label=label)
         axes[1].semilogy([r.get("wall_s", 0.0) for r in hist], cvar, "o-", label=label)
-    axes[0].set_xlabel("simulated trajectories (training, monitor, adversarial)")
+    axes[0].set_xlabel("simulated training trajectories")
     axes[1].set_xlabel("optimiser wall time [s] (validations excluded)")
     for a in axes:
         a.set_ylabel("validation CVaR90 RMS error [mm]")
