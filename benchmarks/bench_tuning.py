@@ -70,6 +70,21 @@ QUICK = {
 _CACHE_ENV: dict | None = None
 
 
+def use_cache(cache_dir: Path | None, *, empty: bool = True) -> Path | None:
+    """Point every later run (:func:`_run`) at one persistent compilation cache, ``cache_dir``
+    (resolved; emptied first where ``empty``), or (``None``) turn the runs' cache off.
+    Returns the resolved directory (``None``: off)."""
+    global _CACHE_ENV
+    if cache_dir is None:
+        _CACHE_ENV = {"JAXHYDRO_COMPILATION_CACHE": "0"}
+        return None
+    cache_dir = cache_dir.resolve()
+    if empty:
+        shutil.rmtree(cache_dir, ignore_errors=True)
+    _CACHE_ENV = {"JAXHYDRO_CACHE_DIR": str(cache_dir), "JAXHYDRO_COMPILATION_CACHE": "1"}
+    return cache_dir
+
+
 def cache_entries(cache_dir: Path | None) -> int | None:
     """Entries in the runs' compilation cache (``None``: no cache)."""
     if cache_dir is None:
@@ -344,14 +359,20 @@ def targets(rows: list[dict]) -> list[str]:
     return lines
 
 
-def table(rows: list[dict], seeds: list[int], command: str, load: str | None) -> str:
-    """The markdown table; ``load``: the load average when the runs started (``None`` for
-    ``--table-only``: then only the loads the runs' ``row.json`` recorded, if any)."""
+def machine_text(rows: list[dict], load: str | None) -> str:
+    """The machine: CPU cores, the load average when the command started (``load``; ``None``:
+    not known, e.g. ``--table-only``) and those the runs' ``row.json`` recorded at their start."""
     loads = [r["load_at_start"] for r in rows if r.get("load_at_start")]
     parts = [] if load is None else [f"load average when this command started {load}"]
     if loads:
         parts.append(f"load average at each run's start {'; '.join(dict.fromkeys(loads))}")
-    machine = "; ".join([f"{os.cpu_count()} CPU cores", *parts])
+    return "; ".join([f"{os.cpu_count()} CPU cores", *parts])
+
+
+def table(rows: list[dict], seeds: list[int], command: str, load: str | None) -> str:
+    """The markdown table; ``load``: the load average when the runs started (``None`` for
+    ``--table-only``: then only the loads the runs' ``row.json`` recorded, if any)."""
+    machine = machine_text(rows, load)
     lines = [
         "# Tuning benchmark: default tuning per axis and seed",
         "",
@@ -539,14 +560,11 @@ def main(argv=None) -> int:
         config.write_text(
             "[tuning]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in QUICK.items())
         )
-    global _CACHE_ENV
     cache_dir = None
     if args.compile_cache == "off":
-        _CACHE_ENV = {"JAXHYDRO_COMPILATION_CACHE": "0"}
+        use_cache(None)
     elif not args.table_only:
-        cache_dir = (args.dir / "xla-cache").resolve()
-        shutil.rmtree(cache_dir, ignore_errors=True)
-        _CACHE_ENV = {"JAXHYDRO_CACHE_DIR": str(cache_dir), "JAXHYDRO_COMPILATION_CACHE": "1"}
+        cache_dir = use_cache(args.dir / "xla-cache")
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     rows = []
     for axis in axes:
