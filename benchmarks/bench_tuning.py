@@ -5,11 +5,11 @@
 
 Runs the default tuning (``python -m tuning.optimize --axis A --seed S``, every other option
 at its default) for each axis and seed, and the CMA-ES baseline at the same number of
-simulated trajectories, every trajectory counted for both (training minibatches or candidates,
-pool-monitor and adversarial evaluations); then ``tuning.compare`` per run pair. Writes a
+simulated trajectories, every trajectory counted for both (training minibatches or
+candidates); then ``tuning.compare`` per run pair. Writes a
 table (median and range across seeds) of: the validation CVaR90 and max of the RMS position
 error, design vs tuned, and their ratio; the worst-case search error; limit-cycle plants;
-pool-check rejections; trajectories Adam needed to reach CMA-ES's final validation loss and
+undone steps; trajectories Adam needed to reach CMA-ES's final validation loss and
 the ratio to CMA-ES's; CVaR90 of CMA-ES; wall times; and the verdict (exit code 3 = worse than
 design). Each run is a subprocess (fresh JAX, the CLI's XLA options), sequential.
 
@@ -197,9 +197,7 @@ def collect(row: dict, folder: Path) -> dict:
     if len(curve) > 1:  # the learning curve's points (the reach resolution)
         row["curve_points"] = [r["trajectories"] for r in curve[1:]]
     b, a = val["before"]["rms_position_error_m"], val["after"]["rms_position_error_m"]
-    checks = hist.get("monitor", [])
     undone = sum(1 for r in hist["train"] if r.get("action") not in (None, "accepted"))
-    rejected = sum(1 for m in checks if str(m.get("action", "")).startswith("rejected"))
     wc = val.get("worst_case", {})
     row.update(
         improved=val["improved"],
@@ -212,8 +210,6 @@ def collect(row: dict, folder: Path) -> dict:
         limit_cycle=bool(a["max"] > 5 * a["cvar90"]),
         failed_before=val["before"]["failed"]["count"],
         failed_after=val["after"]["failed"]["count"],
-        monitor_checks=len(checks),
-        monitor_rejected=rejected,
         undone_steps=undone,
         steps=len(hist["train"]),
         trajectories=val["after"].get("trajectories", {}).get("total"),
@@ -274,13 +270,9 @@ TARGETS = (
         lambda r: f"max {r['max_after_mm']:.3g} mm",
     ),
     (
-        "pool-check rejections and undone steps <= 10 %",
-        lambda r: (
-            r["undone_steps"] + r["monitor_rejected"] <= 0.1 * (r["steps"] + r["monitor_checks"])
-        ),
-        lambda r: (
-            f"{r['undone_steps'] + r['monitor_rejected']} of {r['steps'] + r['monitor_checks']}"
-        ),
+        "steps undone by the paired acceptance test <= 10 %",
+        lambda r: r["undone_steps"] <= 0.1 * r["steps"],
+        lambda r: f"{r['undone_steps']} of {r['steps']}",
     ),
     (
         "Adam reaches CMA-ES's final validation loss with >= 5x fewer trajectories",
@@ -379,7 +371,7 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str | None) ->
         f"Command: `{command}`. Seeds {', '.join(map(str, seeds))}; median (min-max) across "
         f"seeds. Machine: {machine}. "
         "Validation: 4096 held-out plants, 20 s task. Trajectories: every simulated "
-        "training-horizon run (minibatches or candidates, monitor, adversarial).",
+        "training-horizon run (minibatches or candidates).",
         "",
         "| axis | CVaR90 design [mm] | CVaR90 tuned [mm] | ratio | max design [mm] | "
         "max tuned [mm] | worst-case design [mm] | worst-case tuned [mm] | limit cycles | "
@@ -390,8 +382,8 @@ def table(rows: list[dict], seeds: list[int], command: str, load: str | None) ->
     ]
     for axis in dict.fromkeys(r["axis"] for r in rows):
         rs = [r for r in rows if r["axis"] == axis]
-        rej = sum(r.get("undone_steps", 0) + r.get("monitor_rejected", 0) for r in rs)
-        chk = sum(r.get("steps", 0) + r.get("monitor_checks", 0) for r in rs)
+        rej = sum(r.get("undone_steps", 0) for r in rs)
+        chk = sum(r.get("steps", 0) for r in rs)
         lines.append(
             f"| {axis} | {_stat(rs, 'cvar_before_mm')} | {_stat(rs, 'cvar_after_mm')} | "
             f"{_stat(rs, 'cvar_ratio', '{:.2f}')} | {_stat(rs, 'max_before_mm')} | "

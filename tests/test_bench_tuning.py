@@ -146,9 +146,7 @@ def _row(axis, seed, **changes):
         "worst_before_mm": 3.0,
         "worst_after_mm": 0.4,
         "undone_steps": 0,
-        "monitor_rejected": 1,
         "steps": 120,
-        "monitor_checks": 12,
         "trajectory_ratio": 6.0,
         "cmaes_cvar_mm": 0.5,
         "adam_wall_s": 290.0,
@@ -184,11 +182,8 @@ def _write_run(root, r):
     (folder / "adam" / "validation.json").write_text(json.dumps(val))
     undone = r["undone_steps"]
     train = [{"action": "undone"}] * undone + [{"action": "accepted"}] * (r["steps"] - undone)
-    checks = r["monitor_checks"]
-    monitor = [{"action": "rejected"}] * r["monitor_rejected"]
-    monitor += [{"action": "accepted"}] * (checks - r["monitor_rejected"])
     curve = [{"trajectories": t, "rms_position_cvar90_m": 1e-3} for t in [0, *CURVE]]
-    history = {"train": train, "monitor": monitor, "validation": curve}
+    history = {"train": train, "validation": curve}
     (folder / "adam" / "history.json").write_text(json.dumps(history))
     ratio = r["trajectory_ratio"]
     comparison = {
@@ -231,8 +226,8 @@ def test_table_names_each_run_that_misses_a_target_and_where_its_time_went(tmp_p
     }
     rows = [
         _row("bucket", 0, wall_parts=parts),
-        _row("boom", 0, trajectory_ratio=4.0, adam_wall_s=339.0),
-        _row("stick", 1, trajectory_ratio=None, undone_steps=14),
+        _row("boom", 0, trajectory_ratio=4.0, adam_wall_s=339.0, undone_steps=12),
+        _row("stick", 1, trajectory_ratio=None, undone_steps=13),
     ]
     del rows[0]["worst_after_mm"]
     text = _table(tmp_path, "targets", rows)
@@ -244,9 +239,9 @@ def test_table_names_each_run_that_misses_a_target_and_where_its_time_went(tmp_p
     assert lines["Adam reaches CMA-ES's final validation loss with >= 5x fewer trajectories"] == (
         "1 of 3 runs; missed by boom seed 0 (4.0x), stick seed 1 (never)"
     )
-    # 14 undone + 1 rejected of 132 checks is over 10 %; 1 of 132 is not.
-    assert lines["pool-check rejections and undone steps <= 10 %"] == (
-        "2 of 3 runs; missed by stick seed 1 (15 of 132)"
+    # 13 undone of 120 steps is over 10 %; 12 of 120 (boom) is not.
+    assert lines["steps undone by the paired acceptance test <= 10 %"] == (
+        "2 of 3 runs; missed by stick seed 1 (13 of 120)"
     )
     assert lines["default run (Adam, the whole command) < 5 min wall"] == (
         "2 of 3 runs; missed by boom seed 0 (339 s)"
