@@ -9,7 +9,7 @@ margin of the stability barrier, a term of the loss) does for the result. For ea
 seed it runs the default tuning (``python -m tuning.optimize --axis A --seed S``, every knob
 on) and, for each knob, the same run with that one knob off; Adam only (no CMA-ES), the paper
 task unless ``--config`` says otherwise. The default seeds, 20-22, were used by no screening
-of the defaults (nor are they the published tables' 10-14 or the tuning benchmark's 0-4).
+of the defaults (seeds 0-9) and are not the published table's (10-14).
 Each run goes through :func:`benchmarks.bench_tuning.run_one` (a subprocess, the CLI's XLA
 options, sequential) and is read back by :func:`benchmarks.bench_tuning.collect`.
 

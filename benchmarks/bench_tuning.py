@@ -1,6 +1,6 @@
 """The tuner's claims from one command: ``python -m benchmarks.bench_tuning``.
 
-    python -m benchmarks.bench_tuning [--axes boom,stick,bucket] [--seeds 0,1,2,3,4]
+    python -m benchmarks.bench_tuning [--axes boom,stick,bucket] [--seeds 10,11,12,13,14]
         [--out FILE.md] [--dir DIR] [--config FILE.toml] [--no-cmaes] [--quick]
 
 Runs the default tuning (``python -m tuning.optimize --axis A --seed S``, every other option
@@ -501,7 +501,7 @@ def figure(rows: list[dict], run_dir: Path, path: Path) -> Path | None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.bench_tuning", description=__doc__)
     p.add_argument("--axes", default="boom,stick,bucket")
-    p.add_argument("--seeds", default="0,1,2,3,4")
+    p.add_argument("--seeds", default="10,11,12,13,14")
     p.add_argument("--dir", type=Path, default=Path("runs/bench/tuning"))
     p.add_argument("--out", type=Path, help="also write the table here")
     p.add_argument("--config", type=Path, help="[tuning] TOML passed to every run")
