@@ -23,7 +23,8 @@ def _bench_tuning(args):
 def test_bench_tuning_quick_writes_its_table(tmp_path):
     out = tmp_path / "tuning.md"
     _bench_tuning(
-        ["--quick", "--axes", "bucket", "--dir", str(tmp_path / "runs"), "--out", str(out)]
+        ["--quick", "--axes", "bucket", "--seeds", "0"]
+        + ["--dir", str(tmp_path / "runs"), "--out", str(out)]
     )
     text = out.read_text()
     assert text == (tmp_path / "runs" / "tuning.md").read_text()
@@ -54,7 +55,7 @@ def test_bench_tuning_quick_writes_its_table(tmp_path):
     # so in its table.
     second = tmp_path / "second"
     reuse = ["--cmaes-from", str(tmp_path / "runs")]
-    _bench_tuning(["--quick", "--axes", "bucket", "--dir", str(second), *reuse])
+    _bench_tuning(["--quick", "--axes", "bucket", "--seeds", "0", "--dir", str(second), *reuse])
     (row2,) = json.loads((second / "tuning.json").read_text())
     assert row2["cmaes_reused_from"] == str(tmp_path / "runs" / "bucket-0" / "cmaes")
     assert row2["cmaes_wall_s"] == row["cmaes_wall_s"]  # not a new run: the saved one's time
@@ -206,7 +207,10 @@ def _table(tmp_path, name, rows) -> str:
     root = tmp_path / name
     for r in rows:
         _write_run(root, r)
-    _bench_tuning(["--table-only", "--dir", str(root), "--out", str(root / "table.md")])
+    seeds = ",".join(sorted({str(r["seed"]) for r in rows}))
+    _bench_tuning(
+        ["--table-only", "--seeds", seeds, "--dir", str(root), "--out", str(root / "table.md")]
+    )
     return (root / "table.md").read_text()
 
 
