@@ -81,6 +81,10 @@ KNOBS = {
     "warm-up": {"warmup_steps": 0},
 }
 DEFAULT = "default"  # the run with every knob on (its folder and configuration's name)
+# The learning curve's point the table quotes: the first at or after this many training
+# trajectories (a quarter of the default budget), where a knob that shapes the path (the
+# early phase, the warm-up) shows what it does before the final result.
+EARLY_TRAJECTORIES = 480
 AXES = ("boom", "stick", "bucket")
 
 
@@ -181,15 +185,26 @@ def write_configs(p, run_dir: Path, base: dict, knobs: list[str]) -> dict[str, P
     return paths
 
 
+def curve_at(folder: Path, trajectories: int = EARLY_TRAJECTORIES) -> float | None:
+    """The learning curve's CVaR90 [mm] (``history.json``, on the curve's validation plants)
+    at its first point of at least ``trajectories`` training trajectories (``None``: none)."""
+    path = folder / "adam" / "history.json"
+    if not path.exists():
+        return None
+    curve = json.loads(path.read_text()).get("validation", [])
+    late = [r for r in curve if r.get("trajectories", 0) >= trajectories]
+    return late[0]["rms_position_cvar90_m"] * 1e3 if late else None
+
+
 def _label(knob: str) -> str:
     return "all on (default)" if knob == DEFAULT else f"{SLUGS[knob]} off"
 
 
 def _cells(rows: list[dict], knob: str, axis: str) -> list[str]:
-    """One knob's four cells for one axis."""
+    """One knob's five cells for one axis."""
     rs = [r for r in rows if r["knob"] == knob and r["axis"] == axis]
     if not rs:
-        return ["n/a"] * 4
+        return ["n/a"] * 5
     on = {
         r["seed"]: r["cvar_after_mm"]
         for r in rows
@@ -205,6 +220,7 @@ def _cells(rows: list[dict], knob: str, axis: str) -> list[str]:
     return [
         _stat(rs, "cvar_after_mm"),
         _stat(rs, "max_after_mm"),
+        _stat(rs, "curve_cvar_mm"),
         _stat(ratios, "ratio", "{:.2f}"),
         f"{exit3} of {len(rs)}" + (f" ({failed} failed)" if failed else ""),
     ]
@@ -235,6 +251,7 @@ def table(rows: list[dict], axes: list[str], knobs: list[str], command: str, loa
     cols = ["knob"]
     for axis in axes:
         cols += [f"{axis}: {c}" for c in ("CVaR90 tuned [mm]", "max tuned [mm]")]
+        cols += [f"{axis}: curve CVaR90 at {EARLY_TRAJECTORIES} [mm]"]
         cols += [f"{axis}: CVaR90 / default's", f"{axis}: exit 3"]
     design = [f"{a} {_stat([r for r in rows if r['axis'] == a], 'cvar_before_mm')}" for a in axes]
     lines = [
@@ -246,7 +263,9 @@ def table(rows: list[dict], axes: list[str], knobs: list[str], command: str, loa
         "knob's off setting on top). Validation: the held-out plants of the run's seed; "
         "CVaR90 / default's: the knob-off run's tuned CVaR90 over the default run's of the "
         "same seed; exit 3: the verdict found the tuned gains worse than the design gains' "
-        "or over a limit.",
+        f"or over a limit; curve CVaR90 at {EARLY_TRAJECTORIES}: the learning curve's first "
+        f"point at or after {EARLY_TRAJECTORIES} training trajectories (a quarter of the "
+        "budget; the curve's 512 held-out plants).",
         "",
         f"Design gains' CVaR90 [mm]: {'; '.join(design)}.",
         "",
@@ -327,7 +346,7 @@ def _run_all(args, configs, cache_dir) -> list[dict]:
             config = configs[knob]
             row = run_one(axis, seed, folder, config, False, args.timeout, cache_dir=cache_dir)
             print(f"{where}: exit {row['adam_exit']}, {row['adam_wall_s']:.0f} s", file=sys.stderr)
-        rows.append({"knob": knob, **row})
+        rows.append({"knob": knob, **row, "curve_cvar_mm": curve_at(folder)})
     return rows
 
 

@@ -90,7 +90,7 @@ def test_quick_ablation_writes_its_table_resumes_and_rebuilds(tmp_path):
         "| warm-up off",
         "| per-plant outlier clipping off",
     ]
-    assert all(r.count("|") == 6 for r in rows)  # knob + 4 columns of one axis
+    assert all(r.count("|") == 7 for r in rows)  # knob + 5 columns of one axis
     saved = json.loads((runs / "ablation.json").read_text())
     assert [r["knob"] for r in saved] == ["default", "warm-up", "per-plant-outlier-clipping"]
     assert all(r["adam_exit"] in (0, 3) and r["seed"] == 20 for r in saved)
