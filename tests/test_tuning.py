@@ -829,6 +829,8 @@ def test_config_tables_nested_by_group_or_flat_give_the_same_config(tmp_path):
             tuning.config_from_dict(table)
     with pytest.raises(ValueError, match="tuning: unknown field 'stepz'"):
         tuning.TuningConfig().replace(stepz=3)
+    with pytest.raises(ValueError, match="tuning.average_decay: this option was removed"):
+        tuning.TuningConfig().replace(average_decay=0.5)
     with pytest.raises(ValueError, match="tuning.budget: must be a BudgetConfig"):
         tuning.TuningConfig(budget={"steps": 3})
 
