@@ -104,14 +104,15 @@ def test_a_saved_cmaes_run_is_reused_only_where_it_is_the_same_run(tmp_path):
     # A removed option (tuning._config_groups.REMOVED_FIELDS) saved at its off value, and the
     # parameters of a removed group: the run was as this command's ...
     changed["barrier"] = {**barrier, "barrier_step": 0.0, "barrier_projection": False}
-    changed["adversarial"] = {"adversarial_every": 0, "adversarial_keep": 4}
+    changed["adversarial"] = {"adversarial_every": 10, "adversarial_keep": 4}  # Adam only
+    changed["optimiser"] = {**changed["optimiser"], "monitor_every": 0, "reject_factor": 3.0}
     saved.write_text(json.dumps(changed))
     assert reusable_cmaes("bucket", 0, config, tmp_path / "runs") is None
-    # ... but not with that option on.
-    changed["adversarial"]["adversarial_every"] = 10
+    # ... but not with one on that the CMA-ES run used (its pool monitor).
+    changed["optimiser"]["monitor_every"] = 5
     saved.write_text(json.dumps(changed))
     why = reusable_cmaes("bucket", 0, config, tmp_path / "runs")
-    assert why is not None and "'adversarial_every' is no longer a tuner option (at 10)" in why
+    assert why is not None and "'monitor_every' is no longer a tuner option (at 5)" in why
     del fields["optimiser"]["adam_b1"], fields["validation"]["val_steps"]  # Adam-only, added since
     del fields["barrier"]["barrier_light_modal_scale"]  # added since: reused at its neutral value
     saved.write_text(json.dumps(fields))

@@ -879,7 +879,7 @@ def test_tuning_code_has_no_function_over_80_lines_and_no_file_over_500():
         st.sampled_from(
             ["steps", "batch", "learning_rate", "dtype", "trainable", "bounds", "loss", "seed"]
             + ["samples_val", "train_duration_s", "method", "axis", "outlier_factor", "bogus"]
-            + ["val_steps", "adam_b1", "adam_b2", "barrier_light_modal_scale", "max_step"]
+            + ["val_steps", "adam_b1", "adam_b2", "barrier_light_modal_scale", "accept_floor"]
             + ["budget", "optimiser"]
         ),
         st.one_of(
@@ -1035,20 +1035,64 @@ def test_tuning_over_sampled_digging_tasks_holds_out_tasks():
         TuningConfig(task="swimming")
 
 
+class _InterruptedError(Exception):
+    pass
+
+
+def _interrupted_at(step: int):
+    """An ``on_checkpoint`` that stops the run after the checkpoint of ``step``."""
+
+    def on_checkpoint(done: int) -> None:
+        if done == step:
+            raise _InterruptedError(done)
+
+    return on_checkpoint
+
+
+def _resumed(run_fn, setup, folder, step):
+    """``run_fn`` stopped right after its checkpoint of ``step``, then resumed."""
+    with pytest.raises(_InterruptedError):
+        run_fn(setup, folder, progress=False, on_checkpoint=_interrupted_at(step))
+    return run_fn(setup, folder, progress=False, resume=True)
+
+
 @pytest.mark.slow
-@pytest.mark.slow
-def test_the_worst_case_check_searches_held_out_tasks():
-    """With a task distribution, the final worst-case check runs each start under a held-out
-    validation task; the same gains give the same search (the starts are seeded)."""
+@pytest.mark.parametrize(
+    ("method", "task"), [("adam", "paper"), ("cmaes", "paper"), ("adam", "digging")]
+)
+def test_a_run_killed_after_its_last_checkpoint_resumes_to_the_same_result(tmp_path, method, task):
+    """Stopped after the checkpoint of its last step (before the result is taken), a run
+    resumes to the same gains as an uninterrupted one: the Adam state from the checkpoint's
+    arrays, CMA-ES's last mean from replaying its generations; over sampled tasks too, where
+    the final worst-case check of the gains searches held-out tasks."""
     from tuning._checks import worst_case_check
 
-    setup = tuning.make_setup(tuning.config_from_dict(dict(TINY, task="digging")))
-    theta0 = setup.param.init(jnp.float64)
-    check = worst_case_check(setup, theta0, theta0)
-    assert check["tasks"] == "held-out validation tasks"
-    worst = check["before"]["worst_rms_position_error_m"]
-    assert np.isfinite(worst) and worst > 0
-    assert check["after"]["worst_rms_position_error_m"] == worst
+    setup = tuning.make_setup(tuning.config_from_dict(dict(TINY, method=method, task=task)))
+    run_fn = tuning.run_adam if method == "adam" else tuning.run_cmaes
+    whole = run_fn(setup, tmp_path / "whole", progress=False)
+    total = len(whole.history["train"])
+    resumed = _resumed(run_fn, setup, tmp_path / "split", total)
+    assert setup.param.gains_dict(resumed.theta) == setup.param.gains_dict(whole.theta)
+    if task != "paper":
+        check = worst_case_check(setup, setup.param.init(jnp.float64), whole.theta)
+        assert check["tasks"] == "held-out validation tasks"
+        assert np.isfinite(check["after"]["worst_rms_position_error_m"])
+
+
+@pytest.mark.slow
+def test_a_resumed_run_keeps_the_paired_tests_step_size(tmp_path):
+    """At a learning rate that makes the paired test undo steps, a run stopped right after its
+    first undone step (the learning-rate scale halved) and resumed has the same history and
+    gains as an uninterrupted one."""
+    table = dict(TINY, steps=5, learning_rate=1.0, warmup_steps=0)
+    setup = tuning.make_setup(tuning.config_from_dict(table))
+    whole = tuning.run_adam(setup, tmp_path / "whole", progress=False)
+    rates = [r["learning_rate"] for r in whole.history["train"]]
+    undone = [r["step"] for r in whole.history["train"] if r["action"] != "accepted"]
+    assert undone and undone[0] < 5, rates  # stop right after the first undone step
+    resumed = _resumed(tuning.run_adam, setup, tmp_path / "split", undone[0])
+    assert [r["learning_rate"] for r in resumed.history["train"]] == rates
+    assert setup.param.gains_dict(resumed.theta) == setup.param.gains_dict(whole.theta)
 
 
 # -- background work (tuning._background): compiles ahead, worst-case searches ------------

@@ -167,9 +167,6 @@ class AdamStrategy:
     def compiles(self) -> int:
         return self.counter.count
 
-    def start(self, bar) -> None:
-        pass
-
     def advance(self, bar) -> None:
         config, step = self.config, self.step
         early = step < config.budget.early_steps

@@ -318,8 +318,8 @@ def _check_removed(table: dict[str, Any]) -> None:
         name = key.rsplit(".", 1)[-1]
         if key in REMOVED_GROUPS or name in REMOVED_FIELDS:
             raise ValueError(
-                f"tuning.{key}: this option was removed (it was off by default and did not "
-                "help; docs/design.md, Removed options); delete it from the config"
+                f"tuning.{key}: this option was removed (it was off by default; docs/design.md, "
+                "Removed options); delete it from the config"
             )
 
 

@@ -275,22 +275,23 @@ GROUPS = {
 # Every grouped field's name -> its group's name (the names are unique across the groups).
 FIELD_GROUP = {f.name: group for group, cls in GROUPS.items() for f in dataclasses.fields(cls)}
 
-# Options the tuner no longer has (they were off by default and measured not to help: docs/
-# design.md, Removed options): field name -> its value when off (None: a parameter of an
-# option that its own switch turned off). A config naming one fails with a pointer to the
-# note (tuning._config); a saved CMA-ES run that holds one at its off value (or a parameter of
-# it) ran as the tuner runs now (tuning._reuse).
+# Options the tuner no longer has (off by default, and measured not to help or, the trust
+# region, never used: docs/design.md, Removed options): field name -> the value at which a
+# CMA-ES run did not use it (None: one it never read whatever its value, an Adam-only option
+# or a parameter of an option its own switch turned off). A config naming one fails with a
+# pointer to the note (tuning._config); a saved CMA-ES run that holds each at that value ran
+# as the tuner runs now (tuning._reuse).
 REMOVED_FIELDS = {
-    "edge_fraction": 0.0,
+    "edge_fraction": 0.0,  # the pool CMA-ES drew from
     "edge_exponent": None,
-    "average_decay": 0.0,
-    "max_step": 0.0,
-    "monitor_every": 0,
+    "monitor_every": 0,  # CMA-ES had the monitor too
     "monitor_samples": None,
     "reject_factor": None,
-    "barrier_projection": False,
-    "barrier_step": 0.0,
-    "adversarial_every": 0,
+    "average_decay": None,  # Adam only, as the rest
+    "max_step": None,
+    "barrier_projection": None,
+    "barrier_step": None,
+    "adversarial_every": None,
     "adversarial_starts": None,
     "adversarial_steps": None,
     "adversarial_keep": None,

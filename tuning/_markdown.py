@@ -75,7 +75,7 @@ def _run_lines(setup: Setup, run: RunResult, method: str, command: str) -> list[
             if v.val_steps and method == "adam"
             else f"every {v.val_every} steps."
         ),
-        _monitor_line(run, config),
+        _paired_line(run, config, method),
         f"- Wall time of the run: {run.wall_s:.0f} s on {platform.machine()} "
         f"({jax.devices()[0].platform}); update step traced {run.trace_count} time(s).",
         "",
@@ -239,7 +239,10 @@ def _verdict_lines(validation: dict) -> list[str]:
     return lines
 
 
-def _monitor_line(run: RunResult, config) -> str:
+def _paired_line(run: RunResult, config, method: str) -> str:
+    """The report's line on the paired acceptance test (Adam) and the result's step."""
+    if method != "adam":
+        return "- The result is the distribution mean of the last generation."
     undone = [r["step"] for r in run.history["train"] if r.get("action", "accepted") != "accepted"]
     paired = ""
     if any(r.get("paired_ratio") is not None for r in run.history["train"]):
@@ -251,7 +254,7 @@ def _monitor_line(run: RunResult, config) -> str:
             + (f" (at steps {', '.join(map(str, undone))})" if undone else "")
             + "."
         )
-    return paired or "- Paired acceptance test: off."
+    return (paired or "- Paired acceptance test: off.") + " The result is the last point."
 
 
 def _loss_text(setup: Setup) -> str:

@@ -50,7 +50,7 @@ GRADIENT_MODES = ("forward", "reverse")
 def simulate_one(plant, gains, model, options, initial_pressures, noise_key, task=None, metrics=()):
     """One closed-loop run for the tuner (metrics only). THE per-sample simulation of tuning/.
 
-    Every training, candidate, monitor and worst-case evaluation goes through this function;
+    Every training, candidate and worst-case evaluation goes through this function;
     ``task`` (reference and load of one scenario, or ``None``: the paper's sinusoid) is passed
     to :func:`jaxhydro.simulate` only when given.
     """
