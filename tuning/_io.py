@@ -185,7 +185,8 @@ def load_checkpoint(out_dir: str | Path, like):
     if mismatch:
         raise ResumeError(
             f"{path}: the checkpoint's optimiser state ({len(saved)} arrays) does not match "
-            f"this run's ({len(like_leaves)}): other trainable gains, method or dtype?"
+            f"this run's ({len(like_leaves)}): other trainable gains, method or dtype, or a "
+            "checkpoint of an earlier tuner version? Start afresh without --resume"
         )
     try:
         arrays = eqx.tree_deserialise_leaves(io.BytesIO(data), like)
