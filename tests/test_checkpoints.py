@@ -211,3 +211,21 @@ def test_prepare_out_dir_refuses_a_read_only_place(tmp_path):
             prepare_out_dir(locked / "run", resume=False, overwrite=False)
     finally:
         locked.chmod(0o700)
+
+
+def test_a_refused_resume_fails_before_the_setup_is_built(tmp_path, monkeypatch, capsys):
+    """--resume checks the checkpoint (here: only a legacy pickle there) before it samples
+    the plants or runs a sweep: the setup is never built."""
+    import tuning._setup
+    from tuning import optimize
+
+    def no_setup(config):
+        raise AssertionError("make_setup called before the checkpoint was checked")
+
+    monkeypatch.setattr(tuning._setup, "make_setup", no_setup)
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "checkpoint.pkl").write_bytes(b"not loaded")
+    rc = optimize.main(["--axis", "bucket", "--out", str(out), "--resume", "--no-progress"])
+    assert rc == 2
+    assert "never loaded" in capsys.readouterr().err

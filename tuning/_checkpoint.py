@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 
 from ._config import TuningConfig, dotted, flat_fields
-from ._io import ResumeError, save_checkpoint
+from ._io import ResumeError, read_checkpoint_payload, save_checkpoint
 
 
 def check_resume(payload: dict, config: TuningConfig, out_dir: Path):
@@ -36,6 +36,14 @@ def check_resume(payload: dict, config: TuningConfig, out_dir: Path):
             f"({detail}{'; ...' if len(differ) > 4 else ''}); resume with the same arguments "
             "and config file, or start afresh without --resume"
         )
+
+
+def check_checkpoint(out_dir: Path, config: TuningConfig) -> None:
+    """Raise :class:`tuning._io.ResumeError` unless ``out_dir`` holds a sound checkpoint
+    written with ``config`` (:func:`check_resume`; no checkpoint, a legacy pickle, a corrupted
+    or truncated file, another format version, another configuration). The CLI runs it before
+    it builds the run's setup, so that a refused ``--resume`` costs no simulation."""
+    check_resume(read_checkpoint_payload(out_dir), config, out_dir)
 
 
 def config_key(config: TuningConfig) -> dict:

@@ -215,6 +215,14 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.resume:  # a refused --resume fails before the setup's sampling and sweeps
+        from ._checkpoint import check_checkpoint
+
+        try:
+            check_checkpoint(out, config)
+        except ResumeError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
     command = "python -m tuning.optimize " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
     )
