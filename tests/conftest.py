@@ -44,11 +44,12 @@ What only the slow tier checks (run it before a change to these lands):
 - the tuner's whole loss (barrier and sliding penalty on, a failed plant masked) against
   central differences, forward against reverse mode (the closed loop's gain gradients against
   central differences are in the default tier, test_gradients.py);
-- the tuning CLI interrupted and resumed, and ``--overwrite`` (one CLI run, its outputs and
-  its refusals are in the default tier); the CMA-ES baseline's run, budget and resume; the
-  early phase's minibatch sizes and the learning curve's plants in a run (the schedule
-  itself is in the default tier); the paired acceptance test undoing steps in a run (its
-  decision functions are in the default tier, test_tuning_transforms.py);
+- the tuning CLI interrupted and resumed, and ``--overwrite``, and its final worst-case
+  check inside a run (one CLI run without the check, its outputs and its refusals are in the
+  default tier; the search itself too, test_worst_case.py); the CMA-ES baseline's run,
+  budget and resume; the early phase's minibatch sizes and the learning curve's plants in a
+  run (the schedule itself is in the default tier); the paired acceptance test undoing steps
+  in a run (its decision functions are in the default tier, test_tuning_transforms.py);
 - a tuning run with the CLI's worker thread against one without it, bit for bit (the worker's
   ordering, errors and compile-ahead are in the default tier, and the default tier's CLI run
   uses the worker);

@@ -297,15 +297,17 @@ def _main(config_path, out, *extra):
     return optimize.main([*argv, *extra])
 
 
-def test_cli_writes_its_outputs_and_refuses_a_changed_resume_or_a_taken_directory(
-    tiny_config, tmp_path, capsys
-):
-    """One run of the CLI (the slow tier's test below also interrupts and resumes it)."""
+def test_cli_writes_its_outputs_and_refuses_a_changed_resume_or_a_taken_directory(tmp_path, capsys):
+    """One run of the CLI without the worst-case check (the slow tier's test below runs it
+    with the check, and also interrupts and resumes it; the search itself:
+    tests/test_worst_case.py)."""
+    config = _write_config(tmp_path / "tiny.toml", dict(TINY, check_worst_case_starts=0))
     full = tmp_path / "full"
-    rc = _main(tiny_config, full)
+    rc = _main(config, full)
     validation = json.loads((full / "validation.json").read_text())
     assert rc == (0 if validation["improved"] else tuning.EXIT_NOT_IMPROVED)
-    assert validation["worst_case"]["searched"] and "## Verdict" in (full / "report.md").read_text()
+    assert validation["worst_case"] == {"searched": False}
+    assert "## Verdict" in (full / "report.md").read_text()
     for name in ("gains.json", "history.json", "history.csv", "loss_curve.png", "checkpoint.jhck"):
         assert (full / name).exists(), name
     jh.control.gains_from_dict(json.loads((full / "gains.json").read_text()))
@@ -316,10 +318,10 @@ def test_cli_writes_its_outputs_and_refuses_a_changed_resume_or_a_taken_director
     assert [r["step"] for r in history["validation"]] == [0, 2, 4]
     assert "update step traced 1 time(s)" in (full / "report.md").read_text()
     capsys.readouterr()
-    assert _main(tiny_config, full, "--resume", "--steps", "6") == 2
+    assert _main(config, full, "--resume", "--steps", "6") == 2
     assert "budget.steps: checkpoint 4, now 6" in capsys.readouterr().err
     before = (full / "gains.json").read_bytes()
-    assert _main(tiny_config, full) == 2
+    assert _main(config, full) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert (full / "gains.json").read_bytes() == before
 
