@@ -289,7 +289,17 @@ def test_chattering_limit_is_set_from_the_design_gains():
 
 @pytest.fixture(scope="module")
 def tiny_config(tmp_path_factory):
-    return _write_config(tmp_path_factory.mktemp("cfg") / "tiny.toml", TINY)
+    """TINY as a config file, without the final worst-case check: the default tier's CLI runs
+    (the check's search compiles a gradient program of its own; tests/test_worst_case.py tests
+    the search, the slow tier's CLI run, with :func:`tiny_checked_config`, the check in a run)."""
+    table = dict(TINY, check_worst_case_starts=0)
+    return _write_config(tmp_path_factory.mktemp("cfg") / "tiny.toml", table)
+
+
+@pytest.fixture(scope="module")
+def tiny_checked_config(tmp_path_factory):
+    """TINY as a config file, with its final worst-case check."""
+    return _write_config(tmp_path_factory.mktemp("cfg") / "tiny_checked.toml", TINY)
 
 
 def _main(config_path, out, *extra):
@@ -297,11 +307,13 @@ def _main(config_path, out, *extra):
     return optimize.main([*argv, *extra])
 
 
-def test_cli_writes_its_outputs_and_refuses_a_changed_resume_or_a_taken_directory(tmp_path, capsys):
+def test_cli_writes_its_outputs_and_refuses_a_changed_resume_or_a_taken_directory(
+    tiny_config, tmp_path, capsys
+):
     """One run of the CLI without the worst-case check (the slow tier's test below runs it
     with the check, and also interrupts and resumes it; the search itself:
     tests/test_worst_case.py)."""
-    config = _write_config(tmp_path / "tiny.toml", dict(TINY, check_worst_case_starts=0))
+    config = tiny_config
     full = tmp_path / "full"
     rc = _main(config, full)
     validation = json.loads((full / "validation.json").read_text())
@@ -327,9 +339,9 @@ def test_cli_writes_its_outputs_and_refuses_a_changed_resume_or_a_taken_director
 
 
 @pytest.mark.slow
-def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path, capsys):
+def test_cli_outputs_resume_and_single_compile(tiny_checked_config, tmp_path, capsys):
     full, split = tmp_path / "full", tmp_path / "split"
-    rc = _main(tiny_config, full)
+    rc = _main(tiny_checked_config, full)
     validation = json.loads((full / "validation.json").read_text())
     # Exit code 3 exactly when the tuned gains are worse than the design gains somewhere.
     assert rc == (0 if validation["improved"] else tuning.EXIT_NOT_IMPROVED)
@@ -363,30 +375,30 @@ def test_cli_outputs_resume_and_single_compile(tiny_config, tmp_path, capsys):
     assert "update step traced 1 time(s)" in (full / "report.md").read_text()
 
     # Interrupted after 3 steps, then resumed: the same result as the uninterrupted run.
-    assert _main(tiny_config, split, "--stop-after", "3") == 0
+    assert _main(tiny_checked_config, split, "--stop-after", "3") == 0
     assert not (split / "gains.json").exists()
-    assert _main(tiny_config, split, "--resume") == rc
+    assert _main(tiny_checked_config, split, "--resume") == rc
     assert json.loads((split / "gains.json").read_text()) == gains
     resumed = json.loads((split / "validation.json").read_text())
     assert resumed["after"] == validation["after"]
     again = json.loads((split / "history.json").read_text())
     assert _without_wall_time(again) == _without_wall_time(history)
     # The update step compiled once for all three invocations (same config, one process).
-    setup = tuning.make_setup(tuning.load_config(tiny_config))
+    setup = tuning.make_setup(tuning.load_config(tiny_checked_config))
     counter, update, _ = tuning._setup.cached(setup, "adam_update", lambda: None)
     assert counter.count == 1 and update._cache_size() == 1
 
     # Resuming with another configuration is refused, naming the setting that differs.
     capsys.readouterr()
-    assert _main(tiny_config, split, "--resume", "--steps", "6") == 2
+    assert _main(tiny_checked_config, split, "--resume", "--steps", "6") == 2
     assert "budget.steps: checkpoint 4, now 6" in capsys.readouterr().err
     # A second fresh run into the same --out is refused (nothing overwritten silently) ...
     before = (full / "gains.json").read_bytes()
-    assert _main(tiny_config, full) == 2
+    assert _main(tiny_checked_config, full) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert (full / "gains.json").read_bytes() == before
     # ... unless --overwrite: the old outputs go first, so none survives an interruption.
-    assert _main(tiny_config, full, "--overwrite", "--stop-after", "1") == 0
+    assert _main(tiny_checked_config, full, "--overwrite", "--stop-after", "1") == 0
     assert not (full / "gains.json").exists() and (full / "checkpoint.jhck").exists()
 
 
