@@ -440,7 +440,8 @@ def test_cmaes_baseline_spends_the_same_budget_and_resumes(tiny_config, tmp_path
     budget = {"early_batch": 2, "early_steps": 2, "steps": 5}
     assert set(budget) == BUDGET_FIELDS
     assert tuning.config_from_dict({**TINY, **budget}).budget.train_trajectories == 16
-    other = _write_config(tmp_path / "adam_only.toml", {**TINY, **adam_only, **budget})
+    base = {**TINY, "check_worst_case_starts": 0}  # as tiny_config
+    other = _write_config(tmp_path / "adam_only.toml", {**base, **adam_only, **budget})
     assert _main(other, tmp_path / "cma_other", "--method", "cmaes") == rc
     assert json.loads((tmp_path / "cma_other" / "gains.json").read_text()) == gains
 
