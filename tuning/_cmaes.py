@@ -145,7 +145,6 @@ class CmaesStrategy:
                 )
             self._tell(candidates, [float(v) for v in told["losses"]])
             self.tells.append(told)
-            self.mean = np.asarray(self.es.result.xfavorite)
 
     def _ask(self):
         """pycma's candidates ``[P, n]``, drawn with NumPy's generator in the strategy's own
@@ -156,10 +155,14 @@ class CmaesStrategy:
         return candidates
 
     def _tell(self, candidates, losses) -> None:
-        """Tell pycma the candidates' losses (NumPy's generator in the strategy's state)."""
+        """Tell pycma the candidates' losses (NumPy's generator in the strategy's state) and
+        take its new distribution mean, mapped into the box (pycma's ``es.mean`` is the
+        unbounded genotype and may lie outside the bounds; ``xfavorite`` is its bounded
+        phenotype)."""
         with _numpy_rng(self.rng_state) as state:
             self.es.tell(list(candidates), losses)
         self.rng_state = state[0]
+        self.mean = np.asarray(self.es.result.xfavorite)
 
     def prepare(self, history: dict) -> None:
         setup = self.setup
@@ -179,9 +182,6 @@ class CmaesStrategy:
         self._tell(candidates, losses.tolist())
         self.tells.append({"candidates": _digest(candidates), "losses": losses.tolist()})
         self.step += 1
-        # The distribution mean mapped into the box (pycma's es.mean is the unbounded
-        # genotype and may lie outside the bounds; xfavorite is its bounded phenotype).
-        self.mean = np.asarray(self.es.result.xfavorite)
         gains = self.param.gains_dict(self.param.theta_from_vector(self.mean))
         record = {
             "step": self.step,

@@ -53,8 +53,7 @@ def reusable_cmaes(axis: str, seed: int, config: Path | None, source: Path) -> s
     have = flat_fields(json.loads((run / "config.json").read_text()))
     for key in sorted(set(want) | set(have)):
         if key not in want:
-            off = REMOVED_FIELDS.get(key, "not removed")
-            if key in REMOVED_FIELDS and (off is None or have[key] == off):
+            if key in REMOVED_FIELDS and REMOVED_FIELDS[key] in (None, have[key]):
                 continue  # a removed option the CMA-ES run did not use
             return f"{run}: field {key!r} is no longer a tuner option (at {have[key]!r})"
         if key in ADAM_ONLY_FIELDS or key in BUDGET_FIELDS:  # budget: compared below

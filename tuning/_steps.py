@@ -27,16 +27,15 @@ def minibatch(pool: jh.Scenarios, key, step, size: int, overlap: bool = False) -
     test compares the loss of the shared half before and after a step. Without it: ``size``
     distinct samples.
     """
-    n = size
     if overlap:
-        half = n // 2
+        half = size // 2
 
         def draw(s):
             return jax.random.choice(jax.random.fold_in(key, s), pool.size, (half,), replace=False)
 
         index = jnp.concatenate([draw(step), draw(step + 1)])
     else:
-        index = jax.random.choice(jax.random.fold_in(key, step), pool.size, (n,), replace=False)
+        index = jax.random.choice(jax.random.fold_in(key, step), pool.size, (size,), replace=False)
     return pool.take(index)
 
 
